@@ -1,0 +1,19 @@
+"""XRefine keypoint refinement for COLMAP / pycolmap structure-from-motion pipelines."""
+
+import logging
+
+import cv2  # noqa: F401  (must be imported before pycolmap in every process: the other order breaks cv2.imwrite)
+
+__version__ = "0.1.0"
+
+logger = logging.getLogger("xrefine_sfm")
+if not logger.handlers:
+    _handler = logging.StreamHandler()
+    _handler.setFormatter(logging.Formatter("[%(asctime)s %(name)s %(levelname)s] %(message)s", "%H:%M:%S"))
+    logger.addHandler(_handler)
+    logger.setLevel(logging.INFO)
+    logger.propagate = False
+
+
+class XRefineError(RuntimeError):
+    """A user-facing error: one line that names the file and the problem; the CLI prints it and exits 2."""

@@ -1,0 +1,71 @@
+"""11x11 patches around keypoints, cut exactly as the XRefine network was trained to see them.
+
+Convention (COLMAP's, which is also XRefine's): pixel (i, j) covers [i, i+1) x [j, j+1), so its centre is at
+(i + 0.5, j + 0.5). The patch is centred on pixel ``trunc(kp)`` clamped into the image, the image is zero
+padded, and pixels are copied (no interpolation). The network's delta is measured from that pixel's centre,
+so a refined keypoint is ``floor(kp) + 0.5 + delta``.
+
+All functions are vectorised over keypoints: one fancy-indexing gather per image, no Python loop per keypoint.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .model import PATCH_SIZE
+
+RADIUS = PATCH_SIZE // 2
+
+
+def patch_centres(keypoints: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Integer centre pixel (x, y) of each keypoint's patch: trunc toward zero, clamped to the image."""
+    centres = np.trunc(np.asarray(keypoints, dtype=np.float64)).astype(np.int64)
+    np.clip(centres[:, 0], 0, width - 1, out=centres[:, 0])
+    np.clip(centres[:, 1], 0, height - 1, out=centres[:, 1])
+    return centres
+
+
+def patch_base(keypoints: np.ndarray) -> np.ndarray:
+    """Where the network's delta is added: the centre of the keypoint's pixel, floor(kp) + 0.5."""
+    return np.floor(np.asarray(keypoints, dtype=np.float64)) + 0.5
+
+
+def extract_patches(image: np.ndarray | torch.Tensor, keypoints: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
+    """Cut ``[N, C, 11, 11]`` patches from ``image`` ([H, W], [H, W, C] numpy or [C, H, W] torch).
+
+    Numpy images are channel-last (as cv2 and imageio read them, RGB order expected); torch images are
+    channel-first (as the network takes them). The output keeps the input's type and dtype, so uint8 images
+    give uint8 patches (a compact store) and float images float patches.
+    """
+    is_torch = isinstance(image, torch.Tensor)
+    if is_torch:
+        chw = image if image.ndim == 3 else image.unsqueeze(0)
+    else:
+        arr = np.asarray(image)
+        chw = arr[None] if arr.ndim == 2 else np.moveaxis(arr, -1, 0)
+    channels, height, width = chw.shape
+    kps = keypoints.detach().cpu().numpy() if isinstance(keypoints, torch.Tensor) else keypoints
+    centres = patch_centres(np.asarray(kps).reshape(-1, 2), width, height)
+    offsets = np.arange(-RADIUS, RADIUS + 1)
+    rows = centres[:, 1, None] + offsets  # [N, 11], may reach outside the image
+    cols = centres[:, 0, None] + offsets
+    # Pixels outside the image read as 0 (the zero padding of training) without copying a padded image.
+    inside = ((rows >= 0) & (rows < height))[:, :, None] & ((cols >= 0) & (cols < width))[:, None, :]
+    r = np.clip(rows, 0, height - 1)[:, :, None]
+    c = np.clip(cols, 0, width - 1)[:, None, :]
+    if is_torch:
+        patches = chw[:, torch.from_numpy(r), torch.from_numpy(c)]  # [C, N, 11, 11]
+        patches = patches * torch.from_numpy(inside).to(patches.dtype)
+        return patches.permute(1, 0, 2, 3).contiguous()
+    patches = chw[:, r, c] * inside.astype(chw.dtype)
+    return np.ascontiguousarray(np.moveaxis(patches, 0, 1))
+
+
+def patches_to_tensor(patches: np.ndarray, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """uint8 patches -> float in [0, 1] (u8 / 255, as the official demo feeds the network); floats pass through."""
+    tensor = torch.from_numpy(np.ascontiguousarray(patches))
+    if tensor.dtype == torch.uint8:
+        # Divide in float32 first: float64 parity needs the float32-rounded values, as the reference used.
+        return (tensor.to(torch.float32) / 255.0).to(dtype)
+    return tensor.to(dtype)
