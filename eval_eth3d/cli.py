@@ -1,0 +1,119 @@
+"""Score a reconstruction PLY against ETH3D laser scans (a .mlp project): accuracy, completeness, F1.
+
+A drop-in for ETH3D's `ETH3DMultiViewEvaluation`: the same flags and defaults (tolerances default to the
+pixsfm protocol's 0.01,0.02,0.05), the same four result lines on stdout, the same exit codes (0 ok,
+1 failure, 2 reconstruction PLY unreadable); plus `--json` and `--quiet`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .clouds import write_accuracy_clouds, write_completeness_clouds
+from .errors import EvalError
+from .evaluate import (DEFAULT_BEAM_DIVERGENCE_HALFANGLE_DEG, DEFAULT_BEAM_START_RADIUS_METERS, DEFAULT_TOLERANCES,
+                       DEFAULT_VOXEL_SIZE, EvaluationResult, evaluate)
+from .inputs import load_reconstruction, load_scans
+
+logger = logging.getLogger("eval_eth3d")
+
+
+def parse_tolerances(text: str) -> list[float]:
+    """'0.01,0.02,0.05' -> [0.01, 0.02, 0.05]."""
+    try:
+        return [float(part) for part in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a comma-separated list of numbers: {text!r}") from None
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The official program's flags (same names and defaults) plus --json and --quiet."""
+    parser.add_argument("--reconstruction_ply_path", required=True,
+                        help="reconstruction point cloud (PLY, global frame) to score")
+    parser.add_argument("--ground_truth_mlp_path", required=True,
+                        help="MeshLab project listing the ground-truth scan PLYs and their transforms")
+    parser.add_argument("--tolerances", type=parse_tolerances, default=",".join(map(str, DEFAULT_TOLERANCES)),
+                        help="comma-separated evaluation tolerances in metres (sorted ascending for output)")
+    parser.add_argument("--voxel_size", type=float, default=DEFAULT_VOXEL_SIZE,
+                        help="voxel size in metres of the two grids that normalise point density")
+    parser.add_argument("--beam_start_radius_meters", type=float, default=DEFAULT_BEAM_START_RADIUS_METERS,
+                        help="laser beam radius at the scanner in metres")
+    parser.add_argument("--beam_divergence_halfangle_deg", type=float,
+                        default=DEFAULT_BEAM_DIVERGENCE_HALFANGLE_DEG,
+                        help="laser beam divergence half-angle in degrees")
+    parser.add_argument("--completeness_cloud_output_path", default="",
+                        help="if set, write the ground truth coloured green (complete) / red (incomplete) "
+                             "to PATH.tolerance_<t>.ply for each tolerance")
+    parser.add_argument("--accuracy_cloud_output_path", default="",
+                        help="if set, write the reconstruction coloured green (accurate) / red (inaccurate) / "
+                             "blue (unobserved) to PATH.tolerance_<t>.ply for each tolerance")
+    parser.add_argument("--json", type=Path, default=None, help="also write the result as JSON to this file")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars or log messages")
+
+
+def format_results(result: EvaluationResult) -> str:
+    """The four result lines, numbers printed like C++ `std::cout << float` (%g, 6 significant digits)."""
+    def row(title: str, values: tuple[float, ...]) -> str:
+        return title + "".join(f" {float(np.float32(v)):g}" for v in values)
+
+    return "\n".join([row("Tolerances:", result.tolerances), row("Completenesses:", result.completenesses),
+                      row("Accuracies:", result.accuracies), row("F1-scores:", result.f1_scores)])
+
+
+def run(args: argparse.Namespace) -> int:
+    """Evaluate, print the four result lines, write the optional clouds and JSON; returns the exit code."""
+    if not logger.handlers:
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter("[%(asctime)s %(name)s] %(message)s", "%H:%M:%S"))
+        logger.addHandler(handler)
+        logger.propagate = False
+    logger.setLevel(logging.WARNING if args.quiet else logging.INFO)
+    try:
+        reconstruction = load_reconstruction(args.reconstruction_ply_path)
+    except EvalError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    try:
+        started = time.perf_counter()
+        scans = load_scans(args.ground_truth_mlp_path)
+        logger.info("reconstruction: %d points; ground truth: %d scans, %d points", len(reconstruction),
+                    len(scans), sum(len(scan.points) for scan in scans))
+        want_clouds = bool(args.completeness_cloud_output_path or args.accuracy_cloud_output_path)
+        result = evaluate(reconstruction, scans, args.tolerances, args.voxel_size, args.beam_start_radius_meters,
+                          args.beam_divergence_halfangle_deg, return_labels=want_clouds, quiet=args.quiet)
+        logger.info("evaluated in %.1f s", time.perf_counter() - started)
+        print(format_results(result), flush=True)
+        if args.completeness_cloud_output_path:
+            write_completeness_clouds(args.completeness_cloud_output_path, scans, result.completeness_labels,
+                                      result.tolerances)
+        if args.accuracy_cloud_output_path:
+            write_accuracy_clouds(args.accuracy_cloud_output_path, reconstruction, result.accuracy_labels,
+                                  result.tolerances)
+        if args.json is not None:
+            record = {"reconstruction_ply_path": str(args.reconstruction_ply_path),
+                      "ground_truth_mlp_path": str(args.ground_truth_mlp_path),
+                      "voxel_size": args.voxel_size, "beam_start_radius_meters": args.beam_start_radius_meters,
+                      "beam_divergence_halfangle_deg": args.beam_divergence_halfangle_deg, **result.to_dict()}
+            args.json.write_text(json.dumps(record, indent=2) + "\n")
+    except EvalError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    except OSError as err:
+        print(f"error: {err.filename or 'output'}: {err.strerror}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m eval_eth3d ...`."""
+    parser = argparse.ArgumentParser(prog="python -m eval_eth3d", description=__doc__.strip().splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
