@@ -17,3 +17,11 @@ if not logger.handlers:
 
 class XRefineError(RuntimeError):
     """A user-facing error: one line that names the file and the problem; the CLI prints it and exits 2."""
+
+
+def __getattr__(name: str):
+    # `xrefine_sfm.refine_database(...)` without importing torch for every `xrefine-sfm --help`.
+    if name == "refine_database":
+        from .refine import refine_database
+        return refine_database
+    raise AttributeError(f"module 'xrefine_sfm' has no attribute {name!r}")

@@ -69,3 +69,37 @@ def patches_to_tensor(patches: np.ndarray, dtype: torch.dtype = torch.float32) -
         # Divide in float32 first: float64 parity needs the float32-rounded values, as the reference used.
         return (tensor.to(torch.float32) / 255.0).to(dtype)
     return tensor.to(dtype)
+
+
+def extract_patches_bilinear(image: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
+    """``[N, C, 11, 11]`` float32 patches whose centre is exactly at each sub-pixel keypoint.
+
+    The grid is the integer patch's grid moved by the keypoint's offset from its pixel centre, sampled with
+    bilinear interpolation (zero outside the image). uint8 images give values in [0, 1] (u8 / 255, as
+    ``patches_to_tensor``), so a keypoint at a pixel centre gives exactly the integer patch. Used for references, so the network aligns members to the reference itself rather
+    than to the centre of the reference's pixel.
+    """
+    arr = np.asarray(image)
+    hwc = arr[:, :, None] if arr.ndim == 2 else arr
+    height, width, channels = hwc.shape
+    kps = np.asarray(keypoints, dtype=np.float64).reshape(-1, 2)
+    offsets = np.arange(-RADIUS, RADIUS + 1, dtype=np.float64)
+    # Array coordinates of the samples: COLMAP x maps to column x - 0.5.
+    xs = kps[:, 0, None] - 0.5 + offsets  # [N, 11]
+    ys = kps[:, 1, None] - 0.5 + offsets
+    x0, y0 = np.floor(xs).astype(np.int64), np.floor(ys).astype(np.int64)
+    fx, fy = (xs - x0).astype(np.float32), (ys - y0).astype(np.float32)
+    out = np.zeros((len(kps), 11, 11, channels), np.float32)
+    for dy, wy in ((0, 1 - fy), (1, fy)):
+        rows = y0 + dy
+        row_ok = (rows >= 0) & (rows < height)
+        r = np.clip(rows, 0, height - 1)
+        for dx, wx in ((0, 1 - fx), (1, fx)):
+            cols = x0 + dx
+            ok = row_ok[:, :, None] & ((cols >= 0) & (cols < width))[:, None, :]
+            c = np.clip(cols, 0, width - 1)
+            weight = (wy[:, :, None] * wx[:, None, :]) * ok
+            out += hwc[r[:, :, None], c[:, None, :]].astype(np.float32) * weight[..., None]
+    if arr.dtype == np.uint8:
+        out /= np.float32(255.0)
+    return np.ascontiguousarray(np.moveaxis(out, -1, 1))

@@ -1,0 +1,206 @@
+"""Benchmark of `xrefine-sfm refine` on synthetic databases (not a test): prints a table, writes JSON.
+
+1. Time per refined keypoint for track lengths 2..64 at a fixed number of track keypoints: flat = linear.
+2. Peak RSS of whole runs from a small to a large job (each in its own process), images on disk.
+3. Throughput without image decoding, next to the network alone (``refine_tracks`` on random patches).
+
+    python pipelines/bench_refine.py --weights xrefine_small_general_adjust_only_second_keypoint.pth \
+        [--work /tmp/bench_refine] [--sizes 100000,2000000] [--json bench_refine.json]
+
+The databases hold random keypoints on random-texture JPEGs: the refined positions mean nothing, the work
+done (decoding, patches, tracks, network, writing) is that of a real job.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+
+from xrefine_sfm.database import create_database
+from xrefine_sfm.inference import InferenceOptions, refine_tracks
+from xrefine_sfm.refine import RefineOptions, refine_database
+from xrefine_sfm.weights import load_weights
+
+WIDTH, HEIGHT = 640, 480
+LENGTHS = (2, 4, 8, 16, 32, 64)
+SCALING_KEYPOINTS = 65536  # track keypoints of every run of the track-length sweep
+MEMORY_TRACK_LENGTH = 8
+
+
+def make_images(folder: Path, count: int, seed: int = 0) -> list[str]:
+    """Random smooth-texture JPEGs (reused when already there)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    names = [f"img_{k:04d}.jpg" for k in range(count)]
+    for name in names:
+        if not (folder / name).exists():
+            noise = rng.integers(0, 256, (HEIGHT // 4, WIDTH // 4, 3), dtype=np.uint8)
+            image = cv2.resize(noise, (WIDTH, HEIGHT), interpolation=cv2.INTER_CUBIC)
+            cv2.imwrite(str(folder / name), image, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    return names
+
+
+def make_database(path: Path, names: list[str], keypoints_per_image: int, track_length: int, seed: int = 0) -> None:
+    """Every keypoint in a track of ``track_length`` consecutive images, matched to the next two members
+    (as a sequence would be)."""
+    rng = np.random.default_rng(seed)
+    num_images = len(names)
+    tracks_per_start = keypoints_per_image // track_length
+    start = np.repeat(np.arange(num_images), tracks_per_start)
+    image = (start[:, None] + np.arange(track_length)) % num_images  # [T, L] image index of each member
+    order = np.argsort(image.ravel(), kind="stable")
+    counts = np.bincount(image.ravel(), minlength=num_images)
+    index = np.empty(image.size, np.int64)
+    index[order] = np.arange(image.size) - np.repeat(np.cumsum(counts) - counts, counts)
+    index = index.reshape(image.shape)
+    keypoints = {i + 1: rng.uniform((6, 6), (WIDTH - 6, HEIGHT - 6), (counts[i], 2)).astype(np.float32)
+                 for i in range(num_images)}
+    edges = []
+    for gap in (1, 2):
+        for a in range(track_length - gap):
+            ia, ib, ka, kb = image[:, a], image[:, a + gap], index[:, a], index[:, a + gap]
+            swap = ia > ib  # COLMAP stores a pair once, lower image id first
+            edges.append(np.c_[np.where(swap, ib, ia), np.where(swap, ia, ib),
+                               np.where(swap, kb, ka), np.where(swap, ka, kb)])
+    edges = np.concatenate(edges)
+    edges = edges[np.lexsort((edges[:, 1], edges[:, 0]))]
+    starts = np.flatnonzero(np.r_[True, np.any(edges[1:, :2] != edges[:-1, :2], axis=1)])
+    verified = {(int(e[0, 0]) + 1, int(e[0, 1]) + 1): e[:, 2:] for e in np.split(edges, starts[1:])}
+    camera = pycolmap.Camera.create_from_model_id(1, pycolmap.CameraModelId.SIMPLE_RADIAL, 600.0, WIDTH, HEIGHT)
+    path.unlink(missing_ok=True)
+    create_database(path, [camera], [(i + 1, names[i], 1) for i in range(num_images)], keypoints,
+                    verified=verified)
+
+
+def network_throughput(model, track_length: int, options: InferenceOptions, members: int = 16384,
+                       repeats: int = 3) -> float:
+    """Refined keypoints per second of ``refine_tracks`` alone on random uint8 patches (best of ``repeats``)."""
+    rng = np.random.default_rng(0)
+    num_tracks = members // (track_length - 1)
+    refs = rng.integers(0, 256, (num_tracks, 3, 11, 11), dtype=np.uint8)
+    patches = rng.integers(0, 256, (num_tracks * (track_length - 1), 3, 11, 11), dtype=np.uint8)
+    track = np.repeat(np.arange(num_tracks), track_length - 1)
+    refine_tracks(model, refs, patches[:2048], track[:2048], options)  # warm-up
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        refine_tracks(model, refs, patches, track, options)
+        best = min(best, time.perf_counter() - start)
+    return len(track) / best
+
+
+def child(database: Path, images: Path, weights: str, output: Path, threads: int | None) -> None:
+    """One refinement in this process; prints the report and the peak RSS as JSON."""
+    model = load_weights(weights)
+    baseline = peak_rss_mb()
+    report = refine_database(database, images, output, options(threads), model)
+    print(json.dumps({"report": asdict(report), "peak_rss_mb": peak_rss_mb(), "baseline_rss_mb": baseline}))
+
+
+def peak_rss_mb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError("no VmHWM in /proc/self/status")
+
+
+def options(threads: int | None) -> RefineOptions:
+    return RefineOptions(quiet=True, inference=InferenceOptions(threads=threads))
+
+
+def run_child(database: Path, images: Path, weights: str, threads: int | None) -> dict:
+    output = database.with_name(database.stem + "_refined.db")
+    output.unlink(missing_ok=True)
+    result = subprocess.run([sys.executable, __file__, "--child", str(database), str(images), weights, str(output),
+                             str(threads or 0)], capture_output=True, text=True, check=True)
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def per_keypoint(report: dict) -> dict:
+    """Times per refined keypoint (members) and per track keypoint (members + references)."""
+    seconds, refined, tracked = report["seconds"], report["keypoints_refined"], report["keypoints_in_tracks"]
+    total = sum(seconds.values())
+    return {"refined": refined, "track_keypoints": tracked, "total_s": total, "us_per_kp": 1e6 * total / refined,
+            "us_per_track_kp": 1e6 * total / tracked, "inference_us_per_kp": 1e6 * seconds["inference"] / refined,
+            "kp_per_s_without_decoding": refined / (total - seconds["decode_patches"])}
+
+
+def main(weights: str, work: Path, sizes: list[int], lengths: list[int], threads: int | None,
+         json_path: Path | None) -> dict:
+    work.mkdir(parents=True, exist_ok=True)
+    model = load_weights(weights)
+    network = InferenceOptions(threads=threads)
+    results: dict = {"load_average_start": os.getloadavg(), "cpu_count": os.cpu_count(), "threads": threads,
+                     "scaling": [], "memory": []}
+    names = make_images(work / "images", 400)
+
+    print(f"1. track-length sweep, {SCALING_KEYPOINTS} track keypoints per run, {max(lengths)} images")
+    print(f"{'length':>6} {'refined':>8} {'total s':>8} {'us/kp':>7} {'us/track kp':>11} {'infer us/kp':>11} "
+          f"{'net kp/s':>9}")
+    for length in lengths:
+        db = work / f"scaling_{length}.db"
+        make_database(db, names[:max(lengths)], SCALING_KEYPOINTS // max(lengths), length)
+        output = work / f"scaling_{length}_refined.db"
+        output.unlink(missing_ok=True)
+        report = refine_database(db, work / "images", output, options(threads), model)
+        row = {"track_length": length, **per_keypoint(asdict(report)),
+               "network_kp_per_s": network_throughput(model, length, network)}
+        results["scaling"].append(row)
+        print(f"{length:>6} {row['refined']:>8} {row['total_s']:>8.2f} {row['us_per_kp']:>7.1f} "
+              f"{row['us_per_track_kp']:>11.1f} {row['inference_us_per_kp']:>11.1f} {row['network_kp_per_s']:>9.0f}")
+    for key in ("us_per_kp", "us_per_track_kp"):
+        values = [r[key] for r in results["scaling"]]
+        results[f"spread_{key}"] = max(values) / min(values) - 1
+        print(f"   spread of {key}: {100 * results[f'spread_{key}']:.0f}% (flat within 25% = linear)")
+    print("   (a track of length 2 costs two encoded patches per refined keypoint, longer tracks share the reference)")
+
+    print(f"\n2./3. job size sweep, tracks of {MEMORY_TRACK_LENGTH}, 400 images of {WIDTH}x{HEIGHT} "
+          "(each run in a subprocess)")
+    print(f"{'track kps':>9} {'refined':>8} {'total s':>8} {'peak RSS MB':>11} {'kp/s w/o decode':>15} {'net kp/s':>9}")
+    for size in sizes:
+        db = work / f"memory_{size}.db"
+        make_database(db, names, size // len(names), MEMORY_TRACK_LENGTH)
+        run = run_child(db, work / "images", weights, threads)
+        row = {**per_keypoint(run["report"]), "peak_rss_mb": run["peak_rss_mb"],
+               "baseline_rss_mb": run["baseline_rss_mb"], "seconds": run["report"]["seconds"],
+               "network_kp_per_s": network_throughput(model, MEMORY_TRACK_LENGTH, network)}
+        results["memory"].append(row)
+        print(f"{row['track_keypoints']:>9} {row['refined']:>8} {row['total_s']:>8.1f} {row['peak_rss_mb']:>11.0f} "
+              f"{row['kp_per_s_without_decoding']:>15.0f} {row['network_kp_per_s']:>9.0f}")
+        for leftover in (db, Path(f"{db}-wal"), Path(f"{db}-shm"), db.with_name(db.stem + "_refined.db")):
+            leftover.unlink(missing_ok=True)
+    if len(results["memory"]) > 1:
+        results["rss_rise_mb"] = results["memory"][-1]["peak_rss_mb"] - results["memory"][0]["peak_rss_mb"]
+        print(f"   peak RSS rise: {results['rss_rise_mb']:.0f} MB (target < 1024)")
+    results["load_average_end"] = os.getloadavg()
+    print(f"   load average (1, 5, 15 min) at the start {results['load_average_start']}, "
+          f"at the end {results['load_average_end']}")
+    if json_path:
+        json_path.write_text(json.dumps(results, indent=2) + "\n")
+    return results
+
+
+if __name__ == "__main__":
+    if len(sys.argv) > 1 and sys.argv[1] == "--child":
+        child(Path(sys.argv[2]), Path(sys.argv[3]), sys.argv[4], Path(sys.argv[5]), int(sys.argv[6]) or None)
+        sys.exit(0)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--weights", required=True, help="official *_adjust_only_second_keypoint.pth or our .pt")
+    parser.add_argument("--work", type=Path, default=Path("/tmp/bench_refine"), help="scratch folder (images, dbs)")
+    parser.add_argument("--sizes", default="100000,2000000", help="track keypoints of the job-size sweep")
+    parser.add_argument("--lengths", default=",".join(map(str, LENGTHS)), help="track lengths of the sweep")
+    parser.add_argument("--threads", type=int, help="torch CPU threads (unset: torch's default)")
+    parser.add_argument("--json", type=Path, default=Path("bench_refine.json"), help="where to write the results")
+    args = parser.parse_args()
+    main(args.weights, args.work, [int(s) for s in args.sizes.split(",")], [int(s) for s in args.lengths.split(",")],
+         args.threads, args.json)

@@ -1,0 +1,170 @@
+"""Track building and reference selection, against hand-made graphs and an independent naive Kruskal."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from xrefine_sfm.tracks import Tracks, edges_from_pairs
+
+
+def as_sets(tracks: Tracks) -> set[frozenset]:
+    """Tracks as a set of sets of (image, keypoint), independent of any ordering."""
+    nodes = list(zip(tracks.image_id.tolist(), tracks.keypoint.tolist()))
+    return {frozenset(nodes[tracks.offsets[t]:tracks.offsets[t + 1]]) for t in range(tracks.num_tracks)}
+
+
+def naive_tracks(edges: list[tuple[int, int, int, int, float]]) -> set[frozenset]:
+    """PixSfM's rule written the obvious way: edges by (-weight, pair, input order), merge image-disjoint sets."""
+    order = sorted(range(len(edges)), key=lambda k: (-edges[k][4], min(edges[k][0], edges[k][2]),
+                                                     max(edges[k][0], edges[k][2]), k))
+    component: dict[tuple, frozenset] = {}
+    for k in order:
+        i, a, j, b, _ = edges[k]
+        if i == j:
+            continue
+        ca = component.get((i, a), frozenset([(i, a)]))
+        cb = component.get((j, b), frozenset([(j, b)]))
+        if ca == cb or {n[0] for n in ca} & {n[0] for n in cb}:
+            continue
+        merged = ca | cb
+        for node in merged:
+            component[node] = merged
+    return {c for c in set(component.values()) if len(c) >= 2}
+
+
+def random_edges(rng: np.random.Generator, num_images: int, num_points: int, wrong: float):
+    """Matches of scene points seen in random image subsets, plus a fraction of wrong matches."""
+    edges = []
+    pair_weight = {}
+    for p in range(num_points):
+        images = rng.choice(num_images, rng.integers(2, min(6, num_images) + 1), replace=False)
+        for x in range(len(images)):
+            for y in range(x + 1, len(images)):
+                if rng.random() < 0.7:
+                    edges.append([images[x], p, images[y], p])
+    for _ in range(int(wrong * len(edges))):
+        i, j = rng.choice(num_images, 2, replace=False)
+        edges.append([i, rng.integers(num_points), j, rng.integers(num_points)])
+    edges = np.array(edges, np.int64)
+    for i, j in zip(np.minimum(edges[:, 0], edges[:, 2]), np.maximum(edges[:, 0], edges[:, 2])):
+        pair_weight[(i, j)] = pair_weight.get((i, j), 0) + 1
+    weight = np.array([pair_weight[(min(e[0], e[2]), max(e[0], e[2]))] for e in edges], np.float64)
+    return edges, weight
+
+
+def build(edges: np.ndarray, weight: np.ndarray, min_length: int = 2) -> Tracks:
+    return Tracks.from_edges(edges[:, 0], edges[:, 1], edges[:, 2], edges[:, 3], weight, min_length)
+
+
+def test_conflicting_chain_is_cut_at_its_weakest_link():
+    # 1:0 - 2:0 - 3:0 - 1:5 is a chain that would put keypoints 0 and 5 of image 1 in one track.
+    edges = np.array([[1, 0, 2, 0], [2, 0, 3, 0], [3, 0, 1, 5]])
+    weight = np.array([30.0, 20.0, 10.0])
+    assert as_sets(build(edges, weight)) == {frozenset({(1, 0), (2, 0), (3, 0)})}
+    weight = np.array([10.0, 20.0, 30.0])  # now the link 1:0 - 2:0 is the weakest
+    assert as_sets(build(edges, weight)) == {frozenset({(2, 0), (3, 0), (1, 5)})}
+
+
+def test_equal_weights_resolve_by_image_pair_then_order():
+    edges = np.array([[2, 0, 3, 0], [1, 0, 2, 0], [1, 5, 3, 0]])
+    weight = np.ones(3)
+    # Pair (1, 2) comes before (1, 3) and (2, 3): 1:0-2:0, then (1,3): 1:5-3:0, then (2,3) conflicts.
+    assert as_sets(build(edges, weight)) == {frozenset({(1, 0), (2, 0)}), frozenset({(1, 5), (3, 0)})}
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_matches_naive_kruskal_and_never_repeats_an_image(seed):
+    rng = np.random.default_rng(seed)
+    edges, weight = random_edges(rng, num_images=8, num_points=300, wrong=0.15)
+    tracks = build(edges, weight)
+    assert as_sets(tracks) == naive_tracks([(*e, w) for e, w in zip(edges.tolist(), weight.tolist())])
+    for t in range(tracks.num_tracks):
+        images = tracks.image_id[tracks.offsets[t]:tracks.offsets[t + 1]]
+        assert len(np.unique(images)) == len(images)
+    assert np.all(np.diff(tracks.track) >= 0) and np.array_equal(np.bincount(tracks.track), tracks.lengths)
+
+
+def test_deterministic_and_independent_of_pair_order():
+    rng = np.random.default_rng(7)
+    edges, weight = random_edges(rng, num_images=6, num_points=200, wrong=0.1)
+    pairs = {}
+    for e in edges.tolist():
+        key = (min(e[0], e[2]), max(e[0], e[2]))
+        pairs.setdefault(key, []).append([e[1], e[3]] if e[0] < e[2] else [e[3], e[1]])
+    listed = [(i, j, np.array(m)) for (i, j), m in pairs.items()]
+    first = Tracks.from_edges(*edges_from_pairs(listed))
+    first.select_references()
+    for perm_seed in range(3):
+        shuffled = [listed[k] for k in np.random.default_rng(perm_seed).permutation(len(listed))]
+        again = Tracks.from_edges(*edges_from_pairs(shuffled))
+        again.select_references()
+        for name in ("image_id", "keypoint", "track", "offsets", "degree", "is_reference"):
+            assert np.array_equal(getattr(first, name), getattr(again, name)), name
+
+
+def test_min_track_length_and_histogram():
+    # Tracks of length 2, 3 and 4 (stars around image 1).
+    edges = np.array([[1, 0, 2, 0], [1, 1, 2, 1], [1, 1, 3, 1], [1, 2, 2, 2], [1, 2, 3, 2], [1, 2, 4, 2]])
+    weight = np.ones(len(edges))
+    assert build(edges, weight).length_histogram() == {2: 1, 3: 1, 4: 1}
+    long = build(edges, weight, min_length=3)
+    assert long.length_histogram() == {3: 1, 4: 1} and len(long) == 7
+    assert build(edges, weight, min_length=5).num_tracks == 0
+
+
+def test_degree_reference_is_the_best_connected_keypoint():
+    # Track over images 1..4: 3:7 is matched to all others, 1:0 and 2:0 also to each other.
+    edges = np.array([[3, 7, 1, 0], [3, 7, 2, 0], [3, 7, 4, 0], [1, 0, 2, 0]])
+    tracks = build(edges, np.ones(4))
+    tracks.select_references("degree")
+    assert tracks.num_tracks == 1
+    ref = np.flatnonzero(tracks.is_reference)
+    assert (tracks.image_id[ref][0], tracks.keypoint[ref][0]) == (3, 7)
+    assert tracks.degree.tolist() == [2, 2, 3, 1]  # nodes in image order 1, 2, 3, 4
+
+
+def test_degree_ties_go_to_the_lowest_image_id():
+    edges = np.array([[5, 1, 2, 3]])  # both nodes have degree 1
+    tracks = build(edges, np.ones(1))
+    tracks.select_references("degree")
+    assert tracks.image_id[tracks.is_reference].tolist() == [2]
+
+
+def test_scale_reference_is_the_median_scale():
+    edges = np.array([[1, 0, 2, 0], [2, 0, 3, 0], [3, 0, 4, 0], [4, 0, 5, 0]])
+    tracks = build(edges, np.ones(4))
+    scale = np.array([1.0, 8.0, 2.0, 4.0, 3.0])  # per node, nodes in image order 1..5
+    tracks.select_references("scale", scale)
+    assert tracks.image_id[tracks.is_reference].tolist() == [5]  # scale 3 is the median
+    tracks.select_references("scale", np.full(5, np.nan))  # no scales: falls back to degree
+    assert tracks.image_id[tracks.is_reference].tolist() == [2]
+
+
+def test_self_matches_are_ignored_and_labels_build_tracks():
+    edges = np.array([[1, 0, 1, 1], [1, 0, 2, 0]])
+    assert as_sets(build(edges, np.ones(2))) == {frozenset({(1, 0), (2, 0)})}
+    # From 3D-point labels (e.g. a reconstruction): any label values, any node order.
+    tracks = Tracks.from_labels(np.array([3, 1, 2, 1]), np.array([0, 4, 9, 5]), np.array([70, 70, 70, 12]),
+                                np.zeros(4, np.int64))
+    assert as_sets(tracks) == {frozenset({(1, 4), (2, 9), (3, 0)})}
+
+
+def test_a_million_edges_in_seconds():
+    """Tracks of 8 over 200 images, each keypoint matched to the next two of its track (~1.6M edges)."""
+    import time
+
+    rng = np.random.default_rng(0)
+    num_tracks, length, num_images = 125_000, 8, 200
+    images = (np.arange(num_tracks)[:, None] * 7 + np.arange(length) * 23) % num_images
+    keypoints = np.repeat(np.arange(num_tracks)[:, None], length, axis=1)
+    cols = [(a, a + d) for d in (1, 2) for a in range(length - d)]
+    e = np.array([[images[:, a], keypoints[:, a], images[:, b], keypoints[:, b]] for a, b in cols])
+    edges = e.transpose(0, 2, 1).reshape(-1, 4)
+    bad = rng.integers(0, len(edges), len(edges) // 100)  # 1% wrong matches cause conflicts to resolve
+    edges[bad, 3] = rng.integers(0, num_tracks, len(bad))
+    start = time.perf_counter()
+    tracks = build(edges, rng.integers(15, 500, len(edges)).astype(float))
+    elapsed = time.perf_counter() - start
+    assert len(edges) > 1_500_000 and tracks.num_tracks > 0.95 * num_tracks
+    assert elapsed < 10, f"{elapsed:.1f} s"

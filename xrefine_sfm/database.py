@@ -1,0 +1,218 @@
+"""Reading and writing a COLMAP database: cameras, images, keypoints, matches.
+
+Two layers, because ``pycolmap.Database.open`` writes to every file it opens (it bumps the SQLite header and
+creates COLMAP's tables in any SQLite file, and switches it to WAL mode):
+- ``open_checked`` looks at the user's file with Python's ``sqlite3`` only (read-only unless we are going to
+  replace it): is it a COLMAP database, is another process writing to it. ``snapshot`` copies it with
+  SQLite's backup API (consistent even with a WAL file next to it).
+- ``read_database`` / ``write_keypoints`` use pycolmap on that private copy, never on the user's file.
+
+Never open the same file through ``sqlite3`` and pycolmap in one process at the same time: they link
+different SQLite libraries whose POSIX locks do not see each other.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from . import XRefineError, logger
+
+REQUIRED_TABLES = ("cameras", "images", "keypoints", "matches", "two_view_geometries")
+MATCH_SOURCES = {
+    "verified": "inlier matches of the two-view geometries (what COLMAP triangulates)",
+    "raw": "the raw matches table (before geometric verification)",
+}
+LOCK_TIMEOUT_S = 2.0  # how long to wait for another process's lock before reporting it
+
+
+@dataclass
+class ImageInfo:
+    image_id: int
+    name: str
+    camera_id: int
+    width: int  # of its camera
+    height: int
+
+
+@dataclass
+class DatabaseContents:
+    """What refinement needs from a database; keypoints keep all their columns (2, 4 or 6), as float32."""
+
+    images: list[ImageInfo]
+    keypoints: dict[int, np.ndarray]  # image id -> [N, 2|4|6] float32
+    pairs: list[tuple[int, int, np.ndarray]] = field(default_factory=list)  # (image i < j, matches [M, 2])
+
+
+def open_checked(path: Path, writable: bool) -> sqlite3.Connection:
+    """A ``sqlite3`` connection to a verified COLMAP database, holding a lock for as long as it is open.
+
+    ``writable``: take the write lock (``BEGIN IMMEDIATE``), so no other process can commit until we have
+    replaced the file; otherwise open read-only and start a read transaction (a consistent snapshot).
+    """
+    path = Path(path)
+    if not path.exists():
+        raise XRefineError(f"{path}: database not found")
+    if not path.is_file():
+        raise XRefineError(f"{path}: not a file (expected a COLMAP database)")
+    mode = "rw" if writable else "ro"
+    try:
+        conn = sqlite3.connect(f"{path.resolve().as_uri()}?mode={mode}", uri=True, timeout=LOCK_TIMEOUT_S,
+                               isolation_level=None)
+    except sqlite3.Error as err:
+        raise XRefineError(f"{path}: cannot open the database: {err}") from None
+    try:
+        conn.execute("BEGIN IMMEDIATE" if writable else "BEGIN")
+        tables = {row[0] for row in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+    except sqlite3.OperationalError as err:
+        conn.close()
+        if "locked" in str(err) or "busy" in str(err):
+            raise XRefineError(f"{path}: the database is locked by another process that is writing to it; "
+                               "wait for it to finish (or close COLMAP) and retry") from None
+        if "readonly" in str(err):
+            raise XRefineError(f"{path}: the database is read-only; pass --output to write a refined copy") from None
+        raise XRefineError(f"{path}: cannot read the database: {err}") from None
+    except sqlite3.DatabaseError as err:
+        conn.close()
+        raise XRefineError(f"{path}: not a COLMAP database (SQLite: {err})") from None
+    missing = [t for t in REQUIRED_TABLES if t not in tables]
+    if missing:
+        conn.close()
+        raise XRefineError(f"{path}: not a COLMAP database (no table{'s' if len(missing) > 1 else ''} "
+                           f"{', '.join(missing)})")
+    return conn
+
+
+def snapshot(conn: sqlite3.Connection, target: Path) -> None:
+    """Copy the database behind ``conn`` into ``target`` (a new file) with SQLite's online backup."""
+    copy = sqlite3.connect(target)
+    try:
+        conn.backup(copy)
+    finally:
+        copy.close()
+
+
+def read_database(path: Path, label: Path, matches: str = "verified") -> DatabaseContents:
+    """Images, keypoints and the chosen matches of a private copy ``path``; errors name ``label``."""
+    if matches not in MATCH_SOURCES:
+        raise XRefineError(f"unknown match source {matches!r}; choose from {', '.join(MATCH_SOURCES)}")
+    try:
+        contents = _read(path, label, matches)
+    except XRefineError:
+        raise
+    except RuntimeError as err:  # pycolmap's errors are multi-line C++ messages
+        first = next((line for line in str(err).splitlines() if line.strip()), type(err).__name__)
+        raise XRefineError(f"{label}: cannot read the database: {first[:200]}") from None
+    validate(contents, label)
+    return contents
+
+
+def _read(path: Path, label: Path, matches: str) -> DatabaseContents:
+    with pycolmap.Database.open(path) as db:
+        cameras = {c.camera_id: c for c in db.read_all_cameras()}
+        images = []
+        for im in sorted(db.read_all_images(), key=lambda im: im.image_id):
+            camera = cameras.get(im.camera_id)
+            if camera is None:
+                raise XRefineError(f"{label}: image {im.name!r} refers to camera {im.camera_id}, "
+                                   "which the database lacks")
+            images.append(ImageInfo(im.image_id, im.name, im.camera_id, camera.width, camera.height))
+        keypoints = {im.image_id: _keypoint_array(db.read_keypoints(im.image_id)) for im in images}
+        if matches == "verified":
+            pair_ids, geometries = db.read_two_view_geometries()
+            undefined = sum(g.config == pycolmap.TwoViewGeometryConfiguration.UNDEFINED and len(g.inlier_matches) > 0
+                            for g in geometries)
+            if undefined:
+                logger.warning("%s: %d two-view geometries have no configuration (written by an outdated "
+                               "tool); they are refined, but COLMAP 4.2 skips them when triangulating",
+                               label, undefined)
+            pair_matches = [g.inlier_matches for g in geometries]
+        else:
+            pair_ids, pair_matches = db.read_all_matches()
+    pairs = [(*pycolmap.pair_id_to_image_pair(pid), np.asarray(m, np.int64).reshape(-1, 2))
+             for pid, m in zip(pair_ids, pair_matches) if len(m)]
+    return DatabaseContents(images=images, keypoints=keypoints, pairs=pairs)
+
+
+def _keypoint_array(kps: np.ndarray) -> np.ndarray:
+    kps = np.asarray(kps, np.float32)
+    return kps if kps.ndim == 2 and kps.shape[1] >= 2 else np.zeros((0, 2), np.float32)
+
+
+def validate(contents: DatabaseContents, label: Path) -> None:
+    """One clear error for the first problem that would make refinement meaningless or crash."""
+    if not contents.images:
+        raise XRefineError(f"{label}: the database has no images")
+    if not any(len(k) for k in contents.keypoints.values()):
+        raise XRefineError(f"{label}: the database has no keypoints (run feature extraction first)")
+    for im in contents.images:
+        kps = contents.keypoints[im.image_id]
+        bad = ~np.isfinite(kps[:, :2]).all(axis=1)
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise XRefineError(f"{label}: keypoint {k} of image {im.name!r} is not a finite number "
+                               f"({kps[k, 0]}, {kps[k, 1]})")
+        outside = (kps[:, 0] < 0) | (kps[:, 0] > im.width) | (kps[:, 1] < 0) | (kps[:, 1] > im.height)
+        if outside.any():
+            k = int(np.flatnonzero(outside)[0])
+            raise XRefineError(f"{label}: keypoint {k} of image {im.name!r} at ({kps[k, 0]:.2f}, {kps[k, 1]:.2f}) "
+                               f"is outside the {im.width}x{im.height} image (COLMAP keypoints run from 0 to the "
+                               "width/height; hloc keypoints need +0.5 when imported)")
+    counts = {im.image_id: len(contents.keypoints[im.image_id]) for im in contents.images}
+    for i, j, m in contents.pairs:
+        for image_id, column in ((i, 0), (j, 1)):
+            if image_id not in counts:
+                raise XRefineError(f"{label}: matches refer to image id {image_id}, which the database lacks")
+            if len(m) and (m[:, column].max() >= counts[image_id] or m[:, column].min() < 0):
+                raise XRefineError(f"{label}: matches of images {i} and {j} refer to keypoint "
+                                   f"{int(m[:, column].max())} of image {image_id}, which has {counts[image_id]}")
+
+
+def write_keypoints(path: Path, keypoints: dict[int, np.ndarray]) -> None:
+    """Replace the keypoints of the given images in ``path``, in one transaction; counts and order kept."""
+    with pycolmap.Database.open(path) as db:
+        with pycolmap.DatabaseTransaction(db):
+            for image_id, kps in keypoints.items():
+                db.update_keypoints(image_id, np.ascontiguousarray(kps, np.float32))
+
+
+def create_database(path: Path, cameras: list[pycolmap.Camera], images: list[tuple[int, str, int]],
+                    keypoints: dict[int, np.ndarray], matches: dict[tuple[int, int], np.ndarray] | None = None,
+                    verified: dict[tuple[int, int], np.ndarray] | None = None,
+                    descriptors: dict[int, np.ndarray] | None = None) -> None:
+    """A new COLMAP database from arrays: ``images`` as (image id, name, camera id); one trivial rig per
+    camera and one frame per image (pycolmap 4.2 needs both before the images); ``verified`` matches are
+    written as CALIBRATED two-view geometries (an UNDEFINED configuration is skipped by COLMAP);
+    ``descriptors`` are uint8 [N, D] arrays, stored as SIFT descriptors."""
+    path = Path(path)
+    if path.exists():
+        raise XRefineError(f"{path}: already exists (refusing to overwrite)")
+    with pycolmap.Database.open(path) as db:
+        for camera in cameras:
+            db.write_camera(camera, use_camera_id=True)
+            rig = pycolmap.Rig(rig_id=camera.camera_id)
+            rig.add_ref_sensor(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera.camera_id))
+            db.write_rig(rig, use_rig_id=True)
+        for image_id, name, camera_id in images:
+            frame = pycolmap.Frame()
+            frame.frame_id, frame.rig_id = image_id, camera_id
+            frame.add_data_id(pycolmap.data_t(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id), image_id))
+            db.write_frame(frame, use_frame_id=True)
+            db.write_image(pycolmap.Image(name=name, camera_id=camera_id, image_id=image_id, frame_id=image_id),
+                           use_image_id=True)
+        with pycolmap.DatabaseTransaction(db):
+            for image_id, kps in keypoints.items():
+                db.write_keypoints(image_id, np.ascontiguousarray(kps, np.float32))
+            for image_id, desc in (descriptors or {}).items():
+                db.write_descriptors(image_id, pycolmap.FeatureDescriptors(
+                    pycolmap.FeatureExtractorType.SIFT, np.ascontiguousarray(desc, np.uint8)))
+            for (i, j), m in (matches or {}).items():
+                db.write_matches(i, j, np.ascontiguousarray(m, np.uint32))
+            for (i, j), m in (verified or {}).items():
+                db.write_two_view_geometry(i, j, pycolmap.TwoViewGeometry(
+                    inlier_matches=np.ascontiguousarray(m, np.uint32),
+                    config=pycolmap.TwoViewGeometryConfiguration.CALIBRATED))

@@ -1,0 +1,144 @@
+"""The ETH3D triangulation protocol for one scene, one detector and one refinement method.
+
+Steps, each resumable (skipped when its output exists, unless ``overwrite``):
+1. ``<out>/<scene>/<features>/matches.db``: the reference model's cameras/images (model ids), keypoints
+   detected at max 1600 px and mapped back to full resolution, exhaustive pairs, mutual-NN + ratio matches,
+   RANSAC-verified two-view geometries (the tracks that refinement follows).
+2. ``<out>/<scene>/<features>/<method>/database.db``: the keypoints of that method (``none`` = raw, ``xrefine``
+   = refined copy of matches.db).
+3. ``.../<method>/triangulation/``: hloc-style known-pose triangulation of that database (verification of its
+   own keypoints, ``pycolmap.triangulate_points``), ``reconstruction.ply``.
+4. ``.../<method>/results.json``: the ETH3D evaluation at the protocol's tolerances plus the summary.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+from tqdm import tqdm
+
+from eval_eth3d.errors import EvalError
+from eval_eth3d.evaluate import DEFAULT_TOLERANCES, evaluate
+from eval_eth3d.inputs import load_reconstruction, load_scans
+
+from .. import XRefineError, logger
+from .. import triangulate as tri
+from ..features import extract_features
+from ..matching import exhaustive_pairs, match_mutual_nn
+from .dataset import Scene
+
+REFINE_METHODS = ("none", "xrefine")
+
+
+@dataclass
+class RunConfig:
+    """What the benchmark runs; ``weights`` is what ``xrefine-sfm refine --weights`` takes."""
+
+    features: tuple[str, ...] = ("sift",)
+    methods: tuple[str, ...] = REFINE_METHODS
+    weights: str | None = None
+    max_edge: int = 1600
+    tolerances: tuple[float, ...] = DEFAULT_TOLERANCES
+    verification: str = "ransac"
+    overwrite: bool = False
+    quiet: bool = False
+    refine_options: dict = field(default_factory=dict)  # extra keyword arguments for refine_database
+
+
+def build_matches_database(scene: Scene, features: str, path: Path, config: RunConfig) -> None:
+    """Step 1: detect, match exhaustively, verify; written to a temporary name, then renamed."""
+    model = tri.load_model(scene.calibration_dir)
+    names = scene.image_names()
+    known = {im.name for im in model.images.values()}
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise XRefineError(f"{scene.calibration_dir / 'images.txt'}: has no pose for {unknown[:3]}")
+    tmp = path.with_name(path.name + ".tmp")
+    tri.create_database_from_model(model, tmp)
+    feats = extract_features(scene.image_dir, names, features, config.max_edge, config.quiet)
+    id_by_name = {im.name: im.image_id for im in model.images.values()}
+    with pycolmap.Database.open(tmp) as db:
+        for name, f in feats.items():
+            db.write_keypoints(id_by_name[name], f.keypoints)
+        for a, b in tqdm(exhaustive_pairs(names), desc="matching", disable=config.quiet):
+            matches, _ = match_mutual_nn(feats[a].descriptors, feats[b].descriptors)
+            if len(matches):
+                db.write_matches(id_by_name[a], id_by_name[b], matches)
+    tri.verify_ransac(tmp, path.parent)
+    tmp.replace(path)
+
+
+def method_database(scene: Scene, matches_db: Path, method: str, path: Path, config: RunConfig) -> dict:
+    """Step 2: the database whose keypoints the method produced; returns the refinement report (or {})."""
+    if method == "none":
+        return {}
+    if method != "xrefine":
+        raise XRefineError(f"unknown refinement method {method!r}; choose from {', '.join(REFINE_METHODS)}")
+    from ..refine import refine_database
+    report = refine_database(matches_db, scene.image_dir, output=path, weights=config.weights,
+                             quiet=config.quiet, **config.refine_options)
+    return report.to_dict() if hasattr(report, "to_dict") else asdict(report)
+
+
+def evaluate_ply(ply: Path, mlp: Path, tolerances: tuple[float, ...]) -> dict:
+    try:
+        points = load_reconstruction(ply)
+        result = evaluate(points, load_scans(mlp), tolerances)
+    except EvalError as err:
+        raise XRefineError(str(err)) from None
+    return result.to_dict()
+
+
+def run_scene(scene: Scene, output_root: Path, features: str, method: str, config: RunConfig) -> dict:
+    """All steps for one (scene, features, method); returns the content of its results.json."""
+    base = Path(output_root) / scene.name / features
+    base.mkdir(parents=True, exist_ok=True)
+    results_path = base / method / "results.json"
+    if results_path.exists() and not config.overwrite:
+        logger.info("%s/%s/%s: done before, skipped (use --overwrite to redo)", scene.name, features, method)
+        return json.loads(results_path.read_text())
+    timings: dict[str, float] = {}
+    matches_db = base / "matches.db"
+    if config.overwrite or not matches_db.exists():
+        start = time.perf_counter()
+        build_matches_database(scene, features, matches_db, config)
+        timings["features_matching"] = time.perf_counter() - start
+    method_dir = base / method
+    method_dir.mkdir(exist_ok=True)
+    db = matches_db if method == "none" else method_dir / "database.db"
+    refinement = {}
+    if method != "none" and (config.overwrite or not db.exists()):
+        start = time.perf_counter()
+        refinement = method_database(scene, matches_db, method, db, config)
+        timings["refinement"] = time.perf_counter() - start
+    start = time.perf_counter()
+    summary = tri.main(scene.calibration_dir, db, scene.image_dir, method_dir / "triangulation",
+                       config.verification)
+    timings["triangulation"] = time.perf_counter() - start
+    start = time.perf_counter()
+    scores = evaluate_ply(method_dir / "triangulation" / "reconstruction.ply", scene.mlp_path, config.tolerances)
+    timings["evaluation"] = time.perf_counter() - start
+    results = {"scene": scene.name, "category": scene.category, "features": features, "method": method,
+               "weights": config.weights if method != "none" else None, "triangulation": asdict(summary),
+               "evaluation": scores, "refinement": refinement, "timings_s": timings}
+    results_path.write_text(json.dumps(results, indent=2, default=_json_default) + "\n")
+    acc = ", ".join(f"{100 * a:.2f}" for a in scores["accuracies"])
+    comp = ", ".join(f"{100 * c:.2f}" for c in scores["completenesses"])
+    logger.info("%s/%s/%s: %d points, accuracy [%s], completeness [%s] %%", scene.name, features, method,
+                summary.num_points3D, acc, comp)
+    return results
+
+
+def _json_default(value):
+    if isinstance(value, (np.integer, np.floating)):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")

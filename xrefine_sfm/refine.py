@@ -1,0 +1,335 @@
+"""N-view refinement of a COLMAP database: every track member moves towards its track's fixed reference.
+
+``refine_database`` runs the whole job:
+1. check and lock the database, work on a private copy (``atomic.DatabaseUpdate``);
+2. read images, keypoints and matches (``database``), build tracks and pick references (``tracks``);
+3. decode each image once, in threads, at the working resolution, cut the patches of its track members into
+   an on-disk store (``images``, ``patch_store``); tracks whose last image is decoded go to the network
+   while later images are still being decoded;
+4. one ``refine_tracks`` call per chunk of whole tracks (``inference``);
+5. write x, y of the refined members back; references, keypoints in no track, all other columns, descriptors
+   and matches stay bit-identical; commit the copy atomically.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from . import XRefineError, logger
+from .atomic import DatabaseUpdate
+from .database import MATCH_SOURCES, DatabaseContents, ImageInfo, read_database, write_keypoints
+from .images import load_image, missing_images, working_size
+from .inference import InferenceOptions, refine_tracks
+from .model import XRefineNet
+from .patch_store import PatchStore
+from .patches import extract_patches, patch_base
+from .report import RefinementReport
+from .tracks import REFERENCE_STRATEGIES, Tracks, edges_from_pairs
+from .weights import load_weights, shipped_weights
+
+DEFAULT_MAX_EDGE = 1600
+DECODE_WORKERS = 2  # images decoded ahead of the network (OpenCV releases the GIL while decoding)
+CHUNK_BATCHES = 8  # tracks go to the network in chunks of at least this many batches (whole tracks)
+
+
+@dataclass
+class RefineOptions:
+    """Everything that changes what or how ``refine_database`` refines (the CLI's options)."""
+
+    weights: str | Path | None = None  # shipped name, our .pt, or an official .pth
+    head: str | None = None  # override the head the weights file implies
+    max_edge: int = DEFAULT_MAX_EDGE  # long edge of the working resolution; 0 = full resolution
+    reference: str = "degree"  # see tracks.REFERENCE_STRATEGIES
+    matches: str = "verified"  # see database.MATCH_SOURCES
+    min_track_length: int = 2
+    skip_missing: bool = False  # refine the other images when some are missing on disk
+    dry_run: bool = False  # build tracks and report, write nothing
+    backup: bool = True  # keep NAME.bak when refining in place
+    quiet: bool = False  # no progress bars
+    inference: InferenceOptions = field(default_factory=InferenceOptions)
+
+    def check(self) -> None:
+        if self.max_edge < 0 or 0 < self.max_edge < 16:
+            raise XRefineError(f"--max-edge {self.max_edge}: use 0 (full resolution) or at least 16 pixels")
+        if self.min_track_length < 2:
+            raise XRefineError(f"--min-track-length {self.min_track_length}: a track needs at least 2 keypoints")
+        if self.reference not in REFERENCE_STRATEGIES:
+            raise XRefineError(f"unknown reference strategy {self.reference!r}; choose from "
+                               f"{', '.join(REFERENCE_STRATEGIES)}")
+        if self.matches not in MATCH_SOURCES:
+            raise XRefineError(f"unknown match source {self.matches!r}; choose from {', '.join(MATCH_SOURCES)}")
+        if self.inference.batch_size is not None and self.inference.batch_size < 1:
+            raise XRefineError(f"--batch-size {self.inference.batch_size}: must be positive")
+
+
+def place_members(reference_xy: np.ndarray, member_xy: np.ndarray, delta: np.ndarray,
+                  confidence: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """New member positions [M, 2] (working pixels) and which members to move [M] bool.
+
+    The one place that turns the network's output into keypoints, from each member's reference position,
+    its own position, the offset and the confidence. The rule is the published model's: the member's
+    pixel centre plus the offset, every member moved; the reference stays where it is (the network aligned
+    the member with the centre of the reference's pixel).
+    """
+    del reference_xy, confidence  # the published rule needs neither (keeping the reference's sub-pixel
+    # offset or gating by confidence would)
+    return patch_base(member_xy) + delta, np.ones(len(member_xy), bool)
+
+
+def load_model(options: RefineOptions) -> XRefineNet:
+    """The network of ``options.weights``; without weights, the only shipped ones (if exactly one ships)."""
+    spec = options.weights
+    if spec is None:
+        shipped = shipped_weights()
+        if len(shipped) != 1:
+            names = f"shipped: {', '.join(shipped)}" if shipped else "no weights ship with this version"
+            raise XRefineError("no weights given: pass --weights with the path of an official "
+                               "*_adjust_only_second_keypoint.pth checkpoint or of weights in our .pt format "
+                               f"({names})")
+        spec = next(iter(shipped))
+    model = load_weights(spec, options.head)
+    if model.head != "second":
+        logger.warning("%s has the two-view head; refining towards a fixed reference is what the second-only "
+                       "(*_adjust_only_second_keypoint) weights were trained for", spec)
+    return model
+
+
+def refine_database(database: str | Path, image_path: str | Path, output: str | Path | None = None,
+                    options: RefineOptions | None = None, model: XRefineNet | None = None,
+                    **option_changes) -> RefinementReport:
+    """Refine the tracked keypoints of ``database`` (in place, or into ``output``) and report what changed.
+
+    ``option_changes`` override fields of ``options`` or of its ``InferenceOptions``
+    (``refine_database(db, images, weights=path, threads=1)``); ``model`` overrides ``options.weights``
+    (for callers that refine several databases with one network).
+    """
+    inference_names = {f.name for f in fields(InferenceOptions)}
+    inference_changes = {k: option_changes.pop(k) for k in list(option_changes) if k in inference_names}
+    options = replace(options or RefineOptions(), **option_changes)
+    options = replace(options, inference=replace(options.inference, **inference_changes))
+    options.check()
+    database, image_path = Path(database), Path(image_path)
+    output = Path(output) if output is not None else None
+    if not image_path.is_dir():
+        raise XRefineError(f"{image_path}: image folder not found")
+    if model is None and not options.dry_run:
+        model = load_model(options)  # before any heavy work: a wrong path should fail at once
+    try:
+        device = str(options.inference.resolve_device())
+    except RuntimeError as err:
+        raise XRefineError(str(err)) from None
+    report = RefinementReport(
+        database=str(database), output=str(output) if output else None, image_path=str(image_path),
+        weights=None if model is None else str(model.metadata.get("source", options.weights)),
+        dry_run=options.dry_run, reference=options.reference, matches=options.matches,
+        max_edge=options.max_edge, min_track_length=options.min_track_length, device=device)
+    with DatabaseUpdate(database, output, options.backup, scratch=options.dry_run) as update:
+        with report.timed("read"):
+            contents = read_database(update.work_path, database, options.matches)
+        images = {im.image_id: im for im in contents.images}
+        report.num_images = len(images)
+        report.num_pairs = len(contents.pairs)
+        report.keypoints_total = sum(len(k) for k in contents.keypoints.values())
+        skipped = _check_images(contents, image_path, options.skip_missing)
+        report.images_skipped = [images[i].name for i in sorted(skipped)]
+        with report.timed("tracks"):
+            tracks, scales = _build_tracks(contents, images, skipped, options)
+        report.num_tracks = tracks.num_tracks
+        report.track_length_histogram = tracks.length_histogram()
+        report.keypoints_in_tracks = len(tracks)
+        if options.dry_run:
+            report.keypoints_unchanged = report.keypoints_total
+            return report
+        moved, new_xy, confidence = _refine(tracks, contents, images, image_path, scales, model, options, report)
+        report.keypoints_refined = len(moved)
+        report.keypoints_unchanged = report.keypoints_total - len(moved)
+        report.set_confidence(confidence)
+        with report.timed("write"):
+            refined, shifts = _updated_keypoints(tracks, contents, moved, new_xy)
+            report.set_shifts(shifts)
+            logger.info("writing %d refined keypoints of %d images", len(moved), len(refined))
+            write_keypoints(update.work_path, refined)
+            update.commit()
+        report.backup = str(update.backup_path) if update.backup_path else None
+    return report
+
+
+def _build_tracks(contents: DatabaseContents, images: dict[int, ImageInfo], skipped: set[int],
+                  options: RefineOptions) -> tuple[Tracks, np.ndarray]:
+    """Tracks over the images that are not skipped, references selected; and each node's working scale."""
+    pairs = [p for p in contents.pairs if p[0] not in skipped and p[1] not in skipped]
+    tracks = Tracks.from_edges(*edges_from_pairs(pairs), min_length=options.min_track_length)
+    scales = _working_scales(tracks, images, options.max_edge)
+    detection_scales = _detection_scales(tracks, contents, scales)
+    if options.reference == "scale" and np.isnan(detection_scales).any():
+        logger.warning("some keypoints have no scale (2 columns): references are chosen by degree")
+    tracks.select_references(options.reference, detection_scales)
+    logger.info("%d tracks with %d keypoints from %d image pairs (%s matches)", tracks.num_tracks, len(tracks),
+                len(pairs), options.matches)
+    if tracks.num_tracks == 0:
+        logger.warning("no tracks: nothing to refine (no %s matches%s)", options.matches,
+                       "; --matches raw uses the unverified ones" if options.matches == "verified" else "")
+    return tracks, scales
+
+
+def _check_images(contents: DatabaseContents, image_path: Path, skip_missing: bool) -> set[int]:
+    """Ids of the matched images whose files are missing (an error unless ``skip_missing``)."""
+    matched = sorted({i for i, _, _ in contents.pairs} | {j for _, j, _ in contents.pairs})
+    names = {im.image_id: im.name for im in contents.images}
+    missing = set(missing_images(image_path, [names[i] for i in matched]))
+    if missing and not skip_missing:
+        first = ", ".join(sorted(missing)[:3])
+        raise XRefineError(f"{image_path}: {len(missing)} of {len(matched)} matched images are missing "
+                           f"(e.g. {first}); pass --skip-missing to refine the others")
+    if missing:
+        logger.warning("%s: skipping %d missing images (their keypoints stay unchanged)", image_path, len(missing))
+    return {i for i in matched if names[i] in missing}
+
+
+def _per_node(tracks: Tracks, images: dict[int, ImageInfo], value) -> np.ndarray:
+    """[N, 2] ``value(image)`` (a pair) of each node's image, computed once per image."""
+    ids = np.unique(tracks.image_id)
+    table = np.array([value(images[i]) for i in ids.tolist()], np.float64).reshape(len(ids), 2)
+    return table[np.searchsorted(ids, tracks.image_id)]
+
+
+def _working_scales(tracks: Tracks, images: dict[int, ImageInfo], max_edge: int) -> np.ndarray:
+    """[N, 2] per-node (w_work / w, h_work / h) of the node's image."""
+    def scale(im: ImageInfo) -> tuple[float, float]:
+        w, h = working_size(im.width, im.height, max_edge)
+        return w / im.width, h / im.height
+    return _per_node(tracks, images, scale)
+
+
+def _detection_scales(tracks: Tracks, contents: DatabaseContents, scales: np.ndarray) -> np.ndarray:
+    """[N] each node's detection scale at the working resolution; NaN where the keypoints have 2 columns.
+
+    4 columns are (x, y, scale, orientation); 6 are (x, y, a11, a12, a21, a22), scale as COLMAP computes it.
+    """
+    out = np.full(len(tracks), np.nan)
+    for image_id, nodes in _nodes_by_image(tracks):
+        kps = contents.keypoints[image_id][tracks.keypoint[nodes]].astype(np.float64)
+        if kps.shape[1] == 4:
+            out[nodes] = kps[:, 2]
+        elif kps.shape[1] == 6:
+            out[nodes] = 0.5 * (np.hypot(kps[:, 2], kps[:, 4]) + np.hypot(kps[:, 3], kps[:, 5]))
+    return out * scales.mean(axis=1)
+
+
+def _nodes_by_image(tracks: Tracks) -> list[tuple[int, np.ndarray]]:
+    """[(image id, node indices of that image)] in image id order."""
+    order = np.argsort(tracks.image_id, kind="stable")
+    ids, starts = np.unique(tracks.image_id[order], return_index=True)
+    return [(int(i), nodes) for i, nodes in zip(ids, np.split(order, starts[1:]))]
+
+
+def _refine(tracks: Tracks, contents: DatabaseContents, images: dict[int, ImageInfo], image_path: Path,
+            scales: np.ndarray, model: XRefineNet, options: RefineOptions, report: RefinementReport
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Decode images in threads, cut patches into a store, and run the network on every track whose images
+    are all decoded. Returns the moved nodes, their new positions [K, 2] (full resolution) and the confidence of
+    every member."""
+    by_image = _nodes_by_image(tracks)
+    xy = np.empty((len(tracks), 2))
+    for image_id, nodes in by_image:
+        xy[nodes] = contents.keypoints[image_id][tracks.keypoint[nodes], :2]
+    xy_work = xy * scales
+    image_size = _per_node(tracks, images, lambda im: (im.width, im.height))
+    order, slot, ready_after = _processing_order(tracks, by_image)
+    reference = tracks.reference_of_node()
+    members = np.flatnonzero(~tracks.is_reference)
+    new_xy = np.empty((len(tracks), 2))
+    accepted = np.zeros(len(tracks), bool)
+    confidence = np.full(len(tracks), np.nan, np.float32)
+    chunk = CHUNK_BATCHES * options.inference.resolved_batch_size(options.inference.resolve_device())
+
+    def cut(rank: int) -> None:
+        image_id, nodes = by_image[rank]
+        im = images[image_id]
+        work = working_size(im.width, im.height, options.max_edge)
+        pixels = load_image(image_path / im.name, (im.width, im.height), work)
+        store.write(slot[nodes], extract_patches(pixels, xy_work[nodes]))
+
+    def infer(start: int, stop: int) -> None:
+        nodes = order[start:stop]
+        patches = store.read(start, stop)
+        is_ref = tracks.is_reference[nodes]
+        local_track = np.cumsum(np.r_[True, tracks.track[nodes][1:] != tracks.track[nodes][:-1]]) - 1
+        delta, conf = refine_tracks(model, patches[is_ref], patches[~is_ref], local_track[~is_ref], options.inference)
+        chunk_members = nodes[~is_ref]
+        placed, accept = place_members(xy_work[reference[chunk_members]], xy_work[chunk_members], delta, conf)
+        placed /= scales[chunk_members]
+        # A keypoint pushed out of its image stays where it was: its patch was mostly padding.
+        inside = (placed >= 0).all(axis=1) & (placed <= image_size[chunk_members]).all(axis=1)
+        new_xy[chunk_members] = placed
+        accepted[chunk_members] = accept & inside
+        confidence[chunk_members] = conf
+
+    done = 0
+    with PatchStore(len(tracks)) as store, ThreadPoolExecutor(DECODE_WORKERS) as pool:
+        pending = deque(pool.submit(cut, r) for r in range(min(len(by_image), DECODE_WORKERS + 1)))
+        try:
+            for rank in tqdm(range(len(by_image)), desc="refine", unit="img", disable=options.quiet):
+                with report.timed("decode_patches"):
+                    pending.popleft().result()
+                if rank + DECODE_WORKERS + 1 < len(by_image):
+                    pending.append(pool.submit(cut, rank + DECODE_WORKERS + 1))
+                ready = int(ready_after[rank])
+                if ready - done >= chunk or (rank == len(by_image) - 1 and ready > done):
+                    with report.timed("inference"):
+                        infer(done, ready)
+                    done = ready
+        except BaseException:
+            for future in pending:
+                future.cancel()
+            raise
+    moved = np.flatnonzero(accepted)
+    return moved, new_xy[moved], confidence[members]
+
+
+def _processing_order(tracks: Tracks, by_image: list[tuple[int, np.ndarray]]
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where each node waits in the patch store, so that the network can read whole tracks sequentially.
+
+    Tracks are ordered by the image after which they are complete (images decode in ``by_image`` order),
+    the nodes of a track contiguous. Returns ``order`` (node of each slot), ``slot`` (slot of each node) and
+    ``ready_after`` [images]: how many leading slots hold complete tracks once images 0..r are decoded.
+    """
+    image_rank = np.zeros(len(tracks), np.int64)
+    for rank, (_, nodes) in enumerate(by_image):
+        image_rank[nodes] = rank
+    complete_after = (np.maximum.reduceat(image_rank, tracks.offsets[:-1]) if tracks.num_tracks
+                      else np.zeros(0, np.int64))
+    track_order = np.argsort(complete_after, kind="stable")
+    lengths = tracks.lengths[track_order]
+    first_slot = np.cumsum(lengths) - lengths
+    order = np.repeat(tracks.offsets[:-1][track_order] - first_slot, lengths) + np.arange(len(tracks))
+    slot = np.empty(len(tracks), np.int64)
+    slot[order] = np.arange(len(tracks))
+    ready_after = np.cumsum(np.bincount(complete_after, weights=tracks.lengths, minlength=len(by_image)))
+    return order, slot, ready_after.astype(np.int64)
+
+
+def _updated_keypoints(tracks: Tracks, contents: DatabaseContents, moved: np.ndarray, new_xy: np.ndarray
+                       ) -> tuple[dict[int, np.ndarray], np.ndarray]:
+    """Full keypoint arrays of the images with moved nodes (all columns, only x, y of those changed) and
+    each moved node's shift in full-resolution pixels."""
+    refined: dict[int, np.ndarray] = {}
+    shifts = np.empty(len(moved))
+    member_image = tracks.image_id[moved]
+    order = np.argsort(member_image, kind="stable")
+    ids, starts = np.unique(member_image[order], return_index=True)
+    for image_id, rows in zip(ids.tolist(), np.split(order, starts[1:])):
+        kps = contents.keypoints[image_id].copy()
+        index = tracks.keypoint[moved[rows]]
+        new = new_xy[rows].astype(np.float32)
+        shifts[rows] = np.hypot(*(new.astype(np.float64) - kps[index, :2].astype(np.float64)).T)
+        kps[index, :2] = new
+        refined[image_id] = kps
+    return refined, shifts

@@ -1,0 +1,65 @@
+"""Refine the keypoints of a COLMAP database along its feature tracks (n-view XRefine).
+
+    xrefine-sfm refine --database db.db --image-path images/ --weights W.pth
+(W: an official *_adjust_only_second_keypoint checkpoint or our .pt format)
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from .database import MATCH_SOURCES
+from .inference import DEFAULT_BATCH_SIZE_CPU, DEFAULT_BATCH_SIZE_CUDA, InferenceOptions
+from .model import HEADS
+from .refine import DEFAULT_MAX_EDGE, RefineOptions, refine_database
+from .tracks import REFERENCE_STRATEGIES
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--database", type=Path, required=True,
+                        help="COLMAP database (refined in place, with a NAME.bak backup, unless --output is given)")
+    parser.add_argument("--image-path", type=Path, required=True, help="folder of the database's images")
+    parser.add_argument("--output", type=Path,
+                        help="write the refined database here; the input is then only read")
+    parser.add_argument("--weights",
+                        help="shipped weights name, or the path of an official *_adjust_only_second_keypoint.pth "
+                             "checkpoint or of weights in our .pt format")
+    parser.add_argument("--head", choices=HEADS,
+                        help="override the head the weights imply (second = refine towards a fixed reference)")
+    parser.add_argument("--max-edge", type=int, default=DEFAULT_MAX_EDGE,
+                        help="refine at a working resolution with this long edge (px); 0 = full resolution")
+    parser.add_argument("--reference", choices=REFERENCE_STRATEGIES, default="degree",
+                        help="how each track's fixed reference keypoint is chosen: " + "; ".join(
+                            f"{k}: {v}" for k, v in REFERENCE_STRATEGIES.items()))
+    parser.add_argument("--matches", choices=MATCH_SOURCES, default="verified",
+                        help="which correspondences form tracks: " + "; ".join(
+                            f"{k}: {v}" for k, v in MATCH_SOURCES.items()))
+    parser.add_argument("--min-track-length", type=int, default=2, help="tracks with fewer keypoints are left alone")
+    parser.add_argument("--batch-size", type=int,
+                        help=f"keypoints per network call; unset: {DEFAULT_BATCH_SIZE_CPU} on CPU, "
+                             f"{DEFAULT_BATCH_SIZE_CUDA} on CUDA")
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"),
+                        help="where the network runs (auto: cuda when available)")
+    parser.add_argument("--threads", type=int, help="torch CPU threads; unset: torch's choice")
+    parser.add_argument("--report", type=Path, help="write the run's statistics to this JSON file")
+    parser.add_argument("--quiet", action="store_true", help="only warnings and the final summary")
+    parser.add_argument("--dry-run", action="store_true",
+                        help="build the tracks and print their statistics; refine and write nothing")
+    parser.add_argument("--no-backup", action="store_true", help="do not keep NAME.bak when refining in place")
+    parser.add_argument("--skip-missing", action="store_true",
+                        help="refine the other images when some are missing under --image-path (their keypoints "
+                             "stay unchanged)")
+
+
+def run(args: argparse.Namespace) -> int:
+    options = RefineOptions(
+        weights=args.weights, head=args.head, max_edge=args.max_edge, reference=args.reference,
+        matches=args.matches, min_track_length=args.min_track_length, skip_missing=args.skip_missing,
+        dry_run=args.dry_run, backup=not args.no_backup, quiet=args.quiet,
+        inference=InferenceOptions(batch_size=args.batch_size, device=args.device, threads=args.threads))
+    report = refine_database(args.database, args.image_path, args.output, options)
+    if args.report:
+        report.to_json(args.report)
+    print(report.summary())
+    return 0

@@ -1,0 +1,95 @@
+"""What a refinement run did, as a dataclass, a JSON file (``--report``) and a short printed summary."""
+
+from __future__ import annotations
+
+import json
+import time
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+CONFIDENCE_BINS = 10  # equal bins over [0, 1]
+PHASES = ("read", "tracks", "decode_patches", "inference", "write")
+
+
+@dataclass
+class RefinementReport:
+    """Counts are keypoints unless named otherwise; shifts are in full-resolution pixels.
+
+    ``seconds`` holds the wall time of each phase. Decoding runs in threads alongside inference, so
+    ``decode_patches`` is only the time the engine waited for images, not the decoders' total work.
+    """
+
+    database: str
+    output: str | None
+    image_path: str
+    weights: str | None
+    dry_run: bool
+    reference: str
+    matches: str
+    max_edge: int
+    min_track_length: int
+    device: str
+    num_images: int = 0
+    images_skipped: list[str] = field(default_factory=list)
+    num_pairs: int = 0
+    num_tracks: int = 0
+    track_length_histogram: dict[int, int] = field(default_factory=dict)
+    keypoints_total: int = 0
+    keypoints_in_tracks: int = 0
+    keypoints_refined: int = 0
+    keypoints_unchanged: int = 0  # references, keypoints in no track, keypoints of skipped images
+    shift_px_median: float | None = None
+    shift_px_p95: float | None = None
+    shift_px_max: float | None = None
+    confidence_histogram: dict[str, list] = field(default_factory=dict)  # {"edges": [...], "counts": [...]}
+    seconds: dict[str, float] = field(default_factory=lambda: {p: 0.0 for p in PHASES})
+    backup: str | None = None
+
+    def set_shifts(self, shifts: np.ndarray) -> None:
+        if len(shifts):
+            self.shift_px_median = float(np.median(shifts))
+            self.shift_px_p95 = float(np.percentile(shifts, 95))
+            self.shift_px_max = float(shifts.max())
+
+    def set_confidence(self, confidence: np.ndarray) -> None:
+        counts, edges = np.histogram(np.clip(confidence, 0, 1), bins=CONFIDENCE_BINS, range=(0.0, 1.0))
+        self.confidence_histogram = {"edges": [round(float(e), 3) for e in edges], "counts": counts.tolist()}
+
+    @contextmanager
+    def timed(self, phase: str):
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[phase] = self.seconds.get(phase, 0.0) + time.perf_counter() - start
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def to_json(self, path: Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+    def summary(self) -> str:
+        """A few lines for the terminal."""
+        lengths = ", ".join(f"{k}: {v}" for k, v in sorted(self.track_length_histogram.items())[:8])
+        more = " ..." if len(self.track_length_histogram) > 8 else ""
+        lines = [f"{self.num_tracks} tracks over {self.num_images - len(self.images_skipped)} images "
+                 f"({self.keypoints_in_tracks} of {self.keypoints_total} keypoints; lengths {lengths}{more})"]
+        if self.images_skipped:
+            lines.append(f"skipped {len(self.images_skipped)} missing images: {', '.join(self.images_skipped[:5])}"
+                         f"{' ...' if len(self.images_skipped) > 5 else ''}")
+        if self.dry_run:
+            lines.append("dry run: nothing refined or written")
+        else:
+            lines.append(f"refined {self.keypoints_refined} keypoints, {self.keypoints_unchanged} unchanged")
+            if self.shift_px_median is not None:
+                lines.append(f"shift median {self.shift_px_median:.3f} px, 95% {self.shift_px_p95:.3f} px, "
+                             f"max {self.shift_px_max:.3f} px")
+            lines.append(f"written to {self.output or self.database}"
+                         + (f" (original kept as {self.backup})" if self.backup else ""))
+        total = sum(self.seconds.values())
+        lines.append("time " + ", ".join(f"{k} {v:.1f}s" for k, v in self.seconds.items()) + f" (total {total:.1f}s)")
+        return "\n".join(lines)

@@ -1,0 +1,267 @@
+"""Known-pose triangulation: a reference model + a database of keypoints/matches -> 3D points.
+
+As hloc's triangulation step, written for pycolmap 4.2.1:
+1. a fresh database for the model (same camera/rig/frame/image ids, prior focal length set, so that RANSAC
+   verification estimates an essential matrix); the keypoints and matches are imported from the user's
+   database by image name, which is never modified;
+2. geometric verification: RANSAC on the essential matrix (COLMAP's defaults: 4 px, >= 15 inliers), or a
+   known-pose epipolar check, or none (raw matches become the verified ones);
+3. ``pycolmap.triangulate_points`` with COLMAP's default options, the model's own 3D points cleared;
+4. the model, ``reconstruction.ply`` and a summary are written to the output folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from . import XRefineError, logger
+from .database import open_checked, snapshot
+
+VERIFICATIONS = ("ransac", "known-pose", "none")
+RANSAC_MAX_ERROR = 4.0  # px, COLMAP's default
+MIN_NUM_INLIERS = 15  # COLMAP's default
+KNOWN_POSE_MAX_ERROR = 4.0  # px, as hloc's known-pose verification with unit keypoint noise
+
+
+@dataclass
+class TriangulationSummary:
+    num_reg_images: int
+    num_points3D: int
+    num_observations: int
+    mean_track_length: float
+    mean_observations_per_image: float
+    mean_reprojection_error: float
+    num_verified_pairs: int
+
+    @classmethod
+    def of(cls, rec: pycolmap.Reconstruction, num_verified_pairs: int) -> "TriangulationSummary":
+        return cls(rec.num_reg_images(), rec.num_points3D(), rec.compute_num_observations(),
+                   rec.compute_mean_track_length(), rec.compute_mean_observations_per_reg_image(),
+                   rec.compute_mean_reprojection_error(), num_verified_pairs)
+
+
+def load_model(path: Path) -> pycolmap.Reconstruction:
+    """COLMAP text or binary model (binary preferred when both exist, as COLMAP does)."""
+    path = Path(path)
+    if not path.is_dir():
+        raise XRefineError(f"{path}: reference model folder not found")
+    names = {p.name for p in path.iterdir()}
+    if not ({"cameras.txt", "images.txt"} <= names or {"cameras.bin", "images.bin"} <= names):
+        raise XRefineError(f"{path}: not a COLMAP model (needs cameras and images, .txt or .bin)")
+    try:
+        return pycolmap.Reconstruction(path)
+    except Exception as err:  # pycolmap raises plain RuntimeErrors with multi-line text
+        raise XRefineError(f"{path}: cannot read the COLMAP model: {str(err).splitlines()[0]}") from None
+
+
+def create_database_from_model(model: pycolmap.Reconstruction, database_path: Path) -> None:
+    """An empty database holding the model's cameras (with prior focal length), rigs, frames and images."""
+    database_path.unlink(missing_ok=True)
+    with pycolmap.Database.open(database_path) as db:
+        for camera in model.cameras.values():
+            camera.has_prior_focal_length = True
+            db.write_camera(camera, use_camera_id=True)
+        for rig in model.rigs.values():
+            db.write_rig(rig, use_rig_id=True)
+        for frame in model.frames.values():
+            db.write_frame(frame, use_frame_id=True)
+        for image in model.images.values():
+            db.write_image(image, use_image_id=True)
+
+
+def private_copy(source_db: Path, work_dir: Path) -> Path:
+    """A snapshot of the user's database to read from: pycolmap writes to every file it opens."""
+    conn = open_checked(source_db, writable=False)
+    try:
+        copy = work_dir / "source.db"
+        snapshot(conn, copy)
+    finally:
+        conn.close()
+    return copy
+
+
+def import_features_and_matches(source_db: Path, target_db: Path, model: pycolmap.Reconstruction) -> int:
+    """Copy keypoints and raw matches by image name; returns the number of matched pairs imported.
+
+    Images of the model that the source database lacks get no keypoints (they stay unconstrained).
+    ``source_db`` is opened with pycolmap, so pass a private copy of a user's file.
+    """
+    id_by_name = {im.name: im.image_id for im in model.images.values()}
+    with pycolmap.Database.open(source_db) as src:
+        source_names = {im.image_id: im.name for im in src.read_all_images()}
+        keypoints = {source_names[i]: src.read_keypoints(i) for i in source_names if src.exists_keypoints(i)}
+        pair_ids, matches = src.read_all_matches()
+    with pycolmap.Database.open(target_db) as dst:
+        for name, kps in keypoints.items():
+            if name in id_by_name:
+                dst.write_keypoints(id_by_name[name], kps)
+        num_pairs = 0
+        for pair_id, pair_matches in zip(pair_ids, matches):
+            i, j = pycolmap.pair_id_to_image_pair(pair_id)
+            ni, nj = source_names.get(i), source_names.get(j)
+            if ni not in id_by_name or nj not in id_by_name or len(pair_matches) == 0:
+                continue
+            dst.write_matches(id_by_name[ni], id_by_name[nj], np.asarray(pair_matches, np.uint32))
+            num_pairs += 1
+    return num_pairs
+
+
+def write_pairs_file(database_path: Path, path: Path) -> int:
+    """The matched pairs of a database as a COLMAP pairs file (image names), for ``verify_matches``."""
+    with pycolmap.Database.open(database_path) as db:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        pair_ids, _ = db.read_all_matches()
+    lines = [" ".join(names[i] for i in pycolmap.pair_id_to_image_pair(p)) for p in pair_ids]
+    path.write_text("\n".join(lines) + ("\n" if lines else ""))
+    return len(lines)
+
+
+def verify_ransac(database_path: Path, work_dir: Path) -> None:
+    pairs = work_dir / "pairs.txt"
+    if write_pairs_file(database_path, pairs) == 0:
+        return
+    options = pycolmap.TwoViewGeometryOptions()
+    options.ransac.max_num_trials = 20000
+    options.ransac.min_inlier_ratio = 0.1
+    options.ransac.max_error = RANSAC_MAX_ERROR
+    options.min_num_inliers = MIN_NUM_INLIERS
+    pycolmap.verify_matches(database_path, pairs, options=options)
+
+
+def epipolar_inliers(model: pycolmap.Reconstruction, id0: int, id1: int, kp0: np.ndarray, kp1: np.ndarray,
+                     matches: np.ndarray, max_error_px: float) -> np.ndarray:
+    """Matches whose symmetric epipolar distances under the known poses are within ``max_error_px``."""
+    im0, im1 = model.image(id0), model.image(id1)
+    cam0, cam1 = model.camera(im0.camera_id), model.camera(im1.camera_id)
+    relative = im1.cam_from_world() * im0.cam_from_world().inverse()
+    E = pycolmap.essential_matrix_from_pose(relative)
+    x0 = np.c_[cam0.cam_from_img(kp0[matches[:, 0], :2].astype(np.float64)), np.ones(len(matches))]
+    x1 = np.c_[cam1.cam_from_img(kp1[matches[:, 1], :2].astype(np.float64)), np.ones(len(matches))]
+    l1 = x0 @ E.T  # epipolar lines in image 1
+    l0 = x1 @ E  # epipolar lines in image 0
+    num = np.abs(np.sum(x1 * l1, axis=1))
+    d1 = num / np.hypot(l1[:, 0], l1[:, 1])
+    d0 = num / np.hypot(l0[:, 0], l0[:, 1])
+    keep = (d0 <= cam0.cam_from_img_threshold(max_error_px)) & (d1 <= cam1.cam_from_img_threshold(max_error_px))
+    return matches[keep]
+
+
+def verify_known_pose(database_path: Path, model: pycolmap.Reconstruction, max_error_px: float) -> None:
+    with pycolmap.Database.open(database_path) as db:
+        pair_ids, all_matches = db.read_all_matches()
+        cache: dict[int, np.ndarray] = {}
+        for pair_id, matches in zip(pair_ids, all_matches):
+            i, j = pycolmap.pair_id_to_image_pair(pair_id)
+            for k in (i, j):
+                if k not in cache:
+                    cache[k] = db.read_keypoints(k)
+            inliers = epipolar_inliers(model, i, j, cache[i], cache[j], np.asarray(matches), max_error_px)
+            if len(inliers) >= MIN_NUM_INLIERS:
+                write_verified(db, i, j, inliers)
+
+
+def write_verified(db: pycolmap.Database, i: int, j: int, inliers: np.ndarray) -> None:
+    # The explicit configuration matters: without it pycolmap 4.2.1 skips the geometry (0 points).
+    geometry = pycolmap.TwoViewGeometry(inlier_matches=np.asarray(inliers, np.uint32),
+                                        config=pycolmap.TwoViewGeometryConfiguration.CALIBRATED)
+    db.write_two_view_geometry(i, j, geometry)
+
+
+def verify_none(database_path: Path) -> None:
+    with pycolmap.Database.open(database_path) as db:
+        pair_ids, all_matches = db.read_all_matches()
+        for pair_id, matches in zip(pair_ids, all_matches):
+            write_verified(db, *pycolmap.pair_id_to_image_pair(pair_id), matches)
+
+
+def count_verified_pairs(database_path: Path) -> int:
+    with pycolmap.Database.open(database_path) as db:
+        return db.num_verified_image_pairs()
+
+
+def prepare_database(model: pycolmap.Reconstruction, source_db: Path, database_path: Path, verification: str,
+                     work_dir: Path) -> int:
+    """Database for triangulation with the model's ids, verified; returns the number of verified pairs."""
+    if verification not in VERIFICATIONS:
+        raise XRefineError(f"unknown verification {verification!r}; choose from {', '.join(VERIFICATIONS)}")
+    create_database_from_model(model, database_path)
+    num_pairs = import_features_and_matches(private_copy(source_db, work_dir), database_path, model)
+    logger.info("imported matches of %d image pairs; verification: %s", num_pairs, verification)
+    if verification == "ransac":
+        verify_ransac(database_path, work_dir)
+    elif verification == "known-pose":
+        verify_known_pose(database_path, model, KNOWN_POSE_MAX_ERROR)
+    else:
+        verify_none(database_path)
+    return count_verified_pairs(database_path)
+
+
+def triangulate_model(model: pycolmap.Reconstruction, database_path: Path, image_dir: Path, output_dir: Path,
+                      num_threads: int = -1) -> pycolmap.Reconstruction:
+    """``pycolmap.triangulate_points`` with COLMAP's default options; the model's own points are cleared."""
+    output_dir.mkdir(parents=True, exist_ok=True)
+    options = pycolmap.IncrementalPipelineOptions()
+    options.num_threads = num_threads
+    return pycolmap.triangulate_points(model, database_path, image_dir, output_dir, clear_points=True,
+                                       options=options, refine_intrinsics=False)
+
+
+def main(reference_model: Path, database: Path, image_dir: Path, output_dir: Path,
+         verification: str = "ransac", num_threads: int = -1) -> TriangulationSummary:
+    """Triangulate ``database``'s matches with the poses of ``reference_model`` into ``output_dir``.
+
+    Writes ``output_dir/{cameras,images,points3D,...}.bin``, ``reconstruction.ply``, ``database.db`` (the
+    verified database used) and ``summary.json``.
+    """
+    database, image_dir, output_dir = Path(database), Path(image_dir), Path(output_dir)
+    if not database.is_file():
+        raise XRefineError(f"{database}: database not found")
+    if not image_dir.is_dir():
+        raise XRefineError(f"{image_dir}: image folder not found")
+    model = load_model(reference_model)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=output_dir) as tmp:
+        work = Path(tmp)
+        db_path = work / "database.db"
+        num_verified = prepare_database(model, database, db_path, verification, work)
+        if num_verified == 0:
+            logger.warning("no image pair passed verification: the reconstruction will have no points")
+        rec = triangulate_model(model, db_path, image_dir, output_dir, num_threads)
+        shutil.move(db_path, output_dir / "database.db")
+    rec.export_PLY(output_dir / "reconstruction.ply")
+    summary = TriangulationSummary.of(rec, num_verified)
+    (output_dir / "summary.json").write_text(json.dumps(asdict(summary), indent=2) + "\n")
+    logger.info("triangulated: %s", rec.summary().replace("\n", " "))
+    return summary
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--reference-model", type=Path, required=True,
+                        help="COLMAP model with the known poses (text or binary), e.g. "
+                             "ETH3D's dslr_calibration_undistorted/; its own 3D points are ignored")
+    parser.add_argument("--database", type=Path, required=True,
+                        help="COLMAP database with keypoints and raw matches (only read; matched to the model "
+                             "by image name)")
+    parser.add_argument("--image-path", type=Path, required=True, help="image folder (for point colours)")
+    parser.add_argument("--output", type=Path, required=True,
+                        help="output folder: the model (.bin), reconstruction.ply, database.db, summary.json")
+    parser.add_argument("--verification", choices=VERIFICATIONS, default="ransac",
+                        help="geometric verification: RANSAC essential matrix (4 px, >= 15 inliers, COLMAP's "
+                             "defaults), an epipolar check with the known poses (4 px), or none")
+    parser.add_argument("--threads", type=int, default=-1, help="triangulation threads (-1: all cores)")
+    parser.add_argument("--quiet", action="store_true", help="only warnings and the final summary")
+
+
+def run(args: argparse.Namespace) -> int:
+    summary = main(args.reference_model, args.database, args.image_path, args.output, args.verification,
+                   args.threads)
+    print(json.dumps(asdict(summary), indent=2))
+    return 0
