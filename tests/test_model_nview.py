@@ -55,12 +55,13 @@ def test_nview_equals_pairwise_official(official_weights, key):
     assert np.abs(deltas).max() > 0.1  # the model really moved keypoints
 
 
-def test_confidence_orders_sharp_and_flat_score_maps():
-    model = XRefineNet("small")
-    flat = torch.full((1, 9), 1 / 9)
-    peaked = torch.tensor([[0.02] * 4 + [0.84] + [0.02] * 4])
+def test_confidence_spans_flat_to_sharpest_attainable_score_map():
+    """Scores are tanh-bounded: one cell at +1 and the rest at -1 is the sharpest map (confidence 1)."""
     from xrefine_sfm.model import RefinementOutput
-    conf = RefinementOutput(delta=torch.zeros(2, 2), weights=torch.cat([flat, peaked])).confidence
-    assert conf[0] == pytest.approx(0.0, abs=1e-6)
-    assert 0.4 < conf[1] < 1.0
-    assert model.config.delta_scale == 5.0 and XRefineNet("large").config.delta_scale == 2.5
+    sharpest = torch.tensor([[1.0] + [-1.0] * 8]).softmax(-1)
+    flat = torch.full((1, 9), 1 / 9)
+    middle = torch.tensor([[0.5] + [-0.5] * 8]).softmax(-1)
+    conf = RefinementOutput(delta=torch.zeros(3, 2), weights=torch.cat([flat, middle, sharpest])).confidence
+    assert conf[0] == pytest.approx(0.0, abs=1e-6) and conf[2] == pytest.approx(1.0, abs=1e-5)
+    assert 0.1 < conf[1] < 0.9
+    assert XRefineNet("small").config.delta_scale == 5.0 and XRefineNet("large").config.delta_scale == 2.5

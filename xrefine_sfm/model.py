@@ -160,11 +160,18 @@ class RefinementOutput:
 
     @property
     def confidence(self) -> torch.Tensor:
-        """1 - normalised entropy of the soft-argmax weights: 0 = flat score map, 1 = a single peak."""
+        """How peaked the score map is, 0 (flat) to 1 (as peaked as the network can make it).
+
+        The scores are tanh-bounded to (-1, 1), so the sharpest attainable map is one cell at +1 and all
+        others at -1; its entropy is the floor. Confidence = (H_max - H) / (H_max - H_floor), clamped.
+        """
         p = self.weights / self.weights.sum(dim=-1, keepdim=True)
         entropy = -(p * torch.log(p.clamp_min(1e-12))).sum(dim=-1)
-        max_entropy = torch.log(torch.tensor(float(p.shape[-1]), dtype=p.dtype))
-        return (1.0 - entropy / max_entropy).clamp(0.0, 1.0)
+        n = p.shape[-1]
+        peak = torch.tensor([1.0] + [-1.0] * (n - 1), dtype=p.dtype, device=p.device).softmax(0)
+        floor = -(peak * torch.log(peak)).sum()
+        ceiling = torch.log(torch.tensor(float(n), dtype=p.dtype, device=p.device))
+        return ((ceiling - entropy) / (ceiling - floor)).clamp(0.0, 1.0)
 
 
 class XRefineNet(nn.Module):

@@ -28,12 +28,25 @@ from .images import load_image, missing_images, working_size
 from .inference import InferenceOptions, refine_tracks
 from .model import XRefineNet
 from .patch_store import PatchStore
-from .patches import extract_patches, patch_base
+from .model import RGB_TO_GRAY
+from .patches import extract_patches, extract_patches_bilinear, patch_base
 from .report import RefinementReport
 from .tracks import REFERENCE_STRATEGIES, Tracks, edges_from_pairs
 from .weights import load_weights, shipped_weights
 
 DEFAULT_MAX_EDGE = 1600
+# How a track's reference and the network's offsets become keypoints (see place_members).
+REFERENCE_MODES = {
+    "resample": "the reference patch is cut by bilinear sampling centred exactly on the sub-pixel reference, "
+                "so members are aligned to the reference itself; the reference stays where it is",
+    "offset": "members are aligned to the centre of the reference's pixel, then moved by the reference's "
+              "offset from that centre; the reference stays where it is",
+    "snap": "the reference is moved to the centre of its pixel, which is what the network aligns members to; "
+            "the track stays consistent, the reference moves by up to 0.5 px per axis",
+    "official": "as the published model: members aligned to the centre of the reference's pixel, the reference "
+                "left at its sub-pixel position (inconsistent by up to 0.5 px per axis)",
+}
+DEFAULT_REFERENCE_MODE = "resample"
 DECODE_WORKERS = 2  # images decoded ahead of the network (OpenCV releases the GIL while decoding)
 CHUNK_BATCHES = 8  # tracks go to the network in chunks of at least this many batches (whole tracks)
 
@@ -46,6 +59,9 @@ class RefineOptions:
     head: str | None = None  # override the head the weights file implies
     max_edge: int = DEFAULT_MAX_EDGE  # long edge of the working resolution; 0 = full resolution
     reference: str = "degree"  # see tracks.REFERENCE_STRATEGIES
+    reference_mode: str = DEFAULT_REFERENCE_MODE  # see REFERENCE_MODES
+    min_confidence: float = 0.0  # members the network is less sure about keep their position
+    max_shift: float | None = None  # members that would move farther (working-resolution px) keep their position
     matches: str = "verified"  # see database.MATCH_SOURCES
     min_track_length: int = 2
     skip_missing: bool = False  # refine the other images when some are missing on disk
@@ -59,6 +75,13 @@ class RefineOptions:
             raise XRefineError(f"--max-edge {self.max_edge}: use 0 (full resolution) or at least 16 pixels")
         if self.min_track_length < 2:
             raise XRefineError(f"--min-track-length {self.min_track_length}: a track needs at least 2 keypoints")
+        if self.reference_mode not in REFERENCE_MODES:
+            raise XRefineError(f"unknown reference mode {self.reference_mode!r}; choose from "
+                               f"{', '.join(REFERENCE_MODES)}")
+        if not 0.0 <= self.min_confidence <= 1.0:
+            raise XRefineError(f"--min-confidence {self.min_confidence}: must be between 0 and 1")
+        if self.max_shift is not None and self.max_shift <= 0:
+            raise XRefineError(f"--max-shift {self.max_shift}: must be positive")
         if self.reference not in REFERENCE_STRATEGIES:
             raise XRefineError(f"unknown reference strategy {self.reference!r}; choose from "
                                f"{', '.join(REFERENCE_STRATEGIES)}")
@@ -68,18 +91,41 @@ class RefineOptions:
             raise XRefineError(f"--batch-size {self.inference.batch_size}: must be positive")
 
 
-def place_members(reference_xy: np.ndarray, member_xy: np.ndarray, delta: np.ndarray,
-                  confidence: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def place_members(reference_xy: np.ndarray, member_xy: np.ndarray, delta: np.ndarray, confidence: np.ndarray,
+                  options: RefineOptions) -> tuple[np.ndarray, np.ndarray]:
     """New member positions [M, 2] (working pixels) and which members to move [M] bool.
 
-    The one place that turns the network's output into keypoints, from each member's reference position,
-    its own position, the offset and the confidence. The rule is the published model's: the member's
-    pixel centre plus the offset, every member moved; the reference stays where it is (the network aligned
-    the member with the centre of the reference's pixel).
+    Every rule for turning the network's output into keypoints lives here. The network's offset is always
+    measured from the centre of the member's pixel. What it aligned the member to depends on the reference
+    mode: the reference's pixel centre (``official``, ``offset``, ``snap``) or the reference itself
+    (``resample``, whose reference patch was cut at the sub-pixel position). Members whose confidence is
+    below ``min_confidence`` or that would move farther than ``max_shift`` keep their position.
     """
-    del reference_xy, confidence  # the published rule needs neither (keeping the reference's sub-pixel
-    # offset or gating by confidence would)
-    return patch_base(member_xy) + delta, np.ones(len(member_xy), bool)
+    placed = patch_base(member_xy) + delta
+    if options.reference_mode == "offset":
+        placed += reference_xy - patch_base(reference_xy)
+    accept = confidence >= options.min_confidence
+    if options.max_shift is not None:
+        accept &= np.hypot(*(placed - member_xy).T) <= options.max_shift
+    return placed, accept
+
+
+def place_references(reference_xy: np.ndarray, options: RefineOptions) -> np.ndarray | None:
+    """New reference positions [R, 2] (working pixels), or None when references stay where they are."""
+    return patch_base(reference_xy) if options.reference_mode == "snap" else None
+
+
+def reference_patches_resampled(pixels: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """[R, 1, 11, 11] float16 gray patches centred exactly on ``xy`` (the ``resample`` mode's references).
+
+    Gray with the network's own weights (grayscale and bilinear sampling commute), float16 to halve their
+    memory: its rounding (< 2.5e-4) is far below one grey level (1/255).
+    """
+    patches = extract_patches_bilinear(pixels, xy)
+    if patches.shape[1] == 3:
+        patches = (RGB_TO_GRAY[0] * patches[:, 0] + RGB_TO_GRAY[1] * patches[:, 1]
+                   + RGB_TO_GRAY[2] * patches[:, 2])[:, None]
+    return patches.astype(np.float16)
 
 
 def load_model(options: RefineOptions) -> XRefineNet:
@@ -127,7 +173,8 @@ def refine_database(database: str | Path, image_path: str | Path, output: str | 
     report = RefinementReport(
         database=str(database), output=str(output) if output else None, image_path=str(image_path),
         weights=None if model is None else str(model.metadata.get("source", options.weights)),
-        dry_run=options.dry_run, reference=options.reference, matches=options.matches,
+        dry_run=options.dry_run, reference=options.reference, reference_mode=options.reference_mode,
+        min_confidence=options.min_confidence, max_shift=options.max_shift, matches=options.matches,
         max_edge=options.max_edge, min_track_length=options.min_track_length, device=device)
     with DatabaseUpdate(database, output, options.backup, scratch=options.dry_run) as update:
         with report.timed("read"):
@@ -146,8 +193,11 @@ def refine_database(database: str | Path, image_path: str | Path, output: str | 
         if options.dry_run:
             report.keypoints_unchanged = report.keypoints_total
             return report
-        moved, new_xy, confidence = _refine(tracks, contents, images, image_path, scales, model, options, report)
+        moved, new_xy, confidence, gated = _refine(tracks, contents, images, image_path, scales, model, options,
+                                                   report)
         report.keypoints_refined = len(moved)
+        report.keypoints_gated = gated
+        report.references_moved = int(tracks.is_reference[moved].sum())
         report.keypoints_unchanged = report.keypoints_total - len(moved)
         report.set_confidence(confidence)
         with report.timed("write"):
@@ -231,10 +281,10 @@ def _nodes_by_image(tracks: Tracks) -> list[tuple[int, np.ndarray]]:
 
 def _refine(tracks: Tracks, contents: DatabaseContents, images: dict[int, ImageInfo], image_path: Path,
             scales: np.ndarray, model: XRefineNet, options: RefineOptions, report: RefinementReport
-            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Decode images in threads, cut patches into a store, and run the network on every track whose images
-    are all decoded. Returns the moved nodes, their new positions [K, 2] (full resolution) and the confidence of
-    every member."""
+    are all decoded. Returns the moved nodes, their new positions [K, 2] (full resolution), the confidence of
+    every member and how many members the confidence/shift gates kept in place."""
     by_image = _nodes_by_image(tracks)
     xy = np.empty((len(tracks), 2))
     for image_id, nodes in by_image:
@@ -246,8 +296,11 @@ def _refine(tracks: Tracks, contents: DatabaseContents, images: dict[int, ImageI
     members = np.flatnonzero(~tracks.is_reference)
     new_xy = np.empty((len(tracks), 2))
     accepted = np.zeros(len(tracks), bool)
+    gated = np.zeros(len(tracks), bool)
     confidence = np.full(len(tracks), np.nan, np.float32)
     chunk = CHUNK_BATCHES * options.inference.resolved_batch_size(options.inference.resolve_device())
+    resample = options.reference_mode == "resample"
+    resampled = np.zeros((tracks.num_tracks if resample else 0, 1, 11, 11), np.float16)
 
     def cut(rank: int) -> None:
         image_id, nodes = by_image[rank]
@@ -255,21 +308,31 @@ def _refine(tracks: Tracks, contents: DatabaseContents, images: dict[int, ImageI
         work = working_size(im.width, im.height, options.max_edge)
         pixels = load_image(image_path / im.name, (im.width, im.height), work)
         store.write(slot[nodes], extract_patches(pixels, xy_work[nodes]))
+        if resample:
+            refs = nodes[tracks.is_reference[nodes]]
+            resampled[tracks.track[refs]] = reference_patches_resampled(pixels, xy_work[refs])
 
     def infer(start: int, stop: int) -> None:
         nodes = order[start:stop]
         patches = store.read(start, stop)
         is_ref = tracks.is_reference[nodes]
         local_track = np.cumsum(np.r_[True, tracks.track[nodes][1:] != tracks.track[nodes][:-1]]) - 1
-        delta, conf = refine_tracks(model, patches[is_ref], patches[~is_ref], local_track[~is_ref], options.inference)
-        chunk_members = nodes[~is_ref]
-        placed, accept = place_members(xy_work[reference[chunk_members]], xy_work[chunk_members], delta, conf)
+        refs, chunk_members = nodes[is_ref], nodes[~is_ref]
+        ref_patches = resampled[tracks.track[refs]].astype(np.float32) if resample else patches[is_ref]
+        delta, conf = refine_tracks(model, ref_patches, patches[~is_ref], local_track[~is_ref], options.inference)
+        placed, accept = place_members(xy_work[reference[chunk_members]], xy_work[chunk_members], delta, conf,
+                                       options)
         placed /= scales[chunk_members]
         # A keypoint pushed out of its image stays where it was: its patch was mostly padding.
         inside = (placed >= 0).all(axis=1) & (placed <= image_size[chunk_members]).all(axis=1)
         new_xy[chunk_members] = placed
         accepted[chunk_members] = accept & inside
+        gated[chunk_members] = ~accept
         confidence[chunk_members] = conf
+        snapped = place_references(xy_work[refs], options)
+        if snapped is not None:
+            new_xy[refs] = snapped / scales[refs]
+            accepted[refs] = True
 
     done = 0
     with PatchStore(len(tracks)) as store, ThreadPoolExecutor(DECODE_WORKERS) as pool:
@@ -290,7 +353,7 @@ def _refine(tracks: Tracks, contents: DatabaseContents, images: dict[int, ImageI
                 future.cancel()
             raise
     moved = np.flatnonzero(accepted)
-    return moved, new_xy[moved], confidence[members]
+    return moved, new_xy[moved], confidence[members], int(gated.sum())
 
 
 def _processing_order(tracks: Tracks, by_image: list[tuple[int, np.ndarray]]

@@ -12,7 +12,8 @@ from pathlib import Path
 from .database import MATCH_SOURCES
 from .inference import DEFAULT_BATCH_SIZE_CPU, DEFAULT_BATCH_SIZE_CUDA, InferenceOptions
 from .model import HEADS
-from .refine import DEFAULT_MAX_EDGE, RefineOptions, refine_database
+from .refine import (DEFAULT_MAX_EDGE, DEFAULT_REFERENCE_MODE, REFERENCE_MODES, RefineOptions,
+                     refine_database)
 from .tracks import REFERENCE_STRATEGIES
 
 
@@ -32,6 +33,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reference", choices=REFERENCE_STRATEGIES, default="degree",
                         help="how each track's fixed reference keypoint is chosen: " + "; ".join(
                             f"{k}: {v}" for k, v in REFERENCE_STRATEGIES.items()))
+    parser.add_argument("--reference-mode", choices=tuple(REFERENCE_MODES), default=DEFAULT_REFERENCE_MODE,
+                        help="how members are aligned with the reference: " + "; ".join(
+                            f"{k}: {v}" for k, v in REFERENCE_MODES.items()))
+    parser.add_argument("--min-confidence", type=float, default=0.0,
+                        help="keep a member where it was when the network's confidence (1 - normalised entropy "
+                             "of its score map, 0..1) is below this")
+    parser.add_argument("--max-shift", type=float, default=None,
+                        help="keep a member where it was when it would move farther than this many pixels "
+                             "(at the working resolution)")
     parser.add_argument("--matches", choices=MATCH_SOURCES, default="verified",
                         help="which correspondences form tracks: " + "; ".join(
                             f"{k}: {v}" for k, v in MATCH_SOURCES.items()))
@@ -55,6 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     options = RefineOptions(
         weights=args.weights, head=args.head, max_edge=args.max_edge, reference=args.reference,
+        reference_mode=args.reference_mode, min_confidence=args.min_confidence, max_shift=args.max_shift,
         matches=args.matches, min_track_length=args.min_track_length, skip_missing=args.skip_missing,
         dry_run=args.dry_run, backup=not args.no_backup, quiet=args.quiet,
         inference=InferenceOptions(batch_size=args.batch_size, device=args.device, threads=args.threads))

@@ -28,6 +28,9 @@ class RefinementReport:
     weights: str | None
     dry_run: bool
     reference: str
+    reference_mode: str
+    min_confidence: float
+    max_shift: float | None
     matches: str
     max_edge: int
     min_track_length: int
@@ -41,6 +44,8 @@ class RefinementReport:
     keypoints_in_tracks: int = 0
     keypoints_refined: int = 0
     keypoints_unchanged: int = 0  # references, keypoints in no track, keypoints of skipped images
+    keypoints_gated: int = 0  # members kept in place by --min-confidence / --max-shift
+    references_moved: int = 0  # references snapped to their pixel centre (--reference-mode snap)
     shift_px_median: float | None = None
     shift_px_p95: float | None = None
     shift_px_max: float | None = None
@@ -84,7 +89,9 @@ class RefinementReport:
         if self.dry_run:
             lines.append("dry run: nothing refined or written")
         else:
-            lines.append(f"refined {self.keypoints_refined} keypoints, {self.keypoints_unchanged} unchanged")
+            lines.append(f"refined {self.keypoints_refined} keypoints, {self.keypoints_unchanged} unchanged "
+                         f"(reference mode {self.reference_mode}; {self.keypoints_gated} kept by the confidence/"
+                         f"shift gates; {self.references_moved} references moved)")
             if self.shift_px_median is not None:
                 lines.append(f"shift median {self.shift_px_median:.3f} px, 95% {self.shift_px_p95:.3f} px, "
                              f"max {self.shift_px_max:.3f} px")
