@@ -9,14 +9,16 @@ from pathlib import Path
 from .. import XRefineError, logger
 from .dataset import TRAINING_SCENES, find_scenes
 from .report import write_reports
-from .runner import REFINE_METHODS, RunConfig, run_scene
+from .runner import REFINE_METHODS, RunConfig, check_method, run_scene
 
 
 def main(dataset_root: Path, output_dir: Path, scenes: list[str] | None = None,
          config: RunConfig | None = None) -> tuple[list[dict], str]:
     """Run every (scene, features, method) and write the aggregated tables; returns (rows, markdown)."""
     config = config or RunConfig()
-    if "xrefine" in config.methods and not config.weights:
+    for method in config.methods:
+        check_method(method)
+    if any(m != "none" for m in config.methods) and not config.weights:
         from ..weights import shipped_weights
         if not shipped_weights():
             raise XRefineError("--weights is required for --refine xrefine: pass an official "
@@ -43,7 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"{', '.join(TRAINING_SCENES)})")
     parser.add_argument("--features", default="sift", help="comma-separated detectors (available: sift)")
     parser.add_argument("--refine", default="none,xrefine",
-                        help=f"comma-separated refinement methods ({', '.join(REFINE_METHODS)})")
+                        help=f"comma-separated refinement methods ({', '.join(REFINE_METHODS)}, or "
+                             "xrefine-<mode> for a reference mode other than the default, e.g. xrefine-official)")
     parser.add_argument("--weights", default=None,
                         help="XRefine weights for --refine xrefine: a shipped name or a path (.pth official, "
                              ".pt ours)")
@@ -61,9 +64,6 @@ def run(args: argparse.Namespace) -> int:
                        methods=tuple(m for m in args.refine.split(",") if m), weights=args.weights,
                        max_edge=args.max_edge, verification=args.verification, overwrite=args.overwrite,
                        quiet=args.quiet)
-    bad = [m for m in config.methods if m not in REFINE_METHODS]
-    if bad:
-        raise XRefineError(f"unknown --refine method {bad[0]!r}; choose from {', '.join(REFINE_METHODS)}")
     _, table = main(args.dataset_root, args.output, args.scenes, config)
     print(table)
     return 0

@@ -32,7 +32,20 @@ from ..features import extract_features
 from ..matching import exhaustive_pairs, match_mutual_nn
 from .dataset import Scene
 
-REFINE_METHODS = ("none", "xrefine")
+REFINE_METHODS = ("none", "xrefine")  # also "xrefine-<mode>" for any refine.REFERENCE_MODES mode
+
+
+def check_method(method: str) -> str | None:
+    """The reference mode a method name asks for (None for "none"), or an error naming the choices."""
+    from ..refine import DEFAULT_REFERENCE_MODE, REFERENCE_MODES
+    if method == "none":
+        return None
+    if method == "xrefine":
+        return DEFAULT_REFERENCE_MODE
+    if method.startswith("xrefine-") and method[len("xrefine-"):] in REFERENCE_MODES:
+        return method[len("xrefine-"):]
+    choices = ", ".join(["none", "xrefine"] + [f"xrefine-{m}" for m in REFERENCE_MODES])
+    raise XRefineError(f"unknown refinement method {method!r}; choose from {choices}")
 
 
 @dataclass
@@ -75,13 +88,13 @@ def build_matches_database(scene: Scene, features: str, path: Path, config: RunC
 
 def method_database(scene: Scene, matches_db: Path, method: str, path: Path, config: RunConfig) -> dict:
     """Step 2: the database whose keypoints the method produced; returns the refinement report (or {})."""
-    if method == "none":
+    mode = check_method(method)
+    if mode is None:
         return {}
-    if method != "xrefine":
-        raise XRefineError(f"unknown refinement method {method!r}; choose from {', '.join(REFINE_METHODS)}")
     from ..refine import refine_database
+    options = {"reference_mode": mode, **config.refine_options}
     report = refine_database(matches_db, scene.image_dir, output=path, weights=config.weights,
-                             quiet=config.quiet, **config.refine_options)
+                             quiet=config.quiet, **options)
     return report.to_dict() if hasattr(report, "to_dict") else asdict(report)
 
 
