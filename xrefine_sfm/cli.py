@@ -17,6 +17,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "demo": (".demo", "Render the default synthetic scene and compare raw vs refined triangulation"),
     "synth": (".synthetic.generate", "Render a synthetic ETH3D-format scene with exact ground truth"),
     "refine": (".refine_cli", "Refine a COLMAP database's keypoints along its feature tracks (n-view XRefine)"),
+    "refine-hloc": (".refine_hloc", "Refine hloc features.h5 keypoints along its matches into a new features file"),
     "triangulate": (".triangulate", "Triangulate a database's matches with the known poses of a reference model"),
     "eth3d": (".eth3d.cli", "Run the ETH3D triangulation benchmark (raw vs refined keypoints)"),
     "eval-eth3d": ("eval_eth3d.cli", "Score a point cloud against ETH3D laser scans (accuracy/completeness)"),

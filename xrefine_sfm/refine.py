@@ -26,9 +26,9 @@ from .atomic import DatabaseUpdate
 from .database import MATCH_SOURCES, DatabaseContents, ImageInfo, read_database, write_keypoints
 from .images import load_image, missing_images, working_size
 from .inference import InferenceOptions, refine_tracks
-from .model import XRefineNet
+from .model import RGB_TO_GRAY, XRefineNet
+from .model_tracks import ModelObservations, read_observations
 from .patch_store import PatchStore
-from .model import RGB_TO_GRAY
 from .patches import extract_patches, extract_patches_bilinear, patch_base
 from .report import RefinementReport
 from .tracks import REFERENCE_STRATEGIES, Tracks, edges_from_pairs
@@ -65,6 +65,7 @@ class RefineOptions:
     matches: str = "verified"  # see database.MATCH_SOURCES
     min_track_length: int = 2
     skip_missing: bool = False  # refine the other images when some are missing on disk
+    tracks_from: str | Path | None = None  # a COLMAP model of this database: its 3D points are the tracks
     dry_run: bool = False  # build tracks and report, write nothing
     backup: bool = True  # keep NAME.bak when refining in place
     quiet: bool = False  # no progress bars
@@ -85,6 +86,8 @@ class RefineOptions:
         if self.reference not in REFERENCE_STRATEGIES:
             raise XRefineError(f"unknown reference strategy {self.reference!r}; choose from "
                                f"{', '.join(REFERENCE_STRATEGIES)}")
+        if self.reference == "lowest-error" and self.tracks_from is None:
+            raise XRefineError("--reference lowest-error: needs the reprojection errors of a model (--tracks-from)")
         if self.matches not in MATCH_SOURCES:
             raise XRefineError(f"unknown match source {self.matches!r}; choose from {', '.join(MATCH_SOURCES)}")
         if self.inference.batch_size is not None and self.inference.batch_size < 1:
@@ -175,7 +178,8 @@ def refine_database(database: str | Path, image_path: str | Path, output: str | 
         weights=None if model is None else str(model.metadata.get("source", options.weights)),
         dry_run=options.dry_run, reference=options.reference, reference_mode=options.reference_mode,
         min_confidence=options.min_confidence, max_shift=options.max_shift, matches=options.matches,
-        max_edge=options.max_edge, min_track_length=options.min_track_length, device=device)
+        max_edge=options.max_edge, min_track_length=options.min_track_length, device=device,
+        tracks_from=str(options.tracks_from) if options.tracks_from is not None else None)
     with DatabaseUpdate(database, output, options.backup, scratch=options.dry_run) as update:
         with report.timed("read"):
             contents = read_database(update.work_path, database, options.matches)
@@ -183,10 +187,13 @@ def refine_database(database: str | Path, image_path: str | Path, output: str | 
         report.num_images = len(images)
         report.num_pairs = len(contents.pairs)
         report.keypoints_total = sum(len(k) for k in contents.keypoints.values())
-        skipped = _check_images(contents, image_path, options.skip_missing)
+        with report.timed("tracks"):
+            observations = (read_observations(Path(options.tracks_from), contents)
+                            if options.tracks_from is not None else None)
+        skipped = _check_images(contents, image_path, options.skip_missing, observations)
         report.images_skipped = [images[i].name for i in sorted(skipped)]
         with report.timed("tracks"):
-            tracks, scales = _build_tracks(contents, images, skipped, options)
+            tracks, scales = _build_tracks(contents, images, skipped, options, observations)
         report.num_tracks = tracks.num_tracks
         report.track_length_histogram = tracks.length_histogram()
         report.keypoints_in_tracks = len(tracks)
@@ -211,26 +218,38 @@ def refine_database(database: str | Path, image_path: str | Path, output: str | 
 
 
 def _build_tracks(contents: DatabaseContents, images: dict[int, ImageInfo], skipped: set[int],
-                  options: RefineOptions) -> tuple[Tracks, np.ndarray]:
-    """Tracks over the images that are not skipped, references selected; and each node's working scale."""
-    pairs = [p for p in contents.pairs if p[0] not in skipped and p[1] not in skipped]
-    tracks = Tracks.from_edges(*edges_from_pairs(pairs), min_length=options.min_track_length)
+                  options: RefineOptions, observations: ModelObservations | None = None
+                  ) -> tuple[Tracks, np.ndarray]:
+    """Tracks over the images that are not skipped (from the database's matches, or from a model's 3D points
+    when ``observations`` are given), references selected; and each node's working scale."""
+    if observations is None:
+        pairs = [p for p in contents.pairs if p[0] not in skipped and p[1] not in skipped]
+        tracks = Tracks.from_edges(*edges_from_pairs(pairs), min_length=options.min_track_length)
+        errors, source = None, f"{len(pairs)} image pairs ({options.matches} matches)"
+    else:
+        tracks, errors = observations.tracks(skipped, options.min_track_length)
+        source = f"the 3D points of {options.tracks_from}"
     scales = _working_scales(tracks, images, options.max_edge)
     detection_scales = _detection_scales(tracks, contents, scales)
     if options.reference == "scale" and np.isnan(detection_scales).any():
         logger.warning("some keypoints have no scale (2 columns): references are chosen by degree")
-    tracks.select_references(options.reference, detection_scales)
-    logger.info("%d tracks with %d keypoints from %d image pairs (%s matches)", tracks.num_tracks, len(tracks),
-                len(pairs), options.matches)
-    if tracks.num_tracks == 0:
+    tracks.select_references(options.reference, detection_scales, errors)
+    logger.info("%d tracks with %d keypoints from %s", tracks.num_tracks, len(tracks), source)
+    if tracks.num_tracks == 0 and observations is not None:
+        logger.warning("no tracks: nothing to refine (no 3D point of %s has %d observations)", options.tracks_from,
+                       options.min_track_length)
+    elif tracks.num_tracks == 0:
         logger.warning("no tracks: nothing to refine (no %s matches%s)", options.matches,
                        "; --matches raw uses the unverified ones" if options.matches == "verified" else "")
     return tracks, scales
 
 
-def _check_images(contents: DatabaseContents, image_path: Path, skip_missing: bool) -> set[int]:
-    """Ids of the matched images whose files are missing (an error unless ``skip_missing``)."""
-    matched = sorted({i for i, _, _ in contents.pairs} | {j for _, j, _ in contents.pairs})
+def _check_images(contents: DatabaseContents, image_path: Path, skip_missing: bool,
+                  observations: ModelObservations | None = None) -> set[int]:
+    """Ids of the matched (or, with ``observations``, observing) images whose files are missing (an error
+    unless ``skip_missing``)."""
+    matched = (sorted(observations.image_ids) if observations is not None
+               else sorted({i for i, _, _ in contents.pairs} | {j for _, j, _ in contents.pairs}))
     names = {im.image_id: im.name for im in contents.images}
     missing = set(missing_images(image_path, [names[i] for i in matched]))
     if missing and not skip_missing:

@@ -2,6 +2,8 @@
 
     xrefine-sfm refine --database db.db --image-path images/ --weights W.pth
 (W: an official *_adjust_only_second_keypoint checkpoint or our .pt format)
+    xrefine-sfm refine ... --tracks-from sparse/0 --output-model refined/0 [--retriangulate] [--bundle-adjust]
+(tracks from a reconstruction's 3D points instead of the database's matches)
 """
 
 from __future__ import annotations
@@ -14,6 +16,8 @@ from .inference import DEFAULT_BATCH_SIZE_CPU, DEFAULT_BATCH_SIZE_CUDA, Inferenc
 from .model import HEADS
 from .refine import (DEFAULT_MAX_EDGE, DEFAULT_REFERENCE_MODE, REFERENCE_MODES, RefineOptions,
                      refine_database)
+from .refine_model import check_model_options
+from .refine_model import main as refine_model
 from .tracks import REFERENCE_STRATEGIES
 
 
@@ -57,6 +61,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dry-run", action="store_true",
                         help="build the tracks and print their statistics; refine and write nothing")
     parser.add_argument("--no-backup", action="store_true", help="do not keep NAME.bak when refining in place")
+    model = parser.add_argument_group("tracks from a reconstruction")
+    model.add_argument("--tracks-from", type=Path,
+                       help="COLMAP model made from this database (its 2D points are the database's keypoints): "
+                            "its 3D points are the tracks, instead of the database's matches")
+    model.add_argument("--output-model", type=Path,
+                       help="write the model with the refined 2D points here (never over --tracks-from)")
+    model.add_argument("--retriangulate", action="store_true",
+                       help="re-estimate each 3D point of the output model from its refined observations "
+                            "(the model's poses, the model's tracks)")
+    model.add_argument("--bundle-adjust", action="store_true",
+                       help="bundle-adjust the output model's 3D points (intrinsics and, unless --refine-poses, "
+                            "poses fixed)")
+    model.add_argument("--refine-poses", action="store_true",
+                       help="let --bundle-adjust refine the camera poses too (gauge: two cameras' poses)")
     parser.add_argument("--skip-missing", action="store_true",
                         help="refine the other images when some are missing under --image-path (their keypoints "
                              "stay unchanged)")
@@ -67,10 +85,21 @@ def run(args: argparse.Namespace) -> int:
         weights=args.weights, head=args.head, max_edge=args.max_edge, reference=args.reference,
         reference_mode=args.reference_mode, min_confidence=args.min_confidence, max_shift=args.max_shift,
         matches=args.matches, min_track_length=args.min_track_length, skip_missing=args.skip_missing,
+        tracks_from=args.tracks_from,
         dry_run=args.dry_run, backup=not args.no_backup, quiet=args.quiet,
         inference=InferenceOptions(batch_size=args.batch_size, device=args.device, threads=args.threads))
-    report = refine_database(args.database, args.image_path, args.output, options)
+    check_model_options(args.tracks_from, args.output_model, args.retriangulate, args.bundle_adjust,
+                        args.refine_poses)
+    update = None
+    if args.tracks_from is None:
+        report = refine_database(args.database, args.image_path, args.output, options)
+    else:
+        report, update = refine_model(args.database, args.image_path, args.tracks_from, args.output_model,
+                                      args.output, options, args.retriangulate, args.bundle_adjust,
+                                      args.refine_poses)
     if args.report:
         report.to_json(args.report)
     print(report.summary())
+    if update is not None:
+        print(update.summary())
     return 0

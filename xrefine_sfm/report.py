@@ -35,6 +35,7 @@ class RefinementReport:
     max_edge: int
     min_track_length: int
     device: str
+    tracks_from: str | None = None  # the model whose 3D points were the tracks (else: the database's matches)
     num_images: int = 0
     images_skipped: list[str] = field(default_factory=list)
     num_pairs: int = 0
@@ -82,7 +83,8 @@ class RefinementReport:
         lengths = ", ".join(f"{k}: {v}" for k, v in sorted(self.track_length_histogram.items())[:8])
         more = " ..." if len(self.track_length_histogram) > 8 else ""
         lines = [f"{self.num_tracks} tracks over {self.num_images - len(self.images_skipped)} images "
-                 f"({self.keypoints_in_tracks} of {self.keypoints_total} keypoints; lengths {lengths}{more})"]
+                 f"({self.keypoints_in_tracks} of {self.keypoints_total} keypoints; lengths {lengths}{more})"
+                 + (f", from the 3D points of {self.tracks_from}" if self.tracks_from else "")]
         if self.images_skipped:
             lines.append(f"skipped {len(self.images_skipped)} missing images: {', '.join(self.images_skipped[:5])}"
                          f"{' ...' if len(self.images_skipped) > 5 else ''}")

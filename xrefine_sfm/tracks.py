@@ -22,6 +22,7 @@ REFERENCE_STRATEGIES = {
     "degree": "the keypoint with the most correspondences inside its track (ties: lowest image id)",
     "scale": "the keypoint whose detection scale is the median of its track, so that no member is refined "
              "against a reference at a very different scale (needs 4/6-column keypoints; else as degree)",
+    "lowest-error": "the observation with the lowest reprojection error in the model (only with --tracks-from)",
 }
 
 _EDGE_CHUNK = 1 << 16  # edges converted to Python ints at a time: bounds the memory of the merge loop
@@ -130,16 +131,23 @@ class Tracks:
         return cls(image_id=image_id[nodes], keypoint=keypoint[nodes], track=track, offsets=offsets,
                    degree=degree[nodes], is_reference=np.zeros(len(nodes), bool))
 
-    def select_references(self, strategy: str = "degree", scale: np.ndarray | None = None) -> None:
+    def select_references(self, strategy: str = "degree", scale: np.ndarray | None = None,
+                          error: np.ndarray | None = None) -> None:
         """Mark one reference per track (see ``REFERENCE_STRATEGIES``); ``scale`` [N] is each node's
-        detection scale in working-resolution pixels (NaN where unknown), used by ``scale``."""
+        detection scale in working-resolution pixels (NaN where unknown), used by ``scale``; ``error`` [N] each
+        node's reprojection error in a reconstruction, needed by ``lowest-error``."""
         if strategy not in REFERENCE_STRATEGIES:
             raise ValueError(f"unknown reference strategy {strategy!r}; choose from {', '.join(REFERENCE_STRATEGIES)}")
+        if strategy == "lowest-error" and error is None:
+            raise ValueError("the lowest-error reference needs the reprojection error of every node")
         position = np.arange(len(self))  # (image, keypoint) order inside a track: the final tie-break
         starts = self.offsets[:-1]
         if strategy == "scale" and scale is not None and not np.isnan(scale).any():
             order = np.lexsort((position, -self.degree, np.asarray(scale, np.float64), self.track))
             chosen = order[starts + (self.lengths - 1) // 2]  # lower median
+        elif strategy == "lowest-error":
+            order = np.lexsort((position, -self.degree, np.asarray(error, np.float64), self.track))
+            chosen = order[starts]
         else:
             order = np.lexsort((position, -self.degree, self.track))
             chosen = order[starts]

@@ -1,0 +1,138 @@
+"""Benchmark: our shipped second-only weights against the official checkpoint on held-out synthetic scenes.
+
+Scenes: the "bench" split (seeds 3000+, never used for training or validation), both presets, rendered into
+the training cache's scene folder. For every pair of overlapping views, SIFT (pycolmap, as the ETH3D
+pipeline) is matched by mutual nearest neighbours with the ratio test; the first image holds the reference.
+The truth is the exact projection of the reference keypoint's surface point into the second image.
+Matches whose unrefined member lies more than ``--max-error`` px from the truth (wrong matches, beyond any
+refinement) are left out. Rows:
+- ``pixel``: both keypoints quantised to pixel centres (as SuperPoint/XFeat report them);
+- ``sift``: the sub-pixel SIFT positions.
+Refinement runs as the official code does: reference patch at trunc(ref), member = floor(member) + 0.5 + delta.
+``+ref offset`` also adds the reference's sub-pixel offset from its pixel centre to the member, which is what
+aligning with the sub-pixel reference needs when the network aligns with the reference's pixel centre.
+Two-view weights (both keypoints move) are scored by how far the refined pair is from corresponding:
+|refined2 - true correspondence of refined1| (exact, by ray casting), under the method name ``<name> [match]``.
+
+    .venv/bin/python pipelines/bench_weights.py --output outputs/bench_weights.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from xrefine_sfm.inference import image_to_tensor, refine_pair
+from xrefine_sfm.matching import match_mutual_nn
+from xrefine_sfm.synthetic import SceneGroundTruth
+from xrefine_sfm.training.keypoints import detect_sift, quantise
+from xrefine_sfm.training.scenes import overlapping_pairs, render_scenes, split_specs
+from xrefine_sfm.weights import load_weights
+
+OFFICIAL = {"official second-only": "xrefine_small_general_adjust_only_second_keypoint.pth",
+            "official two-view": "xrefine_small_general.pth"}
+BENCH_SCENES, BENCH_IMAGES, BENCH_WIDTH = 4, 6, 800
+MAX_ERROR = 4.0  # px
+
+
+def read_rgb(gt: SceneGroundTruth, name: str) -> np.ndarray:
+    import cv2
+    return cv2.cvtColor(cv2.imread(str(gt.scene_dir / "images" / name)), cv2.COLOR_BGR2RGB)
+
+
+def scene_matches(gt: SceneGroundTruth, max_error: float) -> list[dict]:
+    """Per unordered overlapping pair: images, matched keypoints and truths for both keypoint types."""
+    features = {}
+    for name in gt.image_names:
+        rgb = read_rgb(gt, name)
+        gray = np.clip(np.rint(rgb.astype(np.float64) @ [0.299, 0.587, 0.114]), 0, 255).astype(np.uint8)
+        features[name] = (rgb, *detect_sift(gray))
+    pairs = []
+    for src, dst, _ in overlapping_pairs(gt):
+        if src > dst:
+            continue
+        (rgb1, kp1, d1), (rgb2, kp2, d2) = features[src], features[dst]
+        matches, _ = match_mutual_nn(d1, d2)
+        ref, member = kp1[matches[:, 0]], kp2[matches[:, 1]]
+        entry = {"image1": rgb1, "image2": rgb2, "src": src, "dst": dst}
+        for kind, (r, m) in {"sift": (ref, member), "pixel": (quantise(ref), quantise(member))}.items():
+            truth, valid = gt.correspondences(src, r, dst)
+            keep = valid & (np.linalg.norm(np.nan_to_num(m - truth, nan=1e9), axis=1) <= max_error)
+            entry[kind] = (r[keep], m[keep], truth[keep])
+        pairs.append(entry)
+    return pairs
+
+
+def stats(errors: np.ndarray) -> dict:
+    return {"median": float(np.median(errors)), "p90": float(np.percentile(errors, 90)),
+            "mean": float(errors.mean()), "count": int(len(errors))}
+
+
+def main(cache_dir: Path, official_dir: Path, candidates: dict[str, str], max_error: float = MAX_ERROR,
+         threads: int = 1) -> dict:
+    torch.set_num_threads(threads)
+    models = {name: load_weights(official_dir / file) for name, file in OFFICIAL.items()}
+    models.update({name: load_weights(spec) for name, spec in candidates.items()})
+    specs = split_specs("bench", BENCH_SCENES, BENCH_IMAGES, BENCH_WIDTH)
+    errors: dict[tuple[str, str, str], list[np.ndarray]] = {}
+    for spec, folder in zip(specs, render_scenes(cache_dir / "scenes", specs)):
+        gt = SceneGroundTruth.load(folder)
+        for pair in scene_matches(gt, max_error):
+            im1, im2 = image_to_tensor(pair["image1"]), image_to_tensor(pair["image2"])
+            for kind in ("pixel", "sift"):
+                ref, member, truth = pair[kind]
+                if len(ref) == 0:
+                    continue
+                rows = {"unrefined": member}
+                offset = ref - quantise(ref)
+                for name, model in models.items():
+                    refined1, refined2 = refine_pair(model, im1, im2, ref, member)
+                    if model.head == "two-view":
+                        moved_truth, valid = gt.correspondences(pair["src"], refined1, pair["dst"])
+                        rows[f"{name} [match]"] = (np.where(valid[:, None], refined2, np.nan), moved_truth)
+                        continue
+                    rows[name] = refined2
+                    if kind == "sift":
+                        rows[f"{name} +ref offset"] = refined2 + offset
+                for method, xy in rows.items():
+                    xy, target = xy if isinstance(xy, tuple) else (xy, truth)
+                    err = np.linalg.norm(xy - target, axis=1)
+                    err = err[np.isfinite(err)]
+                    for preset in (spec.preset, "all"):
+                        errors.setdefault((preset, kind, method), []).append(err)
+    order = {"all": 0, "indoor": 1, "outdoor": 2, "pixel": 0, "sift": 1}
+    keys = sorted(errors, key=lambda k: (order[k[0]], order[k[1]]))  # stable: methods keep their order
+    table = {f"{preset}/{kind}/{method}": stats(np.concatenate(errors[(preset, kind, method)]))
+             for preset, kind, method in keys}
+    return {"scenes": [s.name for s in specs], "max_error_px": max_error, "rows": table}
+
+
+def print_table(result: dict) -> None:
+    print(f"{'scenes / keypoints / method':<62} {'median':>8} {'p90':>8} {'mean':>8} {'count':>7}")
+    for key, row in result["rows"].items():
+        print(f"{key:<62} {row['median']:8.3f} {row['p90']:8.3f} {row['mean']:8.3f} {row['count']:7d}")
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cache-dir", type=Path, default=Path("/tmp/xrefine_train_cache"),
+                        help="training cache whose scenes/ folder holds (or receives) the benchmark scenes")
+    parser.add_argument("--official-dir", type=Path, default=Path("/work/shared/reference/weights"),
+                        help="folder with the official checkpoints (comparison only)")
+    parser.add_argument("--weights", nargs="+", default=["ours second-only=xrefine_small_second",
+                                                         "ours two-view=xrefine_small_twoview"],
+                        metavar="NAME=SPEC", help="our weights to compare: a shipped name or a path to a .pt")
+    parser.add_argument("--max-error", type=float, default=MAX_ERROR,
+                        help="leave out matches whose unrefined member is farther than this from the truth (px)")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument("--output", type=Path, default=Path("outputs/bench_weights.json"), help="JSON result file")
+    args = parser.parse_args()
+    candidates = dict(item.split("=", 1) for item in args.weights)
+    result = main(args.cache_dir, args.official_dir, candidates, args.max_error, args.threads)
+    print_table(result)
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text(json.dumps(result, indent=1) + "\n")

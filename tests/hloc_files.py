@@ -1,0 +1,60 @@
+"""hloc-layout test files written the way hloc writes them (not with the code under test)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+
+from xrefine_sfm.features import extract_features
+from xrefine_sfm.matching import exhaustive_pairs, match_mutual_nn
+
+
+@dataclass
+class HlocFiles:
+    features: Path
+    matches: Path
+    pairs: Path
+    image_dir: Path
+    names: list[str]
+
+
+def hloc_pair(name0: str, name1: str, separator: str = "/") -> str:
+    return name0.replace("/", "-") + separator + name1.replace("/", "-")
+
+
+def write_hloc_files(scene: Path, out: Path, reverse_every: int = 0, legacy: bool = False) -> HlocFiles:
+    """SIFT features (hloc convention: COLMAP - 0.5) of an ETH3D-layout scene, mutual-NN matches of every
+    pair; with ``reverse_every`` k, every k-th pair is stored as (name1, name0); ``legacy``: 'a_b' groups."""
+    out.mkdir(parents=True, exist_ok=True)
+    image_dir = scene / "images"
+    names = sorted(str(p.relative_to(image_dir)) for p in image_dir.glob("**/*.JPG"))
+    feats = extract_features(image_dir, names, "sift", max_edge=1600, quiet=True)
+    features, matches, pairs = out / "features.h5", out / "matches.h5", out / "pairs.txt"
+    with h5py.File(features, "w") as f:
+        for name in names:
+            g = f.create_group(name)
+            kp = g.create_dataset("keypoints", data=(feats[name].keypoints[:, :2] - 0.5).astype(np.float32))
+            kp.attrs["uncertainty"] = 1.0
+            g.create_dataset("scores", data=feats[name].keypoints[:, 2].astype(np.float32))
+            g.create_dataset("descriptors", data=feats[name].descriptors.T.astype(np.float32))
+            height, width = cv2.imread(str(image_dir / name)).shape[:2]
+            g.create_dataset("image_size", data=np.array([width, height]))
+    pair_list = exhaustive_pairs(names)
+    pairs.write_text("".join(f"{a} {b}\n" for a, b in pair_list))
+    with h5py.File(matches, "w") as f:
+        for k, (a, b) in enumerate(pair_list):
+            m, s = match_mutual_nn(feats[a].descriptors, feats[b].descriptors)
+            if reverse_every and k % reverse_every == 0:  # the same matches, stored from b's side
+                a, b, m = b, a, m[:, ::-1]
+            matches0 = np.full(len(feats[a].keypoints), -1, np.int16)
+            scores0 = np.zeros(len(feats[a].keypoints), np.float16)
+            matches0[m[:, 0]] = m[:, 1]
+            scores0[m[:, 0]] = (s + 1) / 2
+            g = f.create_group(hloc_pair(a, b, "_" if legacy else "/"))
+            g.create_dataset("matches0", data=matches0)
+            g.create_dataset("matching_scores0", data=scores0)
+    return HlocFiles(features, matches, pairs, image_dir, names)

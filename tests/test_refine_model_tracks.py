@@ -1,0 +1,181 @@
+"""Refinement along the tracks of an existing reconstruction (``refine --tracks-from``): the model's 3D points
+are the tracks, mismatching models are refused, the input model is never touched, the output model has the
+refined keypoints and, when asked, re-triangulated / bundle-adjusted points."""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+from xrefine_sfm import XRefineError
+from xrefine_sfm.cli import main as cli_main
+from xrefine_sfm.database import read_database
+from xrefine_sfm.refine_model import main as refine_model
+from xrefine_sfm.tracks import Tracks
+from xrefine_sfm.triangulate import load_model, triangulate_model
+
+
+@pytest.fixture(scope="module")
+def scene_model(synthetic_scene_small: Path, tmp_path_factory) -> dict:
+    """SIFT database of the small synthetic scene and the model triangulated from it with the true poses."""
+    from xrefine_sfm.eth3d.dataset import Scene
+    from xrefine_sfm.eth3d.runner import RunConfig, build_matches_database
+
+    root = tmp_path_factory.mktemp("model_tracks")
+    scene = Scene("small", synthetic_scene_small)
+    database = root / "matches.db"
+    build_matches_database(scene, "sift", database, RunConfig(quiet=True))
+    model = root / "sparse"
+    rec = triangulate_model(load_model(scene.calibration_dir), database, scene.image_dir, model)
+    assert rec.num_points3D() > 50
+    return {"database": database, "model": model, "images": scene.image_dir}
+
+
+def folder_digest(folder: Path) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir())}
+
+
+def model_observations(model: Path) -> tuple[set[tuple[int, int]], dict[int, set[int]]]:
+    """(image id, point2D index) of every observation, and the images that observe each 3D point."""
+    rec = pycolmap.Reconstruction(model)
+    nodes, images_of = set(), {}
+    for point_id, point in rec.points3D.items():
+        for element in point.track.elements:
+            nodes.add((element.image_id, element.point2D_idx))
+            images_of.setdefault(point_id, set()).add(element.image_id)
+    return nodes, images_of
+
+
+def keypoints_of(database: Path, tmp: Path) -> dict[int, np.ndarray]:
+    copy = tmp / f"read_{database.name}"
+    shutil.copyfile(database, copy)
+    return read_database(copy, database).keypoints
+
+
+@pytest.fixture(scope="module")
+def refined(scene_model: dict, official_weights: dict, tmp_path_factory) -> dict:
+    """One refinement along the model's tracks into a new database and a new, re-triangulated model."""
+    root = tmp_path_factory.mktemp("refined")
+    before = folder_digest(scene_model["model"])
+    report, update = refine_model(scene_model["database"], scene_model["images"], scene_model["model"],
+                                  root / "refined_model", output=root / "refined.db", reference="lowest-error",
+                                  retriangulate=True, bundle_adjust=True, weights=official_weights["small_aos"],
+                                  quiet=True, threads=1)
+    return {"report": report, "update": update, "database": root / "refined.db", "model": root / "refined_model",
+            "digest_before": before, "root": root}
+
+
+def test_tracks_are_the_models_points(scene_model, refined):
+    nodes, images_of = model_observations(scene_model["model"])
+    tracked = {p: ims for p, ims in images_of.items() if len(ims) >= 2}
+    report = refined["report"]
+    assert report.tracks_from == str(scene_model["model"])
+    assert report.num_tracks == len(tracked)
+    assert report.keypoints_in_tracks == sum(len(ims) for ims in tracked.values())
+    assert report.track_length_histogram == {n: sum(len(ims) == n for ims in tracked.values())
+                                             for n in sorted({len(ims) for ims in tracked.values()})}
+    assert report.keypoints_refined > 0
+    # Only observed keypoints move (the model's image ids are the database's: same scene, same ids).
+    raw, new = keypoints_of(scene_model["database"], refined["root"]), keypoints_of(refined["database"], refined["root"])
+    for image_id, kps in raw.items():
+        moved = np.flatnonzero((new[image_id] != kps).any(axis=1))
+        assert {(image_id, int(k)) for k in moved} <= nodes
+        assert np.array_equal(new[image_id][:, 2:], kps[:, 2:])  # affine shape untouched
+
+
+def test_input_model_is_untouched_and_output_has_the_refined_points(scene_model, refined):
+    assert folder_digest(scene_model["model"]) == refined["digest_before"]
+    out = pycolmap.Reconstruction(refined["model"])
+    source = pycolmap.Reconstruction(scene_model["model"])
+    assert out.num_points3D() > 0.9 * source.num_points3D()
+    assert (refined["model"] / "reconstruction.ply").is_file()
+    new = keypoints_of(refined["database"], refined["root"])
+    for image in out.images.values():
+        xy = np.array([p.xy for p in image.points2D])
+        np.testing.assert_allclose(xy, new[image.image_id][:len(xy), :2], atol=1e-4)
+        # poses fixed without --refine-poses
+        np.testing.assert_allclose(image.cam_from_world().matrix(),
+                                   source.images[image.image_id].cam_from_world().matrix(), atol=1e-12)
+    assert refined["update"].retriangulated and refined["update"].bundle_adjusted
+    assert np.isfinite(refined["update"].mean_reprojection_error_output)
+
+
+def test_references_have_the_lowest_error():
+    """lowest-error on hand-made errors: the minimum wins, ties go to degree then (image, keypoint) order."""
+    tracks = Tracks.from_labels([1, 2, 3, 1, 2], [0, 0, 0, 5, 5], [7, 7, 7, 9, 9], [2, 2, 2, 1, 1])
+    tracks.select_references("lowest-error", error=np.array([0.3, 0.1, 0.2, 0.5, 0.5]))
+    chosen = {(int(i), int(k)) for i, k in zip(tracks.image_id[tracks.is_reference], tracks.keypoint[tracks.is_reference])}
+    assert chosen == {(2, 0), (1, 5)}
+    with pytest.raises(ValueError, match="reprojection error"):
+        tracks.select_references("lowest-error")
+
+
+def mismatching_database(source: Path, target: Path, change) -> str:
+    """A copy of ``source`` with the keypoints of its first image changed by ``change``; returns its name."""
+    shutil.copyfile(source, target)
+    conn = sqlite3.connect(target)
+    image_id, name = conn.execute("SELECT image_id, name FROM images ORDER BY image_id LIMIT 1").fetchone()
+    rows, cols, data = conn.execute("SELECT rows, cols, data FROM keypoints WHERE image_id = ?", (image_id,)).fetchone()
+    kps = change(np.frombuffer(data, np.float32).reshape(rows, cols).copy())
+    conn.execute("UPDATE keypoints SET rows = ?, data = ? WHERE image_id = ?", (len(kps), kps.tobytes(), image_id))
+    conn.commit()
+    conn.close()
+    return name
+
+
+def test_shifted_keypoints_are_refused(scene_model, official_weights, tmp_path):
+    def shift(kps: np.ndarray) -> np.ndarray:
+        kps[:, 0] += 0.01
+        return kps
+
+    database = tmp_path / "other.db"
+    name = mismatching_database(scene_model["database"], database, shift)
+    before = database.read_bytes()
+    with pytest.raises(XRefineError) as err:
+        refine_model(database, scene_model["images"], scene_model["model"], tmp_path / "out",
+                     weights=official_weights["small_aos"], quiet=True)
+    message = str(err.value)
+    assert message.startswith(f"{scene_model['model']}: image {name}: 2D point 0 is 0.01 px") and "\n" not in message
+    assert "not made from this database" in message
+    assert database.read_bytes() == before and not (tmp_path / "out").exists()
+    assert not database.with_name("other.db.bak").exists()
+
+
+def test_model_of_other_images_is_refused(scene_model, official_weights, tmp_path):
+    rec = pycolmap.Reconstruction(scene_model["model"])
+    first = min(i for i in rec.reg_image_ids() if rec.images[i].num_points3D)
+    rec.images[first].name = "elsewhere.jpg"
+    model = tmp_path / "renamed"
+    model.mkdir()
+    rec.write(model)
+    with pytest.raises(XRefineError, match=f"^{model}: image elsewhere.jpg of the model is not in the database$"):
+        refine_model(scene_model["database"], scene_model["images"], model, tmp_path / "out",
+                     output=tmp_path / "out.db", weights=official_weights["small_aos"], quiet=True)
+    assert not (tmp_path / "out.db").exists()
+
+
+def test_cli_free_poses_and_refusals(scene_model, official_weights, tmp_path, capsys):
+    common = ["refine", "--database", str(scene_model["database"]), "--image-path", str(scene_model["images"]),
+              "--output", str(tmp_path / "out.db"), "--weights", str(official_weights["small_aos"]), "--quiet"]
+    assert cli_main(common + ["--reference", "lowest-error"]) == 2
+    assert "--tracks-from" in capsys.readouterr().err
+    model = str(scene_model["model"])
+    assert cli_main(common + ["--tracks-from", model, "--output-model", model, "--retriangulate"]) == 2
+    assert "is the input model" in capsys.readouterr().err
+    assert cli_main(common + ["--tracks-from", model, "--bundle-adjust"]) == 2
+    assert "--output-model" in capsys.readouterr().err
+    assert not (tmp_path / "out.db").exists()
+    out_model = tmp_path / "free"
+    assert cli_main(common + ["--tracks-from", model, "--output-model", str(out_model), "--retriangulate",
+                              "--bundle-adjust", "--refine-poses"]) == 0
+    assert "bundle-adjusted with free poses" in capsys.readouterr().out
+    out, source = pycolmap.Reconstruction(out_model), pycolmap.Reconstruction(scene_model["model"])
+    moved = [np.linalg.norm(out.images[i].projection_center() - source.images[i].projection_center())
+             for i in source.reg_image_ids()]
+    assert 0 < max(moved) < 0.05  # poses adjusted, by little: the keypoints moved by about a pixel at most

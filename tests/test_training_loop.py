@@ -1,0 +1,137 @@
+"""The training loop: it learns, it resumes exactly, it refuses to mix runs, and the CLI drives it."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from xrefine_sfm import XRefineError
+from xrefine_sfm.model import XRefineNet
+from xrefine_sfm.training.batches import gather
+from xrefine_sfm.training.homography import view_pair_from_homographies
+from xrefine_sfm.training.init import initialise
+from xrefine_sfm.training.pairs import SampleCounts, build_samples
+from xrefine_sfm.training.trainer import TrainConfig, lr_at, objective, train
+from xrefine_sfm.weights import load_weights
+
+
+@pytest.fixture(scope="module")
+def tiny_set():
+    """Samples of a strongly textured photo moved by a sub-pixel translation: quick to learn."""
+    import cv2
+
+    rng = np.random.default_rng(0)
+    noise = rng.uniform(0, 255, (200, 260)).astype(np.float32)
+    photo = np.clip(cv2.GaussianBlur(noise, (0, 0), 1.5) * 3 - 255, 0, 255).astype(np.uint8)
+    shift = np.array([[1.0, 0, 2.3], [0, 1, -1.6], [0, 0, 1]])
+    view = view_pair_from_homographies(photo, np.eye(3), shift, size=(192, 160))
+    samples = build_samples(view, "second", rng, SampleCounts(random=200, sift=0, detected=0))
+    assert len(samples) >= 128
+    return samples
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # also makes the runs bit-reproducible
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_a_few_steps_reduce_the_loss(tiny_set, tmp_path):
+    data = tiny_set.subset(np.arange(64))
+    config = TrainConfig(steps=60, batch_size=64, lr=3e-3, warmup_steps=5, final_lr_fraction=1.0,
+                         checkpoint_every=1000, augment=False)
+    torch.manual_seed(config.seed)
+    before_model = initialise(XRefineNet("small", "second"))  # the very start of train()
+    batch = gather(data, np.arange(64))
+    with torch.no_grad():
+        before = objective(before_model, batch, config).item()
+    state = train(config, data, data, tmp_path, quiet=True)
+    trained = XRefineNet("small", "second")
+    trained.load_state_dict(torch.load(tmp_path / "last.ckpt", weights_only=True)["model"])
+    with torch.no_grad():
+        after = objective(trained, batch, config).item()
+    assert state.step == 60 and after < 0.5 * before
+    rows = list(csv.DictReader((tmp_path / "curve.csv").open()))
+    assert [int(r["step"]) for r in rows] == [0, 60] and (tmp_path / "curve.png").stat().st_size > 1000
+    best = load_weights(tmp_path / "best.pt")
+    assert best.head == "second" and best.metadata["provenance"]["step"] in (0, 60)
+
+
+def test_resume_continues_exactly(tiny_set, tmp_path):
+    config = TrainConfig(steps=6, batch_size=32, lr=1e-3, warmup_steps=2, checkpoint_every=3)
+    train(config, tiny_set, tiny_set, tmp_path / "straight", quiet=True)
+    train(config, tiny_set, tiny_set, tmp_path / "pieces", quiet=True, stop_after=3)
+    halfway = torch.load(tmp_path / "pieces" / "last.ckpt", weights_only=True)
+    assert halfway["step"] == 3
+    train(config, tiny_set, tiny_set, tmp_path / "pieces", resume=True, quiet=True)
+    a = torch.load(tmp_path / "straight" / "last.ckpt", weights_only=True)
+    b = torch.load(tmp_path / "pieces" / "last.ckpt", weights_only=True)
+    assert a["step"] == b["step"] == 6
+    for key, value in a["model"].items():
+        assert torch.equal(value, b["model"][key]), key
+    for pa, pb in zip(a["optimizer"]["state"].values(), b["optimizer"]["state"].values()):
+        assert torch.equal(pa["exp_avg_sq"], pb["exp_avg_sq"])
+    assert a["rng_state"] == b["rng_state"]
+    np.testing.assert_array_equal([r["train_loss"] for r in a["history"]], [r["train_loss"] for r in b["history"]])
+
+
+def test_runs_are_not_mixed(tiny_set, tmp_path):
+    config = TrainConfig(steps=2, batch_size=16, checkpoint_every=2)
+    train(config, tiny_set, tiny_set, tmp_path, quiet=True)
+    with pytest.raises(XRefineError, match=r"last\.ckpt: the run folder already holds a checkpoint"):
+        train(config, tiny_set, tiny_set, tmp_path, quiet=True)
+    with pytest.raises(XRefineError, match=r"cannot resume with different lr"):
+        train(TrainConfig(steps=4, batch_size=16, checkpoint_every=2, lr=5e-4), tiny_set, tiny_set, tmp_path,
+              resume=True, quiet=True)
+    with pytest.raises(XRefineError, match=r"last\.ckpt: no checkpoint to resume from"):
+        train(config, tiny_set, tiny_set, tmp_path / "empty", resume=True, quiet=True)
+    with pytest.raises(XRefineError, match=r"Sampson loss needs posed scenes"):
+        train(TrainConfig(steps=1, loss="sampson"), tiny_set, tiny_set, tmp_path / "sampson", quiet=True)
+
+
+def test_learning_rate_schedule():
+    config = TrainConfig(steps=1100, lr=1e-3, warmup_steps=100, final_lr_fraction=0.1)
+    assert lr_at(0, config) == pytest.approx(1e-5)
+    assert lr_at(99, config) == pytest.approx(1e-3)
+    assert lr_at(600, config) == pytest.approx(1e-3 * (0.1 + 0.9 * 0.5))  # half way through the cosine
+    assert lr_at(1100, config) == pytest.approx(1e-4)
+    constant = TrainConfig(steps=10, lr=1e-4, warmup_steps=0, final_lr_fraction=1.0)
+    assert all(lr_at(s, constant) == pytest.approx(1e-4) for s in range(10))
+
+
+@pytest.mark.slow
+def test_cli_trains_two_view_on_a_rendered_cache(tmp_path):
+    from xrefine_sfm.cli import main
+
+    def args(steps: int, train_images: int = 2, *extra: str) -> list[str]:
+        return ["train", "--head", "two-view", "--run-dir", str(tmp_path / "run"), "--cache-dir",
+                str(tmp_path / "cache"), "--train-scenes", "1", "--val-scenes", "1", "--train-images",
+                str(train_images), "--val-images", "2", "--photo-pairs", "2", "--steps", str(steps),
+                "--batch-size", "64", "--checkpoint-every", "2", "--quiet", *extra]
+
+    assert main(args(4)) == 0
+    meta = json.loads((tmp_path / "run" / "best.json").read_text())
+    assert meta["head"] == "two-view" and meta["provenance"]["data"]["cache"]["train_scenes"] == 1
+    assert "pixel_after_median" in meta["provenance"]["validation"]
+    shards = sorted(p.name for p in (tmp_path / "cache" / "samples" / "two-view" / "train").iterdir())
+    assert shards == ["indoor_1000_640.npz", "photos_000.npz"]
+    assert main(args(8, 2, "--resume")) == 0  # extending a run: resume may change --steps
+    assert torch.load(tmp_path / "run" / "last.ckpt", weights_only=True)["step"] == 8
+    assert len(list((tmp_path / "run" / "snapshots").glob("step_*.pt"))) == 5  # steps 0, 2, 4, 6, 8
+    # Other cache settings in the same folder are refused rather than mixed (exit status 2, one-line error).
+    assert main(args(8, 3, "--resume")) == 2
+
+
+def test_bf16_objective_matches_float32(tiny_set):
+    torch.manual_seed(0)
+    model = initialise(XRefineNet("small", "two-view"))
+    batch = gather(tiny_set, np.arange(128))
+    fp32 = objective(model, batch, TrainConfig(head="two-view"))
+    bf16 = objective(model, batch, TrainConfig(head="two-view", bf16=True))
+    assert bf16.dtype == torch.float32 and abs(bf16.item() - fp32.item()) < 0.02 * fp32.item()

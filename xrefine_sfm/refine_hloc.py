@@ -1,0 +1,143 @@
+"""Refine the keypoints of hloc's features.h5 along the tracks of its matches.h5 into a new features file.
+
+    xrefine-sfm refine-hloc --features features.h5 --matches matches.h5 --pairs pairs.txt \
+        --image-path images/ --output refined_features.h5 --weights W.pth
+
+The engine is the database one: the h5 files become a temporary COLMAP database (keypoints +0.5, all
+tentative matches of the pairs file, as PixSfM's keypoint adjustment uses), ``refine_database`` refines it,
+and the keypoints it moved come back (-0.5). The new file is a copy of ``features.h5`` in which only the
+values of moved keypoints differ: every other dataset, attribute, dtype and shape is kept.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pycolmap
+
+from . import XRefineError, logger, refine_cli
+from .database import create_database, read_database
+from .hloc_io import import_into_database, image_size, open_h5, read_hloc, to_hloc
+from .inference import InferenceOptions
+from .refine import RefineOptions, refine_database
+from .report import RefinementReport
+
+# refine's options that mean the same here (the others name a database or its match tables)
+SHARED_OPTIONS = ("weights", "head", "max_edge", "reference", "reference_mode", "min_confidence", "max_shift",
+                  "min_track_length", "batch_size", "device", "threads", "report", "quiet", "skip_missing")
+
+
+def build_database(features: Path, matches: Path, pairs: Path, image_dir: Path, database: Path,
+                   min_match_score: float | None = None) -> dict[str, int]:
+    """A COLMAP database of the pairs file's images (one camera each, sized as its image), their keypoints
+    and matches; returns the image id of each name (1.. in name order)."""
+    data = read_hloc(features, matches, pairs, min_match_score=min_match_score)
+    id_by_name = {name: i for i, name in enumerate(data.keypoints, 1)}
+    cameras = []
+    with open_h5(features, "features") as feats:
+        for name, image_id in id_by_name.items():
+            width, height = image_size(feats, name, image_dir)
+            cameras.append(pycolmap.Camera(model="SIMPLE_PINHOLE", width=width, height=height,
+                                           params=[1.2 * max(width, height), width / 2, height / 2],
+                                           camera_id=image_id))
+    create_database(database, cameras, [(i, name, i) for name, i in id_by_name.items()], {})
+    import_into_database(database, id_by_name, data)
+    return id_by_name
+
+
+def write_refined_features(features: Path, output: Path, before: dict[str, np.ndarray],
+                           after: dict[str, np.ndarray]) -> int:
+    """Copy ``features`` to ``output`` (atomically) with the keypoints that moved between the COLMAP arrays
+    ``before`` and ``after`` replaced; returns how many changed."""
+    output.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{output.name}.", suffix=".tmp", dir=output.parent)
+    os.close(fd)
+    changed = 0
+    try:
+        shutil.copyfile(features, tmp)
+        with h5py.File(tmp, "r+") as out:
+            for name, new in after.items():
+                moved = np.flatnonzero((new[:, :2] != before[name][:, :2]).any(axis=1))
+                if len(moved) == 0:
+                    continue
+                dataset = out[name]["keypoints"]
+                values = dataset[()]
+                values[moved] = to_hloc(new[moved, :2], values.dtype)
+                dataset[...] = values
+                changed += len(moved)
+        os.replace(tmp, output)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return changed
+
+
+def refine_hloc_features(features: str | Path, matches: str | Path, pairs: str | Path, image_dir: str | Path,
+                         output: str | Path, min_match_score: float | None = None,
+                         **refine_options) -> RefinementReport:
+    """Refine ``features`` (hloc) along the tracks of ``matches`` for the pairs of ``pairs`` into ``output``.
+
+    ``refine_options`` are ``refine_database``'s (``weights=``, ``max_edge=``, ``options=``, ``model=``...);
+    tracks are always built from all tentative matches (there is no verification step in hloc's files).
+    """
+    features, matches, pairs = Path(features), Path(matches), Path(pairs)
+    image_dir, output = Path(image_dir), Path(output)
+    for path in (features, matches):
+        if output.exists() and path.exists() and output.samefile(path):
+            raise XRefineError(f"{output}: is an input file; the inputs are never modified")
+    if not image_dir.is_dir():
+        raise XRefineError(f"{image_dir}: image folder not found")
+    output.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=".refine_hloc.", dir=output.parent) as tmp:
+        source, refined = Path(tmp) / "hloc.db", Path(tmp) / "refined.db"
+        id_by_name = build_database(features, matches, pairs, image_dir, source, min_match_score)
+        report = refine_database(source, image_dir, refined, **{**refine_options, "matches": "raw", "backup": False})
+        report.database = str(features)
+        report.output = str(output)
+        if report.dry_run:
+            return report
+        before = read_database(source, features, "raw").keypoints
+        after = read_database(refined, features, "raw").keypoints
+    name_by_id = {i: name for name, i in id_by_name.items()}
+    changed = write_refined_features(features, output, {name_by_id[i]: k for i, k in before.items()},
+                                     {name_by_id[i]: k for i, k in after.items()})
+    logger.info("%s: %d refined keypoints written", output, changed)
+    return report
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--features", type=Path, required=True, help="hloc features.h5 (only read)")
+    parser.add_argument("--matches", type=Path, required=True, help="hloc matches.h5 (only read)")
+    parser.add_argument("--pairs", type=Path, required=True,
+                        help="pairs file ('name0 name1' per line): whose matches form the tracks")
+    parser.add_argument("--image-path", type=Path, required=True, help="folder of the images (hloc's image_dir)")
+    parser.add_argument("--output", type=Path, required=True,
+                        help="new features file: a copy of --features with the refined keypoints")
+    parser.add_argument("--min-match-score", type=float, default=None,
+                        help="ignore matches whose matching_scores0 is below this; unset: use all")
+    # refine's own definitions and help texts, for the options that apply here
+    shared = argparse.ArgumentParser(add_help=False)
+    refine_cli.add_arguments(shared)
+    for action in shared._actions:
+        if action.dest in SHARED_OPTIONS:
+            parser._add_action(action)
+
+
+def run(args: argparse.Namespace) -> int:
+    options = RefineOptions(
+        weights=args.weights, head=args.head, max_edge=args.max_edge, reference=args.reference,
+        reference_mode=args.reference_mode, min_confidence=args.min_confidence, max_shift=args.max_shift,
+        min_track_length=args.min_track_length, skip_missing=args.skip_missing, quiet=args.quiet,
+        inference=InferenceOptions(batch_size=args.batch_size, device=args.device, threads=args.threads))
+    report = refine_hloc_features(args.features, args.matches, args.pairs, args.image_path, args.output,
+                                  args.min_match_score, options=options)
+    if args.report:
+        report.to_json(args.report)
+    print(report.summary())
+    return 0

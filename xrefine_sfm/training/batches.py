@@ -1,0 +1,38 @@
+"""Turning cached samples into training batches: gather by index, uint8 -> [0, 1] floats, augment."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .augment import photometric_jitter, random_dihedral
+from .samples import SampleSet
+
+VECTOR_FIELDS = ("base1", "base2", "offset1", "offset2", "gt1", "gt2", "gt2_exact", "jacobian")
+
+
+def gather(samples: SampleSet, index: np.ndarray) -> dict[str, torch.Tensor]:
+    """Tensors of the samples at ``index``: patches [B, 1, 11, 11] in [0, 1], vectors float32, pose per sample."""
+    batch = {"patch1": torch.from_numpy(samples.patch1[index]).unsqueeze(1).float().div_(255.0),
+             "patch2": torch.from_numpy(samples.patch2[index]).unsqueeze(1).float().div_(255.0)}
+    for name in VECTOR_FIELDS:
+        batch[name] = torch.from_numpy(getattr(samples, name)[index].astype(np.float32))
+    pair = samples.pair[index]
+    row = np.maximum(pair, 0)
+    batch["has_pose"] = torch.from_numpy(pair >= 0)
+    if len(samples.essential):
+        batch["essential"] = torch.from_numpy(samples.essential[row])
+        batch["intrinsics1"] = torch.from_numpy(samples.intrinsics1[row])
+        batch["intrinsics2"] = torch.from_numpy(samples.intrinsics2[row])
+    return batch
+
+
+def training_batch(samples: SampleSet, index: np.ndarray, rng: np.random.Generator, dihedral: bool,
+                   jitter: bool) -> dict[str, torch.Tensor]:
+    batch = gather(samples, index)
+    if dihedral:
+        batch = random_dihedral(batch, rng)
+    if jitter:
+        batch["patch1"] = photometric_jitter(batch["patch1"], rng)
+        batch["patch2"] = photometric_jitter(batch["patch2"], rng)
+    return batch

@@ -1,0 +1,116 @@
+"""Building the training cache: render scenes, cut patch pairs with exact targets, write shards.
+
+Layout under the cache folder (outside the repository):
+  scenes/<preset>_<seed>_<width>/           rendered scenes (ETH3D layout), shared by both heads
+  samples/<head>/config.json               what the shards were built with
+  samples/<head>/<split>/<name>.npz        one shard per scene, and per batch of photo warps
+Each shard is written atomically and skipped when present, so an interrupted build resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from .. import XRefineError, logger
+from ..synthetic import SceneGroundTruth
+from .homography import random_photo_pair
+from .pairs import SampleCounts, build_samples
+from .samples import SampleSet, load_shards
+from .scenes import overlapping_pairs, render_scenes, scene_view_pair, split_specs
+
+PHOTO_PAIRS_PER_SHARD = 50
+HEAD_INDEX = {"second": 0, "two-view": 1}
+
+
+@dataclass(frozen=True)
+class CacheConfig:
+    """Everything the cached samples depend on (recorded next to them)."""
+
+    train_scenes: int = 20
+    val_scenes: int = 4
+    train_images: int = 8
+    val_images: int = 6
+    photo_pairs: int = 300  # training only: validation is on held-out rendered scenes
+    counts: SampleCounts = field(default_factory=SampleCounts)
+    seed: int = 0
+
+    def todict(self) -> dict:
+        return asdict(self)
+
+
+def shard_dir(cache_dir: Path, head: str, split: str) -> Path:
+    return cache_dir / "samples" / head / split
+
+
+def check_config(cache_dir: Path, head: str, config: CacheConfig) -> None:
+    """Refuse to mix shards built with different settings."""
+    path = cache_dir / "samples" / head / "config.json"
+    if path.exists():
+        recorded = json.loads(path.read_text())
+        if recorded != config.todict():
+            raise XRefineError(f"{path}: the cache was built with other settings ({recorded}); "
+                               "use another --cache-dir or the same settings")
+    else:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(config.todict(), indent=1) + "\n")
+
+
+def scene_shard(scene_dir: Path, head: str, rng: np.random.Generator, counts: SampleCounts) -> SampleSet:
+    """Samples of every overlapping ordered pair of one scene."""
+    gt = SceneGroundTruth.load(scene_dir)
+    grays: dict[str, np.ndarray] = {}
+    detections: dict[str, np.ndarray] = {}
+    sets = [build_samples(scene_view_pair(gt, src, dst, grays, detections), head, rng, counts)
+            for src, dst, _ in overlapping_pairs(gt)]
+    return SampleSet.concatenate(sets)
+
+
+def photo_shard(head: str, rng: np.random.Generator, num_pairs: int, counts: SampleCounts) -> SampleSet:
+    return SampleSet.concatenate([build_samples(random_photo_pair(rng), head, rng, counts) for _ in range(num_pairs)])
+
+
+def build_cache(cache_dir: Path, head: str, config: CacheConfig = CacheConfig(), quiet: bool = True
+                ) -> dict[str, list[Path]]:
+    """Make (or complete) the cache for ``head``; returns the shard files per split."""
+    cache_dir = Path(cache_dir)
+    check_config(cache_dir, head, config)
+    scene_root = cache_dir / "scenes"
+    shards: dict[str, list[Path]] = {"train": [], "val": []}
+    specs = {"train": split_specs("train", config.train_scenes, config.train_images),
+             "val": split_specs("val", config.val_scenes, config.val_images)}
+    for split, split_scenes in specs.items():
+        out = shard_dir(cache_dir, head, split)
+        out.mkdir(parents=True, exist_ok=True)
+        for spec in tqdm(split_scenes, desc=f"{head} {split} scenes", disable=quiet):
+            path = out / f"{spec.name}.npz"
+            if not path.exists():
+                (scene_dir,) = render_scenes(scene_root, [spec])
+                rng = np.random.default_rng([config.seed, HEAD_INDEX[head], spec.seed])
+                samples = scene_shard(scene_dir, head, rng, config.counts)
+                samples.save(path)
+                logger.info(f"{path.name}: {len(samples)} samples")
+            shards[split].append(path)
+    out = shard_dir(cache_dir, head, "train")
+    num_photo_shards = -(-config.photo_pairs // PHOTO_PAIRS_PER_SHARD)
+    for k in tqdm(range(num_photo_shards), desc=f"{head} photo warps", disable=quiet):
+        path = out / f"photos_{k:03d}.npz"
+        if not path.exists():
+            rng = np.random.default_rng([config.seed, HEAD_INDEX[head], 10**6 + k])
+            count = min(PHOTO_PAIRS_PER_SHARD, config.photo_pairs - k * PHOTO_PAIRS_PER_SHARD)
+            samples = photo_shard(head, rng, count, config.counts)
+            samples.save(path)
+            logger.info(f"{path.name}: {len(samples)} samples")
+        shards["train"].append(path)
+    return shards
+
+
+def load_split(shards: dict[str, list[Path]], split: str) -> SampleSet:
+    samples = load_shards(shards[split])
+    if len(samples) == 0:
+        raise XRefineError(f"{shards[split][0].parent if shards[split] else split}: no {split} samples in the cache")
+    return samples

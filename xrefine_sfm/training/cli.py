@@ -1,0 +1,105 @@
+"""Train an XRefine network from scratch on synthetic scenes and photo warps (cached patch pairs).
+
+    xrefine-sfm train --head second --run-dir /tmp/xrefine_runs/second --steps 6000
+    xrefine-sfm train --head second --run-dir /tmp/xrefine_runs/second --steps 6000 --resume
+
+The cache (rendered scenes and patch-pair shards) is built on first use and reused afterwards.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .. import logger
+from ..model import HEADS, VARIANTS
+from .cache import CacheConfig, build_cache, load_split
+from .pairs import SampleCounts
+from .trainer import LOSSES, REFERENCE_TARGETS, TrainConfig, train
+
+DEFAULT_CACHE = Path("/tmp/xrefine_train_cache")
+DEFAULTS = TrainConfig()
+CACHE_DEFAULTS = CacheConfig()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--run-dir", type=Path, required=True,
+                        help="folder for checkpoints, best weights and the curve (keep it outside the repository)")
+    parser.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE,
+                        help="folder for rendered scenes and patch-pair shards (built on first use)")
+    parser.add_argument("--head", choices=HEADS, default=DEFAULTS.head,
+                        help="second: only the second keypoint moves (for tracks); two-view: both move")
+    parser.add_argument("--variant", choices=VARIANTS, default=DEFAULTS.variant, help="network size")
+    parser.add_argument("--loss", choices=LOSSES, default=DEFAULTS.loss,
+                        help="epe: robust end-point distance to the exact correspondence; sampson: the paper's "
+                        "truncated epipolar loss (uses posed scenes only)")
+    parser.add_argument("--reference-target", choices=REFERENCE_TARGETS, default=DEFAULTS.reference_target,
+                        help="second head: align the member with the correspondence of the reference's pixel "
+                        "centre, or of the exact sub-pixel reference")
+    parser.add_argument("--steps", type=int, default=DEFAULTS.steps, help="total optimisation steps of the run")
+    parser.add_argument("--batch-size", type=int, default=DEFAULTS.batch_size, help="patch pairs per step")
+    parser.add_argument("--lr", type=float, default=DEFAULTS.lr, help="peak Adam learning rate")
+    parser.add_argument("--warmup-steps", type=int, default=DEFAULTS.warmup_steps, help="linear warm-up steps")
+    parser.add_argument("--final-lr-fraction", type=float, default=DEFAULTS.final_lr_fraction,
+                        help="learning rate at the last step, as a fraction of --lr (cosine decay)")
+    parser.add_argument("--checkpoint-every", type=int, default=DEFAULTS.checkpoint_every,
+                        help="validate, checkpoint and plot every this many steps")
+    parser.add_argument("--no-augment", action="store_true",
+                        help="no dihedral transforms and brightness/contrast jitter of the patches")
+    parser.add_argument("--bf16", action="store_true",
+                        help="encoder and attention in bfloat16 autocast (faster on CPUs with AMX/AVX-512-BF16; "
+                        "finish a run in float32: resuming may switch this)")
+    parser.add_argument("--seed", type=int, default=DEFAULTS.seed, help="seed of initialisation and batch sampling")
+    parser.add_argument("--resume", action="store_true", help="continue from --run-dir/last.ckpt")
+    parser.add_argument("--time-limit", type=float, default=None,
+                        help="minutes to train in this call; then checkpoint and stop (resume later)")
+    parser.add_argument("--stop-after", type=int, default=None,
+                        help="steps to train in this call; then checkpoint and stop (resume later)")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (the machine is shared)")
+    parser.add_argument("--train-scenes", type=int, default=CACHE_DEFAULTS.train_scenes,
+                        help="rendered training scenes (alternating indoor/outdoor)")
+    parser.add_argument("--val-scenes", type=int, default=CACHE_DEFAULTS.val_scenes,
+                        help="held-out validation scenes (seeds disjoint from training)")
+    parser.add_argument("--train-images", type=int, default=CACHE_DEFAULTS.train_images, help="images per training scene")
+    parser.add_argument("--val-images", type=int, default=CACHE_DEFAULTS.val_images, help="images per validation scene")
+    parser.add_argument("--photo-pairs", type=int, default=CACHE_DEFAULTS.photo_pairs,
+                        help="homographic photo-warp pairs added to the training data")
+    parser.add_argument("--samples-per-pair", type=int, nargs=3, metavar=("RANDOM", "SIFT", "DETECTED"),
+                        default=[CACHE_DEFAULTS.counts.random, CACHE_DEFAULTS.counts.sift,
+                                 CACHE_DEFAULTS.counts.detected],
+                        help="reference keypoints drawn per view pair: random positions, SIFT with Gaussian "
+                        "member noise, SIFT with the nearest image-2 detection as member")
+    parser.add_argument("--val-samples", type=int, default=40000,
+                        help="validation samples used at each checkpoint (a fixed random subset)")
+    parser.add_argument("--build-only", action="store_true", help="build the cache and stop")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    torch.set_num_threads(args.threads)
+    cache_config = CacheConfig(train_scenes=args.train_scenes, val_scenes=args.val_scenes,
+                               train_images=args.train_images, val_images=args.val_images,
+                               photo_pairs=args.photo_pairs, counts=SampleCounts(*args.samples_per_pair))
+    shards = build_cache(args.cache_dir, args.head, cache_config, quiet=args.quiet)
+    if args.build_only:
+        return 0
+    train_set, val_set = load_split(shards, "train"), load_split(shards, "val")
+    if len(val_set) > args.val_samples:
+        val_set = val_set.subset(np.sort(np.random.default_rng(0).permutation(len(val_set))[:args.val_samples]))
+    logger.info(f"{len(train_set)} training and {len(val_set)} validation samples")
+    config = TrainConfig(head=args.head, variant=args.variant, loss=args.loss, reference_target=args.reference_target,
+                         steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
+                         final_lr_fraction=args.final_lr_fraction, checkpoint_every=args.checkpoint_every,
+                         augment=not args.no_augment, bf16=args.bf16, seed=args.seed)
+    provenance = {"kind": "trained from scratch by xrefine-sfm train (no official weights used)",
+                  "data": {"cache": cache_config.todict(), "train_samples": len(train_set),
+                           "val_samples": len(val_set)}}
+    state = train(config, train_set, val_set, args.run_dir, resume=args.resume, quiet=args.quiet,
+                  time_limit_s=None if args.time_limit is None else 60 * args.time_limit,
+                  stop_after=args.stop_after, provenance=provenance)
+    logger.info(f"stopped at step {state.step}/{config.steps}; best validation score {state.best_score:.4f} "
+                f"at step {state.best_step} ({args.run_dir / 'best.pt'})")
+    return 0
