@@ -158,16 +158,22 @@ def main(weights: Path, output: Path, num_images: int, width: int, presets: tupl
             target, valid = truth_of_members(gt, names, tracks, contents.keypoints)
             variants = {"before": member_xy(tracks, contents.keypoints)}
             variants["opencv LK"] = lucas_kanade(scene_dir, tracks, names, contents.keypoints)
-            runs = [(m, 1600) for m in REFERENCE_MODES] + [(DEFAULT_REFERENCE_MODE, max(64, width // 2))]
-            for mode, max_edge in runs:
-                out = output / f"{preset}_{start}_{mode}_{max_edge}.db"
-                out.unlink(missing_ok=True)
-                refine_database(start_db, scene_dir / "images", out,
-                                RefineOptions(reference_mode=mode, max_edge=max_edge, quiet=True), model)
+            # (mode, max edge, passes): a second pass re-cuts the member patches at the refined positions.
+            runs = ([(m, 1600, 1) for m in REFERENCE_MODES] + [(DEFAULT_REFERENCE_MODE, max(64, width // 2), 1),
+                                                                (DEFAULT_REFERENCE_MODE, 1600, 2)])
+            for mode, max_edge, passes in runs:
+                source = start_db
+                for p in range(passes):
+                    out = output / f"{preset}_{start}_{mode}_{max_edge}_pass{p + 1}.db"
+                    out.unlink(missing_ok=True)
+                    refine_database(source, scene_dir / "images", out,
+                                    RefineOptions(reference_mode=mode, max_edge=max_edge, quiet=True), model)
+                    source = out
                 refined = read_copy(out, scratch).keypoints
                 # The truth follows the reference as the refined database holds it (snap moves it).
                 mode_target, mode_valid = truth_of_members(gt, names, tracks, refined)
                 label = mode if max_edge >= width else f"{mode} @ max-edge {max_edge}"
+                label += f", {passes} passes" if passes > 1 else ""
                 err = np.linalg.norm(member_xy(tracks, refined) - mode_target, axis=1)[mode_valid & valid]
                 rows.append({"preset": preset, "start": start, "method": label, **stats(err)})
             for label, xy in variants.items():
