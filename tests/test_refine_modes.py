@@ -141,3 +141,19 @@ def test_max_shift_bounds_every_move(sift_scene, small_aos, tmp_path, read_db):
     report = refine_database(sift_scene.database, sift_scene.image_dir, tmp_path / "bounded.db",
                              RefineOptions(max_shift=0.5, quiet=True), small_aos)
     assert report.keypoints_gated > 0 and report.shift_px_max <= 0.5 + 1e-5
+
+
+def test_two_passes_equal_refining_the_refined_database_again(grid_scene, small_aos, tmp_path, read_db):
+    """``passes=2`` is the engine run twice: the same tracks, member patches re-cut at the refined positions."""
+    once = tmp_path / "once.db"
+    refine_database(grid_scene.database, grid_scene.image_dir, once, RefineOptions(quiet=True), small_aos)
+    again = tmp_path / "again.db"
+    refine_database(once, grid_scene.image_dir, again, RefineOptions(quiet=True), small_aos)
+    twice = tmp_path / "twice.db"
+    report = refine_database(grid_scene.database, grid_scene.image_dir, twice,
+                             RefineOptions(passes=2, quiet=True), small_aos)
+    a, b = read_db(again).keypoints, read_db(twice).keypoints
+    assert all(np.array_equal(a[i], b[i]) for i in a)
+    old = grid_scene.keypoints
+    moved = sum(int(np.any(b[i][:, :2] != old[i][:, :2], axis=1).sum()) for i in old)
+    assert report.keypoints_refined == moved > 0

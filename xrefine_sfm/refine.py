@@ -62,6 +62,7 @@ class RefineOptions:
     reference_mode: str = DEFAULT_REFERENCE_MODE  # see REFERENCE_MODES
     min_confidence: float = 0.0  # members the network is less sure about keep their position
     max_shift: float | None = None  # members that would move farther (working-resolution px) keep their position
+    passes: int = 1  # refinement passes; each later one re-cuts member patches at the refined positions
     matches: str = "verified"  # see database.MATCH_SOURCES
     min_track_length: int = 2
     skip_missing: bool = False  # refine the other images when some are missing on disk
@@ -81,6 +82,8 @@ class RefineOptions:
                                f"{', '.join(REFERENCE_MODES)}")
         if not 0.0 <= self.min_confidence <= 1.0:
             raise XRefineError(f"--min-confidence {self.min_confidence}: must be between 0 and 1")
+        if not 1 <= self.passes <= 5:
+            raise XRefineError(f"--passes {self.passes}: use 1 to 5")
         if self.max_shift is not None and self.max_shift <= 0:
             raise XRefineError(f"--max-shift {self.max_shift}: must be positive")
         if self.reference not in REFERENCE_STRATEGIES:
@@ -200,8 +203,15 @@ def refine_database(database: str | Path, image_path: str | Path, output: str | 
         if options.dry_run:
             report.keypoints_unchanged = report.keypoints_total
             return report
-        moved, new_xy, confidence, gated = _refine(tracks, contents, images, image_path, scales, model, options,
-                                                   report)
+        current = contents
+        for _ in range(options.passes):  # a later pass re-cuts the member patches at the refined positions
+            moved, new_xy, confidence, gated = _refine(tracks, current, images, image_path, scales, model, options,
+                                                       report)
+            refined, _ = _updated_keypoints(tracks, current, moved, new_xy)
+            current = replace(current, keypoints={**current.keypoints, **refined})
+        if options.passes > 1:  # what moved and where to, against the database's keypoints
+            moved = _changed_nodes(tracks, contents, current)
+            new_xy = _node_xy(tracks, current, moved)
         report.keypoints_refined = len(moved)
         report.keypoints_gated = gated
         report.references_moved = int(tracks.is_reference[moved].sum())
@@ -215,6 +225,16 @@ def refine_database(database: str | Path, image_path: str | Path, output: str | 
             update.commit()
         report.backup = str(update.backup_path) if update.backup_path else None
     return report
+
+
+def _node_xy(tracks: Tracks, contents: DatabaseContents, nodes: np.ndarray) -> np.ndarray:
+    return np.array([contents.keypoints[i][k, :2] for i, k in
+                     zip(tracks.image_id[nodes].tolist(), tracks.keypoint[nodes].tolist())], np.float64).reshape(-1, 2)
+
+
+def _changed_nodes(tracks: Tracks, before: DatabaseContents, after: DatabaseContents) -> np.ndarray:
+    nodes = np.arange(len(tracks))
+    return nodes[np.any(_node_xy(tracks, before, nodes) != _node_xy(tracks, after, nodes), axis=1)]
 
 
 def _build_tracks(contents: DatabaseContents, images: dict[int, ImageInfo], skipped: set[int],
