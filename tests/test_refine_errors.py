@@ -148,7 +148,9 @@ def test_unreadable_or_wrong_size_images(capsys, grid_db, tmp_path, weights, how
     assert f"{images / 'view_03.png'}: {expected}" in message
 
 
-def test_weights_missing_or_unknown(capsys, grid_db, tmp_path):
+def test_weights_missing_or_unknown(capsys, grid_db, tmp_path, monkeypatch):
+    import xrefine_sfm.weights as weights_module
+    monkeypatch.setattr(weights_module, "SHIPPED_DIR", tmp_path / "no_weights_shipped")
     message = refine_error(capsys, grid_db.database, grid_db.image_dir)
     assert "no weights given" in message and "_adjust_only_second_keypoint.pth" in message
     unknown = tmp_path / "nope.pth"

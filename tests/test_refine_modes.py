@@ -157,3 +157,14 @@ def test_two_passes_equal_refining_the_refined_database_again(grid_scene, small_
     old = grid_scene.keypoints
     moved = sum(int(np.any(b[i][:, :2] != old[i][:, :2], axis=1).sum()) for i in old)
     assert report.keypoints_refined == moved > 0
+
+
+def test_shipped_default_weights_refine_without_weights_option(grid_scene, tmp_path, read_db):
+    """No --weights: the shipped second-only model refines pixel-quantised keypoints towards the truth."""
+    out = tmp_path / "default.db"
+    report = refine_database(grid_scene.database, grid_scene.image_dir, out, RefineOptions(quiet=True))
+    assert report.weights.endswith("xrefine_small_second.pt")
+    tracks = scene_tracks(grid_scene, tmp_path)
+    before = np.median(track_errors(grid_scene, tracks, grid_scene.keypoints))
+    after = np.median(track_errors(grid_scene, tracks, read_db(out).keypoints))
+    assert after < 0.5 * before

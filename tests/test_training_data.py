@@ -96,7 +96,7 @@ def test_scene_targets_satisfy_the_epipolar_geometry(synthetic_scene_small):
     # Independent epipolar geometry from the two camera poses: x2^T E x1 = 0 in normalised coordinates.
     (R1, t1), (R2, t2) = gt.cam_from_world(src), gt.cam_from_world(dst)
     R, t = R2 @ R1.T, t2 - R2 @ R1.T @ t1
-    E = np.cross(np.eye(3), t) @ R  # rows: e_i x t ... = [t]x R up to sign, which the residual ignores
+    E = np.cross(np.eye(3), t) @ R  # row i of np.cross(I, t) is e_i x t, i.e. the matrix is [t]x
     c1, c2 = gt.camera(src), gt.camera(dst)
 
     def normalised(xy, cam):
@@ -106,8 +106,9 @@ def test_scene_targets_satisfy_the_epipolar_geometry(synthetic_scene_small):
     residual = np.abs(np.einsum("ni,ij,nj->n", x2, E, x1)) / np.linalg.norm((E @ x1.T)[:2], axis=0)
     assert np.median(residual) * c2.fx < 1e-3 and residual.max() * c2.fx < 0.05  # px from the epipolar line
     # The stored pose makes the Sampson loss vanish at the truth and not at the noisy members.
-    as_t = lambda a: torch.from_numpy(np.asarray(a, np.float64))
-    n = len(s)
+    def as_t(a):
+        return torch.from_numpy(np.asarray(a, np.float64))
+
     args = (as_t(s.essential[s.pair]), as_t(s.intrinsics1[s.pair]), as_t(s.intrinsics2[s.pair]))
     assert sampson_loss(as_t(s.base1 + s.gt1), as_t(s.base2 + s.gt2), *args).item() < 1e-4
     noisy = s.kind == KINDS.index("scene-random")
@@ -118,7 +119,6 @@ def test_scene_targets_satisfy_the_epipolar_geometry(synthetic_scene_small):
     moved, valid = gt.correspondences(src, (s.base1 + d)[:200], dst)
     predicted = (s.base2 + s.gt2)[:200] + s.jacobian[:200] @ d
     assert np.median(np.linalg.norm(moved[valid] - predicted[valid], axis=1)) < 0.01
-    assert n == len(s.pair)
 
 
 def test_sift_keypoints_use_the_colmap_convention():

@@ -135,3 +135,17 @@ def test_bf16_objective_matches_float32(tiny_set):
     fp32 = objective(model, batch, TrainConfig(head="two-view"))
     bf16 = objective(model, batch, TrainConfig(head="two-view", bf16=True))
     assert bf16.dtype == torch.float32 and abs(bf16.item() - fp32.item()) < 0.02 * fp32.item()
+
+
+def test_sampson_training_runs_on_posed_scene_samples(synthetic_scene_small, tmp_path):
+    from xrefine_sfm.synthetic import SceneGroundTruth
+    from xrefine_sfm.training.scenes import overlapping_pairs, scene_view_pair
+
+    gt = SceneGroundTruth.load(synthetic_scene_small)
+    src, dst, _ = overlapping_pairs(gt)[0]
+    samples = build_samples(scene_view_pair(gt, src, dst, {}, {}), "two-view", np.random.default_rng(0),
+                            SampleCounts(random=200, sift=100, detected=100))
+    config = TrainConfig(head="two-view", loss="sampson", steps=4, batch_size=64, checkpoint_every=2)
+    state = train(config, samples, samples, tmp_path, quiet=True)
+    losses = [row["train_loss"] for row in state.history[1:]]
+    assert len(losses) == 2 and all(0.0 < v <= 1.0 for v in losses)  # truncated per match at 1

@@ -89,3 +89,15 @@ def test_checkpoint_with_code_is_refused(tmp_path):
     torch.save({"model": {}, "hook": XRefineError("x")}, path)
     with pytest.raises(XRefineError, match="evil.pth"):
         load_weights(path)
+
+
+def test_shipped_weights_load_and_stay_small():
+    from xrefine_sfm.weights import shipped_weights
+    shipped = shipped_weights()
+    assert set(shipped) >= {"xrefine_small_second", "xrefine_small_twoview"}
+    for name, head in (("xrefine_small_second", "second"), ("xrefine_small_twoview", "two-view")):
+        model = load_weights(name)
+        assert (model.variant, model.head) == ("small", head)
+        assert shipped[name].stat().st_size < 2_000_000
+        meta = json.loads(shipped[name].with_suffix(".json").read_text())
+        assert meta["provenance"]["kind"].startswith("trained from scratch")

@@ -15,6 +15,7 @@ from . import logger
 from .eth3d.cli import main as run_benchmark
 from .eth3d.runner import RunConfig
 from .synthetic import generate_scene
+from .refine import DEFAULT_WEIGHTS
 from .weights import shipped_weights
 
 SCENE = {"preset": "indoor", "num_images": 12, "width": 1200, "seed": 0}
@@ -30,9 +31,8 @@ def demo_weights(weights: str | None) -> str | None:
     """The weights given, else the shipped default, else the official checkpoint in XREFINE_REFERENCE_DIR."""
     if weights:
         return weights
-    shipped = shipped_weights()
-    if shipped:
-        return "xrefine_small_second" if "xrefine_small_second" in shipped else next(iter(shipped))
+    if DEFAULT_WEIGHTS in shipped_weights():
+        return DEFAULT_WEIGHTS
     reference = os.environ.get("XREFINE_REFERENCE_DIR")
     if reference and (Path(reference) / "weights" / OFFICIAL_SECOND_ONLY).is_file():
         return str(Path(reference) / "weights" / OFFICIAL_SECOND_ONLY)

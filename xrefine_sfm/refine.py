@@ -35,6 +35,7 @@ from .tracks import REFERENCE_STRATEGIES, Tracks, edges_from_pairs
 from .weights import load_weights, shipped_weights
 
 DEFAULT_MAX_EDGE = 1600
+DEFAULT_WEIGHTS = "xrefine_small_second"  # shipped in xrefine_sfm/weights/ (see its MODEL_CARD.md)
 # How a track's reference and the network's offsets become keypoints (see place_members).
 REFERENCE_MODES = {
     "resample": "the reference patch is cut by bilinear sampling centred exactly on the sub-pixel reference, "
@@ -135,16 +136,16 @@ def reference_patches_resampled(pixels: np.ndarray, xy: np.ndarray) -> np.ndarra
 
 
 def load_model(options: RefineOptions) -> XRefineNet:
-    """The network of ``options.weights``; without weights, the only shipped ones (if exactly one ships)."""
+    """The network of ``options.weights``; without weights, the shipped second-only default."""
     spec = options.weights
     if spec is None:
         shipped = shipped_weights()
-        if len(shipped) != 1:
+        if DEFAULT_WEIGHTS not in shipped:
             names = f"shipped: {', '.join(shipped)}" if shipped else "no weights ship with this version"
             raise XRefineError("no weights given: pass --weights with the path of an official "
                                "*_adjust_only_second_keypoint.pth checkpoint or of weights in our .pt format "
                                f"({names})")
-        spec = next(iter(shipped))
+        spec = DEFAULT_WEIGHTS
     model = load_weights(spec, options.head)
     if model.head != "second":
         logger.warning("%s has the two-view head; refining towards a fixed reference is what the second-only "
