@@ -81,7 +81,7 @@ def plot(rows: list[dict], path: Path) -> None:
     for ax, title in zip(axes, ("accuracy", "completeness")):
         ax.set_xlabel("tolerance [cm]")
         ax.set_ylabel(f"{title} [%]")
-        ax.set_title(f"ETH3D triangulation: {title} (mean over scenes)")
+        ax.set_title(f"ETH3D triangulation: {title}\n(mean over scenes)", fontsize=10)
         ax.grid(alpha=0.3)
         ax.legend()
     fig.tight_layout()
