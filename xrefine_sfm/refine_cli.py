@@ -21,15 +21,11 @@ from .refine_model import main as refine_model
 from .tracks import REFERENCE_STRATEGIES
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--database", type=Path, required=True,
-                        help="COLMAP database (refined in place, with a NAME.bak backup, unless --output is given)")
-    parser.add_argument("--image-path", type=Path, required=True, help="folder of the database's images")
-    parser.add_argument("--output", type=Path,
-                        help="write the refined database here; the input is then only read")
+def add_refinement_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of how keypoints are refined, shared by `refine` and `refine-hloc`."""
     parser.add_argument("--weights",
-                        help="shipped weights name, or the path of an official *_adjust_only_second_keypoint.pth "
-                             "checkpoint or of weights in our .pt format")
+                        help="shipped weights name (default: xrefine_small_second), or the path of an official "
+                             "*_adjust_only_second_keypoint.pth checkpoint or of weights in our .pt format")
     parser.add_argument("--head", choices=HEADS,
                         help="override the head the weights imply (second = refine towards a fixed reference)")
     parser.add_argument("--max-edge", type=int, default=DEFAULT_MAX_EDGE,
@@ -41,8 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="how members are aligned with the reference: " + "; ".join(
                             f"{k}: {v}" for k, v in REFERENCE_MODES.items()))
     parser.add_argument("--min-confidence", type=float, default=0.0,
-                        help="keep a member where it was when the network's confidence (1 - normalised entropy "
-                             "of its score map, 0..1) is below this")
+                        help="keep a member where it was when the network's confidence (how peaked its score "
+                             "map is: 0 flat .. 1 as sharp as it can be) is below this")
     parser.add_argument("--max-shift", type=float, default=None,
                         help="keep a member where it was when it would move farther than this many pixels "
                              "(at the working resolution)")
@@ -50,9 +46,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="refinement passes: a second pass re-cuts the member patches at the refined "
                              "positions (measured: median error -0.01 to -0.03 px, 90th percentile -0.03 to "
                              "-0.05 px, for twice the time)")
-    parser.add_argument("--matches", choices=MATCH_SOURCES, default="verified",
-                        help="which correspondences form tracks: " + "; ".join(
-                            f"{k}: {v}" for k, v in MATCH_SOURCES.items()))
     parser.add_argument("--min-track-length", type=int, default=2, help="tracks with fewer keypoints are left alone")
     parser.add_argument("--batch-size", type=int,
                         help=f"keypoints per network call; unset: {DEFAULT_BATCH_SIZE_CPU} on CPU, "
@@ -62,9 +55,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, help="torch CPU threads; unset: torch's choice")
     parser.add_argument("--report", type=Path, help="write the run's statistics to this JSON file")
     parser.add_argument("--quiet", action="store_true", help="only warnings and the final summary")
+    parser.add_argument("--skip-missing", action="store_true",
+                        help="refine the other images when some are missing under --image-path (their keypoints "
+                             "stay unchanged)")
+
+
+def options_from_args(args: argparse.Namespace, **fields) -> RefineOptions:
+    """RefineOptions from the shared options (``add_refinement_arguments``) plus command-specific ``fields``."""
+    return RefineOptions(
+        weights=args.weights, head=args.head, max_edge=args.max_edge, reference=args.reference,
+        reference_mode=args.reference_mode, min_confidence=args.min_confidence, max_shift=args.max_shift,
+        passes=args.passes, min_track_length=args.min_track_length, skip_missing=args.skip_missing,
+        quiet=args.quiet,
+        inference=InferenceOptions(batch_size=args.batch_size, device=args.device, threads=args.threads), **fields)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--database", type=Path, required=True,
+                        help="COLMAP database (refined in place, with a NAME.bak backup, unless --output is given)")
+    parser.add_argument("--image-path", type=Path, required=True, help="folder of the database's images")
+    parser.add_argument("--output", type=Path,
+                        help="write the refined database here; the input is then only read")
+    parser.add_argument("--matches", choices=MATCH_SOURCES, default="verified",
+                        help="which correspondences form tracks: " + "; ".join(
+                            f"{k}: {v}" for k, v in MATCH_SOURCES.items()))
     parser.add_argument("--dry-run", action="store_true",
                         help="build the tracks and print their statistics; refine and write nothing")
     parser.add_argument("--no-backup", action="store_true", help="do not keep NAME.bak when refining in place")
+    add_refinement_arguments(parser)
     model = parser.add_argument_group("tracks from a reconstruction")
     model.add_argument("--tracks-from", type=Path,
                        help="COLMAP model made from this database (its 2D points are the database's keypoints): "
@@ -79,20 +97,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                             "poses fixed)")
     model.add_argument("--refine-poses", action="store_true",
                        help="let --bundle-adjust refine the camera poses too (gauge: two cameras' poses)")
-    parser.add_argument("--skip-missing", action="store_true",
-                        help="refine the other images when some are missing under --image-path (their keypoints "
-                             "stay unchanged)")
 
 
 def run(args: argparse.Namespace) -> int:
-    options = RefineOptions(
-        weights=args.weights, head=args.head, max_edge=args.max_edge, reference=args.reference,
-        reference_mode=args.reference_mode, min_confidence=args.min_confidence, max_shift=args.max_shift,
-        passes=args.passes,
-        matches=args.matches, min_track_length=args.min_track_length, skip_missing=args.skip_missing,
-        tracks_from=args.tracks_from,
-        dry_run=args.dry_run, backup=not args.no_backup, quiet=args.quiet,
-        inference=InferenceOptions(batch_size=args.batch_size, device=args.device, threads=args.threads))
+    options = options_from_args(args, matches=args.matches, tracks_from=args.tracks_from, dry_run=args.dry_run,
+                                backup=not args.no_backup)
     check_model_options(args.tracks_from, args.output_model, args.retriangulate, args.bundle_adjust,
                         args.refine_poses)
     update = None

@@ -24,14 +24,10 @@ import pycolmap
 from . import XRefineError, logger, refine_cli
 from .database import create_database, read_database
 from .hloc_io import import_into_database, image_size, open_h5, read_hloc, to_hloc
-from .inference import InferenceOptions
-from .refine import RefineOptions, refine_database
+from .refine import refine_database
 from .report import RefinementReport
 
 # refine's options that mean the same here (the others name a database or its match tables)
-SHARED_OPTIONS = ("weights", "head", "max_edge", "reference", "reference_mode", "min_confidence", "max_shift",
-                  "min_track_length", "batch_size", "device", "threads", "report", "quiet", "skip_missing")
-
 
 def build_database(features: Path, matches: Path, pairs: Path, image_dir: Path, database: Path,
                    min_match_score: float | None = None) -> dict[str, int]:
@@ -121,20 +117,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="new features file: a copy of --features with the refined keypoints")
     parser.add_argument("--min-match-score", type=float, default=None,
                         help="ignore matches whose matching_scores0 is below this; unset: use all")
-    # refine's own definitions and help texts, for the options that apply here
-    shared = argparse.ArgumentParser(add_help=False)
-    refine_cli.add_arguments(shared)
-    for action in shared._actions:
-        if action.dest in SHARED_OPTIONS:
-            parser._add_action(action)
+    refine_cli.add_refinement_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
-    options = RefineOptions(
-        weights=args.weights, head=args.head, max_edge=args.max_edge, reference=args.reference,
-        reference_mode=args.reference_mode, min_confidence=args.min_confidence, max_shift=args.max_shift,
-        min_track_length=args.min_track_length, skip_missing=args.skip_missing, quiet=args.quiet,
-        inference=InferenceOptions(batch_size=args.batch_size, device=args.device, threads=args.threads))
+    options = refine_cli.options_from_args(args)
     report = refine_hloc_features(args.features, args.matches, args.pairs, args.image_path, args.output,
                                   args.min_match_score, options=options)
     if args.report:
