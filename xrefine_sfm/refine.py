@@ -208,8 +208,9 @@ def refine_database(database: str | Path, image_path: str | Path, output: str | 
         for _ in range(options.passes):  # a later pass re-cuts the member patches at the refined positions
             moved, new_xy, confidence, gated = _refine(tracks, current, images, image_path, scales, model, options,
                                                        report)
-            refined, _ = _updated_keypoints(tracks, current, moved, new_xy)
-            current = replace(current, keypoints={**current.keypoints, **refined})
+            if options.passes > 1:  # one pass writes its result directly below
+                refined, _ = _updated_keypoints(tracks, current, moved, new_xy)
+                current = replace(current, keypoints={**current.keypoints, **refined})
         if options.passes > 1:  # what moved and where to, against the database's keypoints
             moved = _changed_nodes(tracks, contents, current)
             new_xy = _node_xy(tracks, current, moved)
@@ -229,8 +230,14 @@ def refine_database(database: str | Path, image_path: str | Path, output: str | 
 
 
 def _node_xy(tracks: Tracks, contents: DatabaseContents, nodes: np.ndarray) -> np.ndarray:
-    return np.array([contents.keypoints[i][k, :2] for i, k in
-                     zip(tracks.image_id[nodes].tolist(), tracks.keypoint[nodes].tolist())], np.float64).reshape(-1, 2)
+    """[len(nodes), 2] float64 x, y of the given nodes, gathered image by image."""
+    xy = np.empty((len(nodes), 2))
+    ids = tracks.image_id[nodes]
+    order = np.argsort(ids, kind="stable")
+    unique, starts = np.unique(ids[order], return_index=True)
+    for image_id, rows in zip(unique.tolist(), np.split(order, starts[1:])):
+        xy[rows] = contents.keypoints[image_id][tracks.keypoint[nodes[rows]], :2]
+    return xy
 
 
 def _changed_nodes(tracks: Tracks, before: DatabaseContents, after: DatabaseContents) -> np.ndarray:
@@ -326,10 +333,7 @@ def _refine(tracks: Tracks, contents: DatabaseContents, images: dict[int, ImageI
     are all decoded. Returns the moved nodes, their new positions [K, 2] (full resolution), the confidence of
     every member and how many members the confidence/shift gates kept in place."""
     by_image = _nodes_by_image(tracks)
-    xy = np.empty((len(tracks), 2))
-    for image_id, nodes in by_image:
-        xy[nodes] = contents.keypoints[image_id][tracks.keypoint[nodes], :2]
-    xy_work = xy * scales
+    xy_work = _node_xy(tracks, contents, np.arange(len(tracks))) * scales
     image_size = _per_node(tracks, images, lambda im: (im.width, im.height))
     order, slot, ready_after = _processing_order(tracks, by_image)
     reference = tracks.reference_of_node()
