@@ -1,11 +1,11 @@
 """Accuracy benchmark: how close refined track members get to the truth, per reference mode.
 
-On held-out synthetic scenes (exact geometry), for SIFT keypoints, SIFT quantised to the pixel grid, and
-ground truth + N(0, 1 px): the distance of every non-reference keypoint to the true projection of its
+On held-out synthetic scenes (exact geometry), for SIFT keypoints, SIFT quantised to the pixel grid,
+ground truth + N(0, 1 px) (tracks from SIFT matches) and XFeat keypoints (tracks from XFeat matches): the distance of every non-reference keypoint to the true projection of its
 reference's surface point (the reference as the refined database holds it), before refinement, with the
 official recipe, with each of our modes, at two working resolutions, and with OpenCV's pyramidal
 Lucas-Kanade (towards the reference, same tracks) as a classical baseline. Then the ETH3D-protocol
-accuracy/completeness for raw keypoints, the official recipe and our default.
+accuracy/completeness for raw keypoints, the official recipe and our default, for SIFT and XFeat.
 
     python pipelines/bench_accuracy.py --weights ../shared/reference/weights/xrefine_small_general_adjust_only_second_keypoint.pth
 """
@@ -25,13 +25,16 @@ from xrefine_sfm.database import open_checked, read_database, snapshot
 from xrefine_sfm.eth3d.cli import main as run_eth3d
 from xrefine_sfm.eth3d.dataset import Scene
 from xrefine_sfm.eth3d.runner import RunConfig, build_matches_database
+from xrefine_sfm.features import DETECTORS
+from xrefine_sfm.inference import InferenceOptions
 from xrefine_sfm.refine import DEFAULT_REFERENCE_MODE, REFERENCE_MODES, RefineOptions, refine_database
 from xrefine_sfm.synthetic import SceneGroundTruth, generate_scene
 from xrefine_sfm.tracks import Tracks, edges_from_pairs
 from xrefine_sfm.weights import load_weights
 
 HELD_OUT = {"indoor": 9101, "outdoor": 9102}  # seeds used nowhere else
-STARTS = ("sift", "sift-quantised", "gt+N(0,1px)")
+# Where the member keypoints start -> the detector whose matches give the tracks.
+STARTS = {"sift": "sift", "sift-quantised": "sift", "gt+N(0,1px)": "sift", "xfeat": "xfeat"}
 
 
 def read_copy(db: Path, scratch: Path):
@@ -75,7 +78,7 @@ def member_xy(tracks: Tracks, keypoints: dict) -> np.ndarray:
 def write_start(db: Path, out: Path, start: str, gt: SceneGroundTruth, scratch: Path, rng) -> None:
     """A copy of the matches database whose member keypoints start as ``start`` says."""
     shutil.copyfile(db, out)
-    if start == "sift":
+    if start in DETECTORS:  # the detector's own keypoints
         return
     contents = read_copy(db, scratch)
     names = {im.image_id: im.name for im in contents.images}
@@ -146,10 +149,10 @@ def main(weights: Path, output: Path, num_images: int, width: int, presets: tupl
                            quiet=True, overwrite=True)
         gt = SceneGroundTruth.load(scene_dir)
         scene = Scene(scene_dir.name, scene_dir)
-        matches_db = output / f"{preset}_matches.db"
-        if not matches_db.exists():
-            build_matches_database(scene, "sift", matches_db, RunConfig(quiet=True))
-        for start in STARTS:
+        for start, detector in STARTS.items():
+            matches_db = output / f"{preset}_{detector}_matches.db"
+            if not matches_db.exists():
+                build_matches_database(scene, detector, matches_db, RunConfig(quiet=True))
             start_db = output / f"{preset}_{start}.db"
             write_start(matches_db, start_db, start, gt, scratch, rng)
             contents = read_copy(start_db, scratch)
@@ -158,22 +161,26 @@ def main(weights: Path, output: Path, num_images: int, width: int, presets: tupl
             target, valid = truth_of_members(gt, names, tracks, contents.keypoints)
             variants = {"before": member_xy(tracks, contents.keypoints)}
             variants["opencv LK"] = lucas_kanade(scene_dir, tracks, names, contents.keypoints)
-            # (mode, max edge, passes): a second pass re-cuts the member patches at the refined positions.
-            runs = ([(m, 1600, 1) for m in REFERENCE_MODES] + [(DEFAULT_REFERENCE_MODE, max(64, width // 2), 1),
-                                                                (DEFAULT_REFERENCE_MODE, 1600, 2)])
-            for mode, max_edge, passes in runs:
+            # (mode, max edge, passes, precision): a second pass re-cuts the member patches at the refined
+            # positions; the fp32 row shows what the default low-precision encoder (where the CPU has AMX) costs.
+            runs = ([(m, 1600, 1, "auto") for m in REFERENCE_MODES]
+                    + [(DEFAULT_REFERENCE_MODE, max(64, width // 2), 1, "auto"),
+                       (DEFAULT_REFERENCE_MODE, 1600, 2, "auto"), (DEFAULT_REFERENCE_MODE, 1600, 1, "fp32")])
+            for mode, max_edge, passes, precision in runs:
                 source = start_db
                 for p in range(passes):
-                    out = output / f"{preset}_{start}_{mode}_{max_edge}_pass{p + 1}.db"
+                    out = output / f"{preset}_{start}_{mode}_{max_edge}_{precision}_pass{p + 1}.db"
                     out.unlink(missing_ok=True)
-                    refine_database(source, scene_dir / "images", out,
-                                    RefineOptions(reference_mode=mode, max_edge=max_edge, quiet=True), model)
+                    options = RefineOptions(reference_mode=mode, max_edge=max_edge, quiet=True,
+                                            inference=InferenceOptions(precision=precision))
+                    refine_database(source, scene_dir / "images", out, options, model)
                     source = out
                 refined = read_copy(out, scratch).keypoints
                 # The truth follows the reference as the refined database holds it (snap moves it).
                 mode_target, mode_valid = truth_of_members(gt, names, tracks, refined)
                 label = mode if max_edge >= width else f"{mode} @ max-edge {max_edge}"
                 label += f", {passes} passes" if passes > 1 else ""
+                label += f", {precision} encoder" if precision != "auto" else ""
                 err = np.linalg.norm(member_xy(tracks, refined) - mode_target, axis=1)[mode_valid & valid]
                 rows.append({"preset": preset, "start": start, "method": label, **stats(err)})
             for label, xy in variants.items():
@@ -184,7 +191,8 @@ def main(weights: Path, output: Path, num_images: int, width: int, presets: tupl
                       f"mean {r['mean']:.3f}  p90 {r['p90']:.3f}  (n={r['n']})", flush=True)
     result = {"weights": str(weights), "rows": rows}
     if eth3d:
-        config = RunConfig(methods=("none", "xrefine-official", "xrefine"), weights=str(weights), quiet=True)
+        config = RunConfig(methods=("none", "xrefine-official", "xrefine"), features=("sift", "xfeat"),
+                           weights=str(weights), quiet=True)
         eth_rows, table = run_eth3d(output / "scenes", output / "eth3d", None, config)
         result["eth3d"] = eth_rows
         print(table)

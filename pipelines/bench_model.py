@@ -1,7 +1,8 @@
 """Benchmark: refined keypoints per second of the n-view path vs. the official pairwise design.
 
 For a track of length L (one reference + L-1 members), the n-view path encodes the reference once and reuses
-its attention keys/values; the baseline evaluates every (reference, member) pair as the official code does:
+its attention keys/values, once in fp32 (the algorithmic gain alone) and once at the engine's default precision
+(bf16 convolutions on CPUs with AMX, what ``refine`` runs); the baseline evaluates every (reference, member) pair as the official code does:
 both patches encoded, both attention directions through ``nn.MultiheadAttention``. Both run in the same
 process with the same threads on the same random patches, so the ratio is meaningful on a noisy machine.
 
@@ -60,14 +61,16 @@ def best_time(fn, repeats: int) -> float:
     return min(times)
 
 
-def measure(net: XRefineNet, track_length: int, members: int, batch_size: int, repeats: int) -> dict:
+def measure(net: XRefineNet, track_length: int, members: int, batch_size: int | None, repeats: int) -> dict:
     rng = np.random.default_rng(track_length)
     num_tracks = max(1, members // (track_length - 1))
     member_track = np.repeat(np.arange(num_tracks), track_length - 1)
     refs = rng.integers(0, 256, (num_tracks, 1, 11, 11), dtype=np.uint8)
     mems = rng.integers(0, 256, (len(member_track), 1, 11, 11), dtype=np.uint8)
-    options = InferenceOptions(batch_size=batch_size)
-    nview = best_time(lambda: refine_tracks(net, refs, mems, member_track, options), repeats)
+    exact, default = InferenceOptions(batch_size, precision="fp32"), InferenceOptions(batch_size)
+    batch_size = exact.resolved_batch_size(torch.device("cpu"), net)
+    nview_fp32 = best_time(lambda: refine_tracks(net, refs, mems, member_track, exact), repeats)
+    nview_default = best_time(lambda: refine_tracks(net, refs, mems, member_track, default), repeats)
 
     baseline = PairwiseBaseline(net).eval()
     ref_t = torch.from_numpy(refs).float() / 255
@@ -82,30 +85,38 @@ def measure(net: XRefineNet, track_length: int, members: int, batch_size: int, r
 
     pairwise = best_time(run_baseline, repeats)
     n = len(member_track)
-    return {"track_length": track_length, "refined": n, "nview_kps_per_s": n / nview,
-            "pairwise_kps_per_s": n / pairwise, "speedup": pairwise / nview}
+    return {"track_length": track_length, "refined": n, "batch_size": batch_size,
+            "nview_fp32_kps_per_s": n / nview_fp32, "nview_default_kps_per_s": n / nview_default,
+            "pairwise_kps_per_s": n / pairwise, "speedup_fp32": pairwise / nview_fp32,
+            "speedup_default": pairwise / nview_default}
 
 
-def main(weights: dict[str, Path | None], members: int, batch_size: int, repeats: int, threads: int | None,
-         output: Path | None) -> list[dict]:
+def main(weights: dict[str, Path | None], members: int, batch_size: int | None, repeats: int,
+         threads: int | None, output: Path | None) -> list[dict]:
     if threads:
         torch.set_num_threads(threads)
+    precision = InferenceOptions().resolved_precision(torch.device("cpu"))
+    print(f"default precision of the encoder on this CPU: {precision}; {torch.get_num_threads()} threads")
     rows = []
     for variant, path in weights.items():
         net = load_weights(path) if path else XRefineNet(variant, "second").eval()
         for length in TRACK_LENGTHS:
             row = {"variant": variant, **measure(net, length, members, batch_size, repeats)}
             rows.append(row)
-            print(f"{variant:6s} L={length:3d}  n-view {row['nview_kps_per_s']:9.0f} kp/s   "
-                  f"pairwise {row['pairwise_kps_per_s']:9.0f} kp/s   speed-up {row['speedup']:.2f}x", flush=True)
-    print("\n| variant | track length | n-view kp/s | pairwise (official design) kp/s | speed-up |")
-    print("|---|---|---|---|---|")
+            print(f"{variant:6s} L={length:3d}  n-view fp32 {row['nview_fp32_kps_per_s']:7.0f}  "
+                  f"n-view {precision} {row['nview_default_kps_per_s']:7.0f}  "
+                  f"pairwise {row['pairwise_kps_per_s']:7.0f} kp/s   speed-up {row['speedup_fp32']:.2f}x / "
+                  f"{row['speedup_default']:.2f}x", flush=True)
+    print(f"\n| variant | track length | n-view fp32 kp/s | n-view default ({precision} encoder) kp/s | "
+          "pairwise (official design, fp32) kp/s | speed-up fp32 | speed-up default |")
+    print("|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['variant']} | {r['track_length']} | {r['nview_kps_per_s']:.0f} | "
-              f"{r['pairwise_kps_per_s']:.0f} | {r['speedup']:.2f}x |")
+        print(f"| {r['variant']} | {r['track_length']} | {r['nview_fp32_kps_per_s']:.0f} | "
+              f"{r['nview_default_kps_per_s']:.0f} | {r['pairwise_kps_per_s']:.0f} | {r['speedup_fp32']:.2f}x | "
+              f"{r['speedup_default']:.2f}x |")
     if output:
         output.write_text(json.dumps({"threads": torch.get_num_threads(), "members": members,
-                                      "batch_size": batch_size, "rows": rows}, indent=2))
+                                      "default_precision": precision, "rows": rows}, indent=2))
         print(f"wrote {output}")
     return rows
 
@@ -116,8 +127,9 @@ if __name__ == "__main__":
                         help="folder with the official *_adjust_only_second_keypoint.pth files "
                              "(default: random weights, which time the same)")
     parser.add_argument("--members", type=int, default=16384, help="refined keypoints per measurement")
-    parser.add_argument("--batch-size", type=int, default=1024,
-                        help="members per forward pass, the same for both paths")
+    parser.add_argument("--batch-size", type=int, default=None,
+                        help="members per forward pass, the same for both paths (default: the engine's CPU "
+                             "default for the variant)")
     parser.add_argument("--repeats", type=int, default=5, help="timed repeats (the best is kept)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     parser.add_argument("--output", type=Path, default=Path("bench_model.json"), help="JSON result file")

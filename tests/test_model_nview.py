@@ -50,9 +50,23 @@ def test_nview_equals_pairwise_random_weights(variant, batch_size):
 def test_nview_equals_pairwise_official(official_weights, key):
     model = load_weights(official_weights[key])
     refs, members, member_track = random_tracks(2, num_tracks=64, max_len=17)
-    deltas, _ = refine_tracks(model, refs, members, member_track, InferenceOptions(batch_size=100))
+    options = InferenceOptions(batch_size=100, precision="fp32")
+    deltas, _ = refine_tracks(model, refs, members, member_track, options)
     np.testing.assert_allclose(deltas, pairwise(model, refs, members, member_track), atol=1e-5)
     assert np.abs(deltas).max() > 0.1  # the model really moved keypoints
+
+
+@pytest.mark.parity
+@pytest.mark.parametrize("key", ["small_aos", "large_aos"])
+def test_bf16_encoder_stays_within_hundredths_of_a_pixel(official_weights, key):
+    """The low-precision path changes deltas by rounding only: median under 0.02 px, 99% under 0.1 px
+    (measured on real image patches: 0.007 / 0.045 px small, 0.003 / 0.015 px large)."""
+    model = load_weights(official_weights[key])
+    refs, members, member_track = random_tracks(3, num_tracks=64, max_len=17)
+    exact, _ = refine_tracks(model, refs, members, member_track, InferenceOptions(precision="fp32"))
+    low, _ = refine_tracks(model, refs, members, member_track, InferenceOptions(precision="bf16"))
+    change = np.linalg.norm(low - exact, axis=1)
+    assert 0 < np.median(change) < 0.02 and np.quantile(change, 0.99) < 0.1
 
 
 def test_confidence_spans_flat_to_sharpest_attainable_score_map():

@@ -17,20 +17,33 @@ import torch
 from .model import XRefineNet
 from .patches import extract_patches, patch_base, patches_to_tensor
 
-# Member keypoints per forward pass. About a thousand 11x11 patches keep the activations in the CPU caches
-# (measured: 8192 at once is ~2x slower per patch on a 2-core Xeon); a GPU wants far larger batches.
-DEFAULT_BATCH_SIZE_CPU = 1024
+# Member keypoints per forward pass. On CPU the activations should stay in the caches: about 9k tokens
+# (measured on a 2-core Xeon: small, 9 tokens a patch, is fastest at 1024 patches; large, 25 tokens, at 256-512;
+# four times as many is ~1.5x slower per patch). A GPU wants far larger batches.
+CPU_TOKENS_PER_BATCH = 9216
 DEFAULT_BATCH_SIZE_CUDA = 32768
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+_LOW_PRECISION = {"bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+def cpu_has_native_bf16() -> bool:
+    """Whether oneDNN runs bf16 convolutions in hardware (AMX tiles): there they are ~4.5x faster than fp32;
+    elsewhere bf16 is emulated and slower, so ``auto`` keeps fp32."""
+    probe = getattr(torch.cpu, "_is_amx_tile_supported", None)  # torch >= 2.3
+    return bool(probe and probe())
 
 
 @dataclass
 class InferenceOptions:
-    """How to run the network; the numbers never change the result beyond float rounding."""
+    """How to run the network; batch size, device and threads never change the result beyond float rounding,
+    a low ``precision`` changes it by about a hundredth of a pixel."""
 
     batch_size: int | None = None  # member keypoints per forward pass; None: a good size for the device
     device: str = "cpu"  # "cpu", "cuda" or "auto" (cuda when available)
     threads: int | None = None  # torch intra-op threads on CPU; None keeps torch's default
-    half: bool = False  # fp16 inference on CUDA; ignored on CPU, where fp32 is faster
+    # Precision of the encoder's convolutions (attention and soft-argmax always run in fp32). "auto": bf16 on
+    # CPUs with AMX, else fp32. Only "fp32" reproduces the official model to float rounding.
+    precision: str = "auto"
 
     def resolve_device(self) -> torch.device:
         if self.device == "auto":
@@ -40,18 +53,34 @@ class InferenceOptions:
         return torch.device(self.device)
 
 
-    def resolved_batch_size(self, device: torch.device) -> int:
+    def resolved_precision(self, device: torch.device) -> str:
+        """``precision`` with ``auto`` decided for this device: "fp32", "bf16" or "fp16"."""
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"unknown precision {self.precision!r}; choose from {', '.join(PRECISIONS)}")
+        if self.precision == "auto":
+            return "bf16" if device.type == "cpu" and cpu_has_native_bf16() else "fp32"
+        if self.precision == "fp16" and device.type != "cuda":
+            raise ValueError("precision fp16 needs --device cuda; on CPU use bf16 (AMX) or fp32")
+        return self.precision
+
+    def compute_dtype(self, device: torch.device) -> torch.dtype | None:
+        """The encoder's low-precision dtype, or None for full precision."""
+        return _LOW_PRECISION.get(self.resolved_precision(device))
+
+    def resolved_batch_size(self, device: torch.device, model: XRefineNet) -> int:
         if self.batch_size:
             return self.batch_size
-        return DEFAULT_BATCH_SIZE_CUDA if device.type == "cuda" else DEFAULT_BATCH_SIZE_CPU
+        if device.type == "cuda":
+            return DEFAULT_BATCH_SIZE_CUDA
+        return max(1, CPU_TOKENS_PER_BATCH // model.config.score_size ** 2)
 
 
 def prepare(model: XRefineNet, options: InferenceOptions) -> tuple[XRefineNet, torch.device, torch.dtype]:
     device = options.resolve_device()
     if options.threads:
         torch.set_num_threads(options.threads)
-    dtype = torch.float16 if (options.half and device.type == "cuda") else next(model.parameters()).dtype
-    return model.to(device=device, dtype=dtype).eval(), device, dtype
+    dtype = next(model.parameters()).dtype
+    return model.to(device=device).eval(), device, dtype
 
 
 @torch.inference_mode()
@@ -66,7 +95,8 @@ def refine_tracks(model: XRefineNet, reference_patches: np.ndarray, member_patch
     """
     options = options or InferenceOptions()
     model, device, dtype = prepare(model, options)
-    batch_size = options.resolved_batch_size(device)
+    batch_size = options.resolved_batch_size(device, model)
+    compute_dtype = options.compute_dtype(device) if dtype == torch.float32 else None  # f64: exact work
     member_track = np.asarray(member_track, dtype=np.int64)
     num = len(member_track)
     deltas = np.empty((num, 2), np.float32)
@@ -77,7 +107,7 @@ def refine_tracks(model: XRefineNet, reference_patches: np.ndarray, member_patch
         out = model.refine_members(
             patches_to_tensor(reference_patches[tracks], dtype).to(device),
             patches_to_tensor(member_patches[start:stop], dtype).to(device),
-            torch.from_numpy(local.reshape(-1)).to(device))
+            torch.from_numpy(local.reshape(-1)).to(device), compute_dtype)
         deltas[start:stop] = out.delta.float().cpu().numpy()
         confidence[start:stop] = out.confidence.float().cpu().numpy()
     return deltas, confidence
@@ -105,7 +135,7 @@ def refine_pair(model: XRefineNet, image1: torch.Tensor, image2: torch.Tensor,
     kp1, kp2 = np.asarray(keypoints1), np.asarray(keypoints2)
     p1 = extract_patches(image1.to(dtype), kp1)
     p2 = extract_patches(image2.to(dtype), kp2)
-    batch_size = options.resolved_batch_size(device)
+    batch_size = options.resolved_batch_size(device, model)
     d1, d2 = [], []
     for start in range(0, len(kp1), batch_size):
         a, b = model(p1[start:start + batch_size].to(device), p2[start:start + batch_size].to(device))

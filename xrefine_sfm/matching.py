@@ -1,8 +1,9 @@
-"""Mutual nearest-neighbour matching with Lowe's ratio test, as the ETH3D protocol matches SIFT.
+"""Mutual nearest-neighbour matching with Lowe's ratio test (SIFT, as the ETH3D protocol matches it) or a
+minimum similarity (XFeat, as its own matcher does).
 
 Descriptors are L2-normalised, so the squared distance is 2 - 2 * cosine similarity. A match i -> j is
-kept when j is i's nearest neighbour and i is j's, and the nearest squared distance is at most
-``ratio**2`` times the second nearest.
+kept when j is i's nearest neighbour and i is j's, the nearest squared distance is at most ``ratio**2``
+times the second nearest (when ``ratio`` is given), and the similarity is at least ``min_similarity`` (when given).
 """
 
 from __future__ import annotations
@@ -16,8 +17,8 @@ RATIO_THRESHOLD = 0.8
 
 
 @torch.inference_mode()
-def match_mutual_nn(desc0: np.ndarray, desc1: np.ndarray, ratio: float | None = RATIO_THRESHOLD
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def match_mutual_nn(desc0: np.ndarray, desc1: np.ndarray, ratio: float | None = RATIO_THRESHOLD,
+                    min_similarity: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Matches [M, 2] (uint32 indices into desc0, desc1) and their similarity scores [M]."""
     if len(desc0) == 0 or len(desc1) == 0:
         return np.zeros((0, 2), np.uint32), np.zeros(0, np.float32)
@@ -30,6 +31,8 @@ def match_mutual_nn(desc0: np.ndarray, desc1: np.ndarray, ratio: float | None = 
     if k == 2:
         dist = (2 - 2 * top_sim).clamp_min(0)
         keep &= dist[:, 0] <= ratio ** 2 * dist[:, 1]
+    if min_similarity is not None:
+        keep &= top_sim[:, 0] >= min_similarity
     nn10 = sim.argmax(dim=0)
     keep &= nn10[nn01] == torch.arange(len(desc0))
     idx0 = torch.nonzero(keep).squeeze(1)

@@ -76,10 +76,11 @@ class Encoder(nn.Module):
         self.conv3 = nn.Conv2d(64, 64, 3, padding=0)
 
     def forward(self, gray: torch.Tensor) -> torch.Tensor:
-        x = F.relu(self.conv1a(gray))
-        x = F.relu(self.conv1b(x))
-        x = F.relu(self.conv2a(x))
-        x = F.relu(self.conv2b(x))
+        # In-place ReLUs: the same numbers without a second pass over fresh memory (~10% faster on CPU).
+        x = F.relu_(self.conv1a(gray))
+        x = F.relu_(self.conv1b(x))
+        x = F.relu_(self.conv2a(x))
+        x = F.relu_(self.conv2b(x))
         return self.conv3(x)
 
 
@@ -94,22 +95,24 @@ class PackedProjections(nn.Module):
         nn.init.xavier_uniform_(self.in_proj_weight)
 
 
+HEAD_DIM = FEATURE_DIM // NUM_HEADS
+
+
 def softmax_last(x: torch.Tensor) -> torch.Tensor:
-    """Softmax over the last axis, written out: on rows of 9 or 25 it is ~4x faster than torch's kernel on CPU."""
+    """Softmax over the last axis. On CPU, for the small model's rows of 9 the written-out form is ~15% faster
+    than torch's kernel end to end; for the large model's rows of 25 torch's kernel is ~10% faster."""
+    if x.shape[-1] > 16:
+        return torch.softmax(x, dim=-1)
     e = torch.exp(x - x.amax(dim=-1, keepdim=True))
     return e / e.sum(dim=-1, keepdim=True)
-
-
-def split_heads(x: torch.Tensor) -> torch.Tensor:
-    """[N, T, 64] -> [N, heads, T, 16]."""
-    n, t, _ = x.shape
-    return x.view(n, t, NUM_HEADS, FEATURE_DIM // NUM_HEADS).transpose(1, 2)
 
 
 class CrossAttentionBlock(nn.Module):
     """Att(Q, KV) = out_proj(softmax(q k^T / sqrt(16)) v) + Q, positional encodings on q and k only.
 
-    The same block serves both directions of a pair. There is no LayerNorm and no MLP.
+    The same block serves both directions of a pair. There is no LayerNorm and no MLP. The positional
+    encodings are folded into per-token biases, (x + p) W^T + b = x W^T + (p W^T + b), so that all the
+    projections of one side are a single matrix product.
     """
 
     def __init__(self, num_tokens: int):
@@ -118,26 +121,37 @@ class CrossAttentionBlock(nn.Module):
         self.learned_positional_encoding_kv = nn.Parameter(torch.zeros(1, num_tokens, FEATURE_DIM))
         self.multihead_attn = PackedProjections()
 
-    def query(self, x: torch.Tensor) -> torch.Tensor:
-        w, b = self.multihead_attn.in_proj_weight, self.multihead_attn.in_proj_bias
-        return split_heads(F.linear(x + self.learned_positional_encoding_query, w[:FEATURE_DIM], b[:FEATURE_DIM]))
-
-    def keys_values(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def token_bias(self) -> torch.Tensor:
+        """[T, 192]: the biases of q, k and v per token, positional encodings included."""
         w, b = self.multihead_attn.in_proj_weight, self.multihead_attn.in_proj_bias
         d = FEATURE_DIM
-        k = F.linear(x + self.learned_positional_encoding_kv, w[d:2 * d], b[d:2 * d])
-        v = F.linear(x, w[2 * d:], b[2 * d:])
-        return split_heads(k), split_heads(v)
+        q = self.learned_positional_encoding_query[0] @ w[:d].T
+        k = self.learned_positional_encoding_kv[0] @ w[d:2 * d].T
+        return torch.cat([q, k, torch.zeros_like(q)], dim=-1) + b
+
+    def project(self, x: torch.Tensor, parts: str = "qkv") -> torch.Tensor:
+        """Projections of tokens ``x`` [N, T, 64]: ``parts`` "q", "kv" or "qkv", stacked as [parts, N, h, T, 16]."""
+        first, count = {"q": (0, 1), "kv": (1, 2), "qkv": (0, 3)}[parts]
+        rows = slice(first * FEATURE_DIM, (first + count) * FEATURE_DIM)
+        y = torch.matmul(x, self.multihead_attn.in_proj_weight[rows].T) + self.token_bias()[:, rows]
+        n, t, _ = y.shape
+        return y.view(n, t, count, NUM_HEADS, HEAD_DIM).permute(2, 0, 3, 1, 4).contiguous()
 
     def attend(self, x: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """Attention output for raw queries ``x`` [N, T, 64] with projected q [N,h,T,16] and k/v [N,h,T,16]."""
-        scores = torch.matmul(q, k.transpose(-1, -2)) * (FEATURE_DIM // NUM_HEADS) ** -0.5
+        scores = torch.matmul(q, k.transpose(-1, -2)) * HEAD_DIM ** -0.5
         mixed = torch.matmul(softmax_last(scores), v)  # [N, h, T, 16]
         mixed = mixed.transpose(1, 2).reshape(x.shape)
         return self.multihead_attn.out_proj(mixed) + x
 
     def forward(self, queries: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
-        return self.attend(queries, self.query(queries), *self.keys_values(context))
+        return self.attend(queries, self.project(queries, "q")[0], *self.project(context, "kv"))
+
+    def exchange(self, tokens1: torch.Tensor, tokens2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Both directions at once (each side attends to the other's input): one projection per side."""
+        q1, k1, v1 = self.project(tokens1)
+        q2, k2, v2 = self.project(tokens2)
+        return self.attend(tokens1, q1, k2, v2), self.attend(tokens2, q2, k1, v1)
 
 
 class ScoreMapHead(nn.Module):
@@ -199,17 +213,29 @@ class XRefineNet(nn.Module):
         self.register_buffer("grid_xy", torch.stack([xs.flatten(), ys.flatten()], -1).float(), persistent=False)
 
     # --- building blocks -------------------------------------------------------------------------------
-    def encode(self, patches: torch.Tensor) -> torch.Tensor:
-        """[N, C, 11, 11] -> tokens [N, S*S, 64] (row-major: token = y * S + x)."""
+    def encode(self, patches: torch.Tensor, compute_dtype: torch.dtype | None = None) -> torch.Tensor:
+        """[N, C, 11, 11] -> tokens [N, S*S, 64] (row-major: token = y * S + x), in the dtype of ``patches``.
+
+        ``compute_dtype`` (bf16/fp16) runs only the convolutions at that precision: they are ~90% of the work
+        and tolerate it (measured: median 0.007 px change of the small model's deltas), while attention and
+        the soft-argmax stay in full precision, where rounding would move the result more.
+        """
         if not self.inputs_normalized:
             patches = patches / 255.0
-        features = self.encoder(to_gray(patches))
-        return features.flatten(2).transpose(1, 2)
+        gray = to_gray(patches)
+        if compute_dtype is None or compute_dtype == gray.dtype:
+            features = self.encoder(gray)
+        else:
+            with torch.autocast(gray.device.type, dtype=compute_dtype):
+                features = self.encoder(gray)
+            features = features.to(gray.dtype)
+        # The encoder's channels_last output is already laid out as [N, S, S, 64]: this is a free view.
+        return features.permute(0, 2, 3, 1).reshape(features.shape[0], -1, FEATURE_DIM)
 
     def score_tokens(self, tokens: torch.Tensor) -> RefinementOutput:
         """Score map -> soft-argmax -> delta in pixels from the patch centre."""
         s = self.config.score_size
-        feature_map = tokens.transpose(1, 2).reshape(tokens.shape[0], FEATURE_DIM, s, s)
+        feature_map = tokens.reshape(tokens.shape[0], s, s, FEATURE_DIM).permute(0, 3, 1, 2)  # channels_last view
         scores = self.score_map_head(feature_map).flatten(1)  # [N, S*S]
         exp = torch.exp(scores - scores.max(dim=-1, keepdim=True).values)
         weights = exp / (exp.sum(dim=-1, keepdim=True) + SOFTARGMAX_EPS)
@@ -220,7 +246,7 @@ class XRefineNet(nn.Module):
     def exchange(self, tokens1: torch.Tensor, tokens2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """All attention blocks, both directions updated simultaneously."""
         for block in self.cross_attn_patch_blocks:
-            tokens1, tokens2 = block(tokens1, tokens2), block(tokens2, tokens1)
+            tokens1, tokens2 = block.exchange(tokens1, tokens2)
         return tokens1, tokens2
 
     # --- pairwise (the official computation) -----------------------------------------------------------
@@ -239,7 +265,7 @@ class XRefineNet(nn.Module):
 
     # --- n-view path -----------------------------------------------------------------------------------
     def refine_members(self, reference_patches: torch.Tensor, member_patches: torch.Tensor,
-                       member_track: torch.Tensor) -> RefinementOutput:
+                       member_track: torch.Tensor, compute_dtype: torch.dtype | None = None) -> RefinementOutput:
         """Deltas of every track member towards its track's reference (the reference stays fixed).
 
         ``reference_patches`` [T, C, 11, 11] holds one patch per track, ``member_patches`` [M, C, 11, 11] the
@@ -247,21 +273,22 @@ class XRefineNet(nn.Module):
         ``forward(reference_patches[member_track], member_patches)[1]``, but the reference is encoded once
         per track and, in the first block, its keys/values and query projection are shared by all members.
         The last block only updates the member side, since nothing reads the reference side afterwards.
+        ``compute_dtype`` as in ``encode``.
         """
-        ref_tokens = self.encode(reference_patches)
-        member_tokens = self.encode(member_patches)
-        blocks = self.cross_attn_patch_blocks
+        ref_tokens = self.encode(reference_patches, compute_dtype)
+        member_tokens = self.encode(member_patches, compute_dtype)
+        blocks = list(self.cross_attn_patch_blocks)
         first = blocks[0]
-        ref_k, ref_v = first.keys_values(ref_tokens)
-        new_member = first.attend(member_tokens, first.query(member_tokens),
-                                  ref_k[member_track], ref_v[member_track])
-        if len(blocks) > 1:
-            # From here on the reference side depends on the member, so it is computed per pair.
-            mem_k, mem_v = first.keys_values(member_tokens)
-            ref_q = first.query(ref_tokens)
-            new_ref = first.attend(ref_tokens[member_track], ref_q[member_track], mem_k, mem_v)
-            member_tokens = new_member
-            for block in blocks[1:-1]:
-                new_ref, member_tokens = block(new_ref, member_tokens), block(member_tokens, new_ref)
-            new_member = blocks[-1](member_tokens, new_ref)
-        return self.score_tokens(new_member)
+        if len(blocks) == 1:  # only the member side is ever read
+            q = first.project(member_tokens, "q")[0]
+            k, v = first.project(ref_tokens, "kv")[:, member_track].unbind(0)
+            return self.score_tokens(first.attend(member_tokens, q, k, v))
+        # From the second block on the reference side depends on the member, so it is computed per pair.
+        q_ref, k_ref, v_ref = first.project(ref_tokens)[:, member_track].unbind(0)
+        q_mem, k_mem, v_mem = first.project(member_tokens)
+        ref_side = first.attend(ref_tokens[member_track], q_ref, k_mem, v_mem)
+        member_side = first.attend(member_tokens, q_mem, k_ref, v_ref)
+        for block in blocks[1:-1]:
+            ref_side, member_side = block.exchange(ref_side, member_side)
+        # The last block only updates the member side: nothing reads the reference side afterwards.
+        return self.score_tokens(blocks[-1](member_side, ref_side))

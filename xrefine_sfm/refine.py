@@ -174,15 +174,18 @@ def refine_database(database: str | Path, image_path: str | Path, output: str | 
     if model is None and not options.dry_run:
         model = load_model(options)  # before any heavy work: a wrong path should fail at once
     try:
-        device = str(options.inference.resolve_device())
-    except RuntimeError as err:
+        torch_device = options.inference.resolve_device()
+        precision = options.inference.resolved_precision(torch_device)
+    except (RuntimeError, ValueError) as err:
         raise XRefineError(str(err)) from None
+    device = str(torch_device)
     report = RefinementReport(
         database=str(database), output=str(output) if output else None, image_path=str(image_path),
         weights=None if model is None else str(model.metadata.get("source", options.weights)),
         dry_run=options.dry_run, reference=options.reference, reference_mode=options.reference_mode,
         min_confidence=options.min_confidence, max_shift=options.max_shift, matches=options.matches,
         max_edge=options.max_edge, min_track_length=options.min_track_length, device=device,
+        precision=precision,
         tracks_from=str(options.tracks_from) if options.tracks_from is not None else None)
     with DatabaseUpdate(database, output, options.backup, scratch=options.dry_run) as update:
         with report.timed("read"):
@@ -342,7 +345,7 @@ def _refine(tracks: Tracks, contents: DatabaseContents, images: dict[int, ImageI
     accepted = np.zeros(len(tracks), bool)
     gated = np.zeros(len(tracks), bool)
     confidence = np.full(len(tracks), np.nan, np.float32)
-    chunk = CHUNK_BATCHES * options.inference.resolved_batch_size(options.inference.resolve_device())
+    chunk = CHUNK_BATCHES * options.inference.resolved_batch_size(options.inference.resolve_device(), model)
     resample = options.reference_mode == "resample"
     resampled = np.zeros((tracks.num_tracks if resample else 0, 1, 11, 11), np.float16)
 

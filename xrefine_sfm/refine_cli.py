@@ -12,7 +12,7 @@ import argparse
 from pathlib import Path
 
 from .database import MATCH_SOURCES
-from .inference import DEFAULT_BATCH_SIZE_CPU, DEFAULT_BATCH_SIZE_CUDA, InferenceOptions
+from .inference import CPU_TOKENS_PER_BATCH, DEFAULT_BATCH_SIZE_CUDA, PRECISIONS, InferenceOptions
 from .model import HEADS
 from .refine import (DEFAULT_MAX_EDGE, DEFAULT_REFERENCE_MODE, REFERENCE_MODES, RefineOptions,
                      refine_database)
@@ -48,11 +48,15 @@ def add_refinement_arguments(parser: argparse.ArgumentParser) -> None:
                              "-0.05 px, for twice the time)")
     parser.add_argument("--min-track-length", type=int, default=2, help="tracks with fewer keypoints are left alone")
     parser.add_argument("--batch-size", type=int,
-                        help=f"keypoints per network call; unset: {DEFAULT_BATCH_SIZE_CPU} on CPU, "
-                             f"{DEFAULT_BATCH_SIZE_CUDA} on CUDA")
+                        help=f"keypoints per network call; unset: {CPU_TOKENS_PER_BATCH // 9} (small model) or "
+                             f"{CPU_TOKENS_PER_BATCH // 25} (large) on CPU, {DEFAULT_BATCH_SIZE_CUDA} on CUDA")
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"),
                         help="where the network runs (auto: cuda when available)")
     parser.add_argument("--threads", type=int, help="torch CPU threads; unset: torch's choice")
+    parser.add_argument("--precision", default="auto", choices=PRECISIONS,
+                        help="precision of the network's convolutions (attention always fp32). auto: bf16 on "
+                             "CPUs with AMX (about 4x faster convolutions, deltas change by ~0.01 px), else fp32; "
+                             "fp32 reproduces the official model exactly; fp16 is for CUDA")
     parser.add_argument("--report", type=Path, help="write the run's statistics to this JSON file")
     parser.add_argument("--quiet", action="store_true", help="only warnings and the final summary")
     parser.add_argument("--skip-missing", action="store_true",
@@ -67,7 +71,8 @@ def options_from_args(args: argparse.Namespace, **fields) -> RefineOptions:
         reference_mode=args.reference_mode, min_confidence=args.min_confidence, max_shift=args.max_shift,
         passes=args.passes, min_track_length=args.min_track_length, skip_missing=args.skip_missing,
         quiet=args.quiet,
-        inference=InferenceOptions(batch_size=args.batch_size, device=args.device, threads=args.threads), **fields)
+        inference=InferenceOptions(batch_size=args.batch_size, device=args.device, threads=args.threads,
+                                   precision=args.precision), **fields)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

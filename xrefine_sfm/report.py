@@ -35,6 +35,7 @@ class RefinementReport:
     max_edge: int
     min_track_length: int
     device: str
+    precision: str  # of the encoder's convolutions: fp32, bf16 or fp16
     tracks_from: str | None = None  # the model whose 3D points were the tracks (else: the database's matches)
     num_images: int = 0
     images_skipped: list[str] = field(default_factory=list)

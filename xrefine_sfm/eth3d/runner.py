@@ -2,7 +2,7 @@
 
 Steps, each resumable (skipped when its output exists, unless ``overwrite``):
 1. ``<out>/<scene>/<features>/matches.db``: the reference model's cameras/images (model ids), keypoints
-   detected at max 1600 px and mapped back to full resolution, exhaustive pairs, mutual-NN + ratio matches,
+   detected at max 1600 px and mapped back to full resolution, exhaustive pairs, mutual-NN matches (+ ratio test or similarity floor per detector),
    RANSAC-verified two-view geometries (the tracks that refinement follows).
 2. ``<out>/<scene>/<features>/<method>/database.db``: the keypoints of that method (``none`` = raw, ``xrefine``
    = refined copy of matches.db).
@@ -28,7 +28,7 @@ from eval_eth3d.inputs import load_reconstruction, load_scans
 
 from .. import XRefineError, logger
 from .. import triangulate as tri
-from ..features import extract_features
+from ..features import detector_spec, extract_features
 from ..matching import exhaustive_pairs, match_mutual_nn
 from .dataset import Scene
 
@@ -73,13 +73,15 @@ def build_matches_database(scene: Scene, features: str, path: Path, config: RunC
         raise XRefineError(f"{scene.calibration_dir / 'images.txt'}: has no pose for {unknown[:3]}")
     tmp = path.with_name(path.name + ".tmp")
     tri.create_database_from_model(model, tmp)
+    spec = detector_spec(features)
     feats = extract_features(scene.image_dir, names, features, config.max_edge, config.quiet)
     id_by_name = {im.name: im.image_id for im in model.images.values()}
     with pycolmap.Database.open(tmp) as db:
         for name, f in feats.items():
             db.write_keypoints(id_by_name[name], f.keypoints)
         for a, b in tqdm(exhaustive_pairs(names), desc="matching", disable=config.quiet):
-            matches, _ = match_mutual_nn(feats[a].descriptors, feats[b].descriptors)
+            matches, _ = match_mutual_nn(feats[a].descriptors, feats[b].descriptors, spec.ratio,
+                                         spec.min_similarity)
             if len(matches):
                 db.write_matches(id_by_name[a], id_by_name[b], matches)
     tri.verify_ransac(tmp, path.parent)
