@@ -3,8 +3,9 @@
 On a rendered scene with exact ground truth: SIFT keypoints (optionally with added Gaussian noise, as real
 photos have), triangulated with the true poses; then "raw": that model re-triangulated and bundle-adjusted with
 fixed and with free poses, and "refined": the same after ``refine --tracks-from`` (``refine_model.main``).
-Reported: mean reprojection error, camera position error against the true poses (as is, and after aligning the
-camera centres by a similarity), ETH3D accuracy of the (aligned) 3D points.
+Then the reference choice: the same refinement (fixed poses) with each reference strategy. Reported: mean
+reprojection error, camera position error against the true poses (as is, and after aligning the camera centres
+by a similarity), ETH3D accuracy of the (aligned) 3D points.
 
     python pipelines/bench_model_tracks.py --weights ../shared/reference/weights/X_adjust_only_second_keypoint.pth \
         --output bench_model_tracks.json
@@ -33,6 +34,7 @@ from xrefine_sfm.synthetic import generate_scene
 from xrefine_sfm.triangulate import load_model, triangulate_model
 
 TOLERANCES = (0.01, 0.02, 0.05)
+REFERENCES = ("degree", "frontal", "highest-resolution", "lowest-error")
 
 
 def add_noise(database: Path, sigma: float, seed: int) -> None:
@@ -91,22 +93,29 @@ def run_variant(scene: Scene, sigma: float, weights: str, work: Path, seed: int)
     rows = {name: scores(work / f"{name}_{sigma}", scene.calibration_dir, scans)
             for name in ("input", "raw_fixed", "refined_fixed", "raw_free", "refined_free")}
     rows["refined_fixed"]["shift_px_median"] = report.shift_px_median
+    for strategy in REFERENCES:  # the reference choice, with fixed poses (lowest-error is refined_fixed)
+        name = f"ref {strategy}"
+        out = work / f"refined_{strategy}_{sigma}"
+        report, _ = refine_model(noisy, scene.image_dir, model, out, output=work / f"refined_{strategy}_{sigma}.db",
+                                 retriangulate=True, bundle_adjust=True, weights=weights, reference=strategy,
+                                 quiet=True)
+        rows[name] = {**scores(out, scene.calibration_dir, scans), "shift_px_median": report.shift_px_median}
     return rows
 
 
 def main(weights: str, output: Path | None, noise: list[float], num_images: int, width: int, seed: int,
-         work_dir: Path) -> dict:
+         work_dir: Path, preset: str = "indoor") -> dict:
     work_dir.mkdir(parents=True, exist_ok=True)
     root = work_dir / "scene"
     if not root.exists():
-        generate_scene(root, preset="indoor", num_images=num_images, width=width, seed=seed, quiet=True)
-    scene = Scene("indoor", root)
+        generate_scene(root, preset=preset, num_images=num_images, width=width, seed=seed, quiet=True)
+    scene = Scene(preset, root)
     results = {str(s): run_variant(scene, s, weights, work_dir, seed) for s in noise}
-    print(f"{'noise':>5} {'model':>13} {'points':>6} {'reproj px':>9} {'pos max mm':>10} {'aligned mm':>10} "
+    print(f"{'noise':>5} {'model':>22} {'points':>6} {'reproj px':>9} {'pos max mm':>10} {'aligned mm':>10} "
           + " ".join(f"{'acc ' + str(int(t * 100)) + 'cm':>8}" for t in TOLERANCES))
     for sigma, rows in results.items():
         for name, r in rows.items():
-            print(f"{sigma:>5} {name:>13} {r['points3D']:>6} {r['reprojection_px']:>9.3f} "
+            print(f"{sigma:>5} {name:>22} {r['points3D']:>6} {r['reprojection_px']:>9.3f} "
                   f"{r['position_mm_max']:>10.2f} {r['aligned_position_mm_mean']:>10.2f} "
                   + " ".join(f"{100 * r['accuracy'][t]:>7.1f}%" for t in TOLERANCES))
     if output:
@@ -121,9 +130,10 @@ if __name__ == "__main__":
     parser.add_argument("--noise", type=float, nargs="+", default=[0.0, 1.0],
                         help="Gaussian noise (px per axis) added to the SIFT keypoints, one run each")
     parser.add_argument("--num-images", type=int, default=8, help="images of the rendered scene")
+    parser.add_argument("--preset", default="indoor", choices=("indoor", "outdoor"), help="rendered scene preset")
     parser.add_argument("--width", type=int, default=640, help="image width of the rendered scene (px)")
     parser.add_argument("--seed", type=int, default=5, help="scene and noise seed")
     parser.add_argument("--work-dir", type=Path, default=Path("outputs/bench_model_tracks"),
                         help="scene, databases and models (reused when present)")
     args = parser.parse_args()
-    main(args.weights, args.output, args.noise, args.num_images, args.width, args.seed, args.work_dir)
+    main(args.weights, args.output, args.noise, args.num_images, args.width, args.seed, args.work_dir, args.preset)

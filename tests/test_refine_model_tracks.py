@@ -5,6 +5,7 @@ refined keypoints and, when asked, re-triangulated / bundle-adjusted points."""
 from __future__ import annotations
 
 import hashlib
+import json
 import shutil
 import sqlite3
 from pathlib import Path
@@ -17,7 +18,8 @@ from xrefine_sfm import XRefineError
 from xrefine_sfm.cli import main as cli_main
 from xrefine_sfm.database import read_database
 from xrefine_sfm.refine_model import main as refine_model
-from xrefine_sfm.tracks import Tracks
+from xrefine_sfm.model_tracks import read_observations
+from xrefine_sfm.tracks import MODEL_STRATEGIES, Tracks
 from xrefine_sfm.triangulate import load_model, triangulate_model
 
 
@@ -106,14 +108,48 @@ def test_input_model_is_untouched_and_output_has_the_refined_points(scene_model,
     assert np.isfinite(refined["update"].mean_reprojection_error_output)
 
 
-def test_references_have_the_lowest_error():
-    """lowest-error on hand-made errors: the minimum wins, ties go to degree then (image, keypoint) order."""
+def test_references_have_the_lowest_cost():
+    """Model strategies on hand-made costs: the minimum wins, ties go to degree then (image, keypoint) order."""
     tracks = Tracks.from_labels([1, 2, 3, 1, 2], [0, 0, 0, 5, 5], [7, 7, 7, 9, 9], [2, 2, 2, 1, 1])
-    tracks.select_references("lowest-error", error=np.array([0.3, 0.1, 0.2, 0.5, 0.5]))
-    chosen = {(int(i), int(k)) for i, k in zip(tracks.image_id[tracks.is_reference], tracks.keypoint[tracks.is_reference])}
-    assert chosen == {(2, 0), (1, 5)}
-    with pytest.raises(ValueError, match="reprojection error"):
-        tracks.select_references("lowest-error")
+    for strategy in MODEL_STRATEGIES:
+        tracks.select_references(strategy, cost=np.array([0.3, 0.1, 0.2, 0.5, 0.5]))
+        chosen = {(int(i), int(k)) for i, k in zip(tracks.image_id[tracks.is_reference],
+                                                   tracks.keypoint[tracks.is_reference])}
+        assert chosen == {(2, 0), (1, 5)}
+        with pytest.raises(ValueError, match=f"the {strategy} reference needs a reconstruction's cost"):
+            tracks.select_references(strategy)
+
+
+def test_view_geometry_of_the_observations_is_the_rendered_truth(scene_model, synthetic_scene_small, tmp_path):
+    """Pixels per metre (focal / depth) and the incidence angle on the surface, checked against the rendered
+    mesh: depth where the keypoint's ray meets it, normal of the mesh plane through three nearby rays."""
+    from xrefine_sfm.synthetic import SceneGroundTruth
+
+    contents = read_database(shutil.copyfile(scene_model["database"], tmp_path / "copy.db"), scene_model["database"])
+    obs = read_observations(scene_model["model"], contents)
+    gt = SceneGroundTruth.load(synthetic_scene_small)
+    names = {im.image_id: im.name for im in contents.images}
+    ppm_ratio, cos_error = [], []
+    for image_id in np.unique(obs.image_id):
+        rows = np.flatnonzero(obs.image_id == image_id)
+        name, xy = names[int(image_id)], contents.keypoints[int(image_id)][obs.keypoint[rows], :2].astype(float)
+        camera, (R, t) = gt.camera(name), gt.cam_from_world(name)
+        hit, valid = gt.unproject(name, xy)
+        along_x, valid_x = gt.unproject(name, xy + [2.0, 0.0])
+        along_y, valid_y = gt.unproject(name, xy + [0.0, 2.0])
+        normal = np.cross(along_x - hit, along_y - hit)
+        ray = hit - gt.center(name)
+        cos = np.abs((normal * ray).sum(1)) / np.linalg.norm(normal, axis=1) / np.linalg.norm(ray, axis=1)
+        depth = (hit @ R.T + t)[:, 2]
+        ok = valid & valid_x & valid_y
+        # plane-through-three-rays normals are only right away from depth edges
+        ok &= np.abs(((along_x + along_y) / 2 - hit) @ R.T[:, 2]) < 0.05 * depth
+        ppm_ratio.append(obs.pixels_per_metre[rows][ok] / ((camera.fx + camera.fy) / 2 / depth[ok]))
+        cos_error.append(np.abs(obs.cos_incidence[rows][ok] - cos[ok]))
+    ppm_ratio, cos_error = np.concatenate(ppm_ratio), np.concatenate(cos_error)
+    assert len(ppm_ratio) > 100
+    assert np.median(np.abs(ppm_ratio - 1)) < 0.01  # triangulated with the true poses
+    assert np.median(cos_error) < 0.05  # sparse-model normals (measured 0.019; shuffled: 0.14)
 
 
 def mismatching_database(source: Path, target: Path, change) -> str:
@@ -163,8 +199,9 @@ def test_model_of_other_images_is_refused(scene_model, official_weights, tmp_pat
 def test_cli_free_poses_and_refusals(scene_model, official_weights, tmp_path, capsys):
     common = ["refine", "--database", str(scene_model["database"]), "--image-path", str(scene_model["images"]),
               "--output", str(tmp_path / "out.db"), "--weights", str(official_weights["small_aos"]), "--quiet"]
-    assert cli_main(common + ["--reference", "lowest-error"]) == 2
-    assert "--tracks-from" in capsys.readouterr().err
+    for strategy in MODEL_STRATEGIES:
+        assert cli_main(common + ["--reference", strategy]) == 2
+        assert f"--reference {strategy}: needs a reconstruction (--tracks-from)" in capsys.readouterr().err
     model = str(scene_model["model"])
     assert cli_main(common + ["--tracks-from", model, "--output-model", model, "--retriangulate"]) == 2
     assert "is the input model" in capsys.readouterr().err
@@ -173,8 +210,11 @@ def test_cli_free_poses_and_refusals(scene_model, official_weights, tmp_path, ca
     assert not (tmp_path / "out.db").exists()
     out_model = tmp_path / "free"
     assert cli_main(common + ["--tracks-from", model, "--output-model", str(out_model), "--retriangulate",
-                              "--bundle-adjust", "--refine-poses"]) == 0
+                              "--bundle-adjust", "--refine-poses", "--report", str(tmp_path / "report.json")]) == 0
     assert "bundle-adjusted with free poses" in capsys.readouterr().out
+    step = json.loads((tmp_path / "report.json").read_text())["model_update"]
+    assert step["output_model"] == str(out_model) and step["poses_refined"] and step["retriangulated"]
+    assert step["num_points3D"] == pycolmap.Reconstruction(out_model).num_points3D()
     out, source = pycolmap.Reconstruction(out_model), pycolmap.Reconstruction(scene_model["model"])
     moved = [np.linalg.norm(out.images[i].projection_center() - source.images[i].projection_center())
              for i in source.reg_image_ids()]

@@ -95,6 +95,28 @@ def test_runs_are_not_mixed(tiny_set, tmp_path):
         train(TrainConfig(steps=1, loss="sampson"), tiny_set, tiny_set, tmp_path / "sampson", quiet=True)
 
 
+def test_init_weights_start_a_new_cycle_from_our_weights(tiny_set, tmp_path):
+    """Step 0 of a run seeded with the shipped weights is those weights; training then moves on from them."""
+    config = TrainConfig(steps=3, batch_size=16, checkpoint_every=1000, lr=1e-4, warmup_steps=1,
+                         init_weights="xrefine_small_second")
+    first = train(TrainConfig(**{**config.__dict__, "steps": 1}), tiny_set, tiny_set, tmp_path / "a", quiet=True)
+    shipped = load_weights("xrefine_small_second")
+    trained = XRefineNet("small", "second")
+    trained.load_state_dict(torch.load(tmp_path / "a" / "last.ckpt", weights_only=True)["model"])
+    change = max((a - b).abs().max().item() for a, b in zip(trained.parameters(), shipped.parameters()))
+    assert first.step == 1 and 0 < change < 1e-3  # one small Adam step away from the shipped weights
+    with pytest.raises(XRefineError, match="is a small two-view network; this run trains a small second one"):
+        train(TrainConfig(**{**config.__dict__, "init_weights": "xrefine_small_twoview"}), tiny_set, tiny_set,
+              tmp_path / "b", quiet=True)
+
+
+@pytest.mark.parity
+def test_official_weights_cannot_seed_ours(official_weights, tiny_set, tmp_path):
+    config = TrainConfig(steps=1, batch_size=16, init_weights=str(official_weights["small_aos"]))
+    with pytest.raises(XRefineError, match=r"official XRefine weights \(AGPL-3.0\) cannot seed our weights"):
+        train(config, tiny_set, tiny_set, tmp_path, quiet=True)
+
+
 def test_learning_rate_schedule():
     config = TrainConfig(steps=1100, lr=1e-3, warmup_steps=100, final_lr_fraction=0.1)
     assert lr_at(0, config) == pytest.approx(1e-5)

@@ -10,7 +10,7 @@ new model.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +24,9 @@ from .triangulate import load_model
 MATCH_TOLERANCE_PX = 1e-3  # model 2D point vs database keypoint: float32 keypoints written as float64
 
 
+NORMAL_NEIGHBOURS = 16  # 3D points whose plane gives a point's surface normal (frontal references)
+
+
 @dataclass
 class ModelObservations:
     """The observations of a model's 3D points, in database image ids; one entry per (3D point, image)."""
@@ -32,23 +35,38 @@ class ModelObservations:
     keypoint: np.ndarray  # [N] int64 keypoint index (= the model's point2D index)
     point3D_id: np.ndarray  # [N] int64
     error: np.ndarray  # [N] float64 reprojection error in pixels
+    pixels_per_metre: np.ndarray  # [N] float64 focal length / depth of the point, full-resolution pixels
+    cos_incidence: np.ndarray  # [N] float64 |cos| of the angle between viewing ray and surface normal
 
     @property
     def image_ids(self) -> set[int]:
         return set(self.image_id.tolist())
 
-    def tracks(self, skipped: set[int], min_length: int) -> tuple[Tracks, np.ndarray]:
-        """Tracks of the points over the images not in ``skipped``, and each node's reprojection error."""
-        keep = ~np.isin(self.image_id, list(skipped))
-        image_id, keypoint = self.image_id[keep], self.keypoint[keep]
-        tracks = Tracks.from_labels(image_id, keypoint, self.point3D_id[keep], np.zeros(len(image_id), np.int64),
-                                    min_length)
+    def subset(self, index: np.ndarray) -> ModelObservations:
+        return ModelObservations(*(getattr(self, f.name)[index] for f in fields(self)))
+
+    def tracks(self, skipped: set[int], min_length: int) -> tuple[Tracks, ModelObservations]:
+        """Tracks of the points over the images not in ``skipped``, and the observations in node order."""
+        kept = self.subset(~np.isin(self.image_id, list(skipped)))
+        tracks = Tracks.from_labels(kept.image_id, kept.keypoint, kept.point3D_id,
+                                    np.zeros(len(kept.image_id), np.int64), min_length)
         tracks.degree = tracks.lengths[tracks.track] - 1  # every observation corresponds to all the others
-        stride = int(keypoint.max(initial=0)) + 1  # (image, keypoint) -> one integer; the pairs are unique
-        key = image_id * stride + keypoint
+        stride = int(kept.keypoint.max(initial=0)) + 1  # (image, keypoint) -> one integer; the pairs are unique
+        key = kept.image_id * stride + kept.keypoint
         order = np.argsort(key)
         node = order[np.searchsorted(key[order], tracks.image_id * stride + tracks.keypoint)]
-        return tracks, self.error[keep][node]
+        return tracks, kept.subset(node)
+
+    def reference_cost(self, strategy: str, working_scale: np.ndarray) -> np.ndarray:
+        """[N] cost of each observation as a reference under a model strategy (lower is better);
+        ``working_scale`` [N] is each node's working / full resolution."""
+        if strategy == "lowest-error":
+            return self.error
+        if strategy == "frontal":
+            return -self.cos_incidence
+        if strategy == "highest-resolution":
+            return -self.pixels_per_metre * working_scale
+        raise ValueError(f"{strategy!r} is not a model reference strategy")
 
 
 def read_observations(model_dir: Path, contents: DatabaseContents) -> ModelObservations:
@@ -90,8 +108,11 @@ def read_observations(model_dir: Path, contents: DatabaseContents) -> ModelObser
                        model_dir, len(image_id) - len(unique))
     logger.info("%s: %d observations of %d 3D points in %d images", model_dir, len(unique),
                 len(np.unique(point3D_id)), len(np.unique(image_id)))
-    return ModelObservations(image_id[unique].astype(np.int64), keypoint[unique].astype(np.int64),
-                             point3D_id[unique].astype(np.int64), error[unique].astype(np.float64))
+    image_id, point3D_id = image_id[unique].astype(np.int64), point3D_id[unique].astype(np.int64)
+    by_db_id = {db_id[im.name]: im for im in model.images.values() if im.name in db_id}
+    resolution, incidence = _view_geometry(model, by_db_id, image_id, point3D_id)
+    return ModelObservations(image_id, keypoint[unique].astype(np.int64), point3D_id,
+                             error[unique].astype(np.float64), resolution, incidence)
 
 
 def _reprojection_errors(model: pycolmap.Reconstruction, image: pycolmap.Image, xy: np.ndarray,
@@ -104,6 +125,30 @@ def _reprojection_errors(model: pycolmap.Reconstruction, image: pycolmap.Image, 
     projected = np.asarray(model.cameras[image.camera_id].img_from_cam(cam), np.float64)
     error = np.hypot(*(projected - xy).T)
     return np.where(cam[:, 2] > 0, error, np.inf)  # behind the camera: never a good reference
+
+
+def _view_geometry(model: pycolmap.Reconstruction, images: dict[int, pycolmap.Image], image_id: np.ndarray,
+                   point3D_id: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per observation (``images`` by database id): focal length / depth (pixels per metre at the point) and
+    |cos| of the angle between the viewing ray and the surface normal, estimated as the normal of the plane
+    through the point's ``NORMAL_NEIGHBOURS`` nearest 3D points (unoriented, so the sign does not matter)."""
+    if not len(point3D_id):
+        return np.zeros(0), np.zeros(0)
+    import open3d as o3d
+
+    ids = np.array(sorted(model.points3D), np.int64)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.array([model.points3D[int(i)].xyz for i in ids])))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(NORMAL_NEIGHBOURS))
+    row = np.searchsorted(ids, point3D_id)
+    xyz, normal = np.asarray(cloud.points)[row], np.asarray(cloud.normals)[row]
+    unique, view = np.unique(image_id, return_inverse=True)
+    depth_row = np.array([images[int(i)].cam_from_world().matrix()[2] for i in unique])[view]
+    centre = np.array([images[int(i)].projection_center() for i in unique])[view]
+    focal = np.array([model.cameras[images[int(i)].camera_id].mean_focal_length() for i in unique])[view]
+    depth = (depth_row[:, :3] * xyz).sum(axis=1) + depth_row[:, 3]
+    ray = xyz - centre
+    cos = np.abs((ray * normal).sum(axis=1)) / np.linalg.norm(ray, axis=1)
+    return np.where(depth > 0, focal / np.maximum(depth, 1e-12), 0.0), cos
 
 
 def _lowest_error_per_point_and_image(image_id: np.ndarray, point3D_id: np.ndarray, error: np.ndarray

@@ -31,7 +31,7 @@ from .model_tracks import ModelObservations, read_observations
 from .patch_store import PatchStore
 from .patches import extract_patches, extract_patches_bilinear, patch_base
 from .report import RefinementReport
-from .tracks import REFERENCE_STRATEGIES, Tracks, edges_from_pairs
+from .tracks import MODEL_STRATEGIES, REFERENCE_STRATEGIES, Tracks, edges_from_pairs
 from .weights import load_weights, shipped_weights
 
 DEFAULT_MAX_EDGE = 1600
@@ -90,8 +90,8 @@ class RefineOptions:
         if self.reference not in REFERENCE_STRATEGIES:
             raise XRefineError(f"unknown reference strategy {self.reference!r}; choose from "
                                f"{', '.join(REFERENCE_STRATEGIES)}")
-        if self.reference == "lowest-error" and self.tracks_from is None:
-            raise XRefineError("--reference lowest-error: needs the reprojection errors of a model (--tracks-from)")
+        if self.reference in MODEL_STRATEGIES and self.tracks_from is None:
+            raise XRefineError(f"--reference {self.reference}: needs a reconstruction (--tracks-from)")
         if self.matches not in MATCH_SOURCES:
             raise XRefineError(f"unknown match source {self.matches!r}; choose from {', '.join(MATCH_SOURCES)}")
         if self.inference.batch_size is not None and self.inference.batch_size < 1:
@@ -256,15 +256,17 @@ def _build_tracks(contents: DatabaseContents, images: dict[int, ImageInfo], skip
     if observations is None:
         pairs = [p for p in contents.pairs if p[0] not in skipped and p[1] not in skipped]
         tracks = Tracks.from_edges(*edges_from_pairs(pairs), min_length=options.min_track_length)
-        errors, source = None, f"{len(pairs)} image pairs ({options.matches} matches)"
+        node_observations, source = None, f"{len(pairs)} image pairs ({options.matches} matches)"
     else:
-        tracks, errors = observations.tracks(skipped, options.min_track_length)
+        tracks, node_observations = observations.tracks(skipped, options.min_track_length)
         source = f"the 3D points of {options.tracks_from}"
     scales = _working_scales(tracks, images, options.max_edge)
     detection_scales = _detection_scales(tracks, contents, scales)
     if options.reference == "scale" and np.isnan(detection_scales).any():
         logger.warning("some keypoints have no scale (2 columns): references are chosen by degree")
-    tracks.select_references(options.reference, detection_scales, errors)
+    cost = (node_observations.reference_cost(options.reference, scales.mean(axis=1))
+            if options.reference in MODEL_STRATEGIES else None)
+    tracks.select_references(options.reference, detection_scales, cost)
     logger.info("%d tracks with %d keypoints from %s", tracks.num_tracks, len(tracks), source)
     if tracks.num_tracks == 0 and observations is not None:
         logger.warning("no tracks: nothing to refine (no 3D point of %s has %d observations)", options.tracks_from,

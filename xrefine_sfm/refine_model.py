@@ -12,7 +12,7 @@ then refines the points, and the poses only with ``refine_poses`` (intrinsics al
 from __future__ import annotations
 
 import tempfile
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from . import XRefineError, logger
@@ -84,6 +84,7 @@ def main(database: str | Path, image_path: str | Path, tracks_from: str | Path, 
         return report, None
     update = write_refined_model(tracks_from, Path(report.output or report.database), output_model, retriangulate,
                                  bundle_adjust, refine_poses)
+    report.model_update = asdict(update)  # so that --report holds the model step too
     return report, update
 
 

@@ -37,6 +37,7 @@ class RefinementReport:
     device: str
     precision: str  # of the encoder's convolutions: fp32, bf16 or fp16
     tracks_from: str | None = None  # the model whose 3D points were the tracks (else: the database's matches)
+    model_update: dict | None = None  # with --output-model: what was written (refine_model.ModelUpdate)
     num_images: int = 0
     images_skipped: list[str] = field(default_factory=list)
     num_pairs: int = 0

@@ -23,7 +23,13 @@ REFERENCE_STRATEGIES = {
     "scale": "the keypoint whose detection scale is the median of its track, so that no member is refined "
              "against a reference at a very different scale (needs 4/6-column keypoints; else as degree)",
     "lowest-error": "the observation with the lowest reprojection error in the model (only with --tracks-from)",
+    "frontal": "the observation that sees the surface most head-on: smallest angle between the viewing ray and "
+               "the surface normal estimated from the model's neighbouring 3D points (only with --tracks-from)",
+    "highest-resolution": "the observation with the most working-resolution pixels per metre at the point: "
+                          "focal length over depth (only with --tracks-from)",
 }
+# Strategies that rank the observations of a reconstruction's points by a per-node cost (lower is better).
+MODEL_STRATEGIES = ("lowest-error", "frontal", "highest-resolution")
 
 _EDGE_CHUNK = 1 << 16  # edges converted to Python ints at a time: bounds the memory of the merge loop
 
@@ -132,21 +138,21 @@ class Tracks:
                    degree=degree[nodes], is_reference=np.zeros(len(nodes), bool))
 
     def select_references(self, strategy: str = "degree", scale: np.ndarray | None = None,
-                          error: np.ndarray | None = None) -> None:
+                          cost: np.ndarray | None = None) -> None:
         """Mark one reference per track (see ``REFERENCE_STRATEGIES``); ``scale`` [N] is each node's
-        detection scale in working-resolution pixels (NaN where unknown), used by ``scale``; ``error`` [N] each
-        node's reprojection error in a reconstruction, needed by ``lowest-error``."""
+        detection scale in working-resolution pixels (NaN where unknown), used by ``scale``; ``cost`` [N] each
+        node's cost under a model strategy (``MODEL_STRATEGIES``: lowest wins), needed by those."""
         if strategy not in REFERENCE_STRATEGIES:
             raise ValueError(f"unknown reference strategy {strategy!r}; choose from {', '.join(REFERENCE_STRATEGIES)}")
-        if strategy == "lowest-error" and error is None:
-            raise ValueError("the lowest-error reference needs the reprojection error of every node")
+        if strategy in MODEL_STRATEGIES and cost is None:
+            raise ValueError(f"the {strategy} reference needs a reconstruction's cost of every node")
         position = np.arange(len(self))  # (image, keypoint) order inside a track: the final tie-break
         starts = self.offsets[:-1]
         if strategy == "scale" and scale is not None and not np.isnan(scale).any():
             order = np.lexsort((position, -self.degree, np.asarray(scale, np.float64), self.track))
             chosen = order[starts + (self.lengths - 1) // 2]  # lower median
-        elif strategy == "lowest-error":
-            order = np.lexsort((position, -self.degree, np.asarray(error, np.float64), self.track))
+        elif strategy in MODEL_STRATEGIES:
+            order = np.lexsort((position, -self.degree, np.asarray(cost, np.float64), self.track))
             chosen = order[starts]
         else:
             order = np.lexsort((position, -self.degree, self.track))

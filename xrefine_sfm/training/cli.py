@@ -54,6 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "finish a run in float32: resuming may switch this)")
     parser.add_argument("--seed", type=int, default=DEFAULTS.seed, help="seed of initialisation and batch sampling")
     parser.add_argument("--resume", action="store_true", help="continue from --run-dir/last.ckpt")
+    parser.add_argument("--init-weights", default=None,
+                        help="start from these weights of ours (shipped name or .pt path) with a fresh schedule "
+                             "instead of from scratch; recorded in the weights' provenance")
     parser.add_argument("--time-limit", type=float, default=None,
                         help="minutes to train in this call; then checkpoint and stop (resume later)")
     parser.add_argument("--stop-after", type=int, default=None,
@@ -93,8 +96,10 @@ def run(args: argparse.Namespace) -> int:
     config = TrainConfig(head=args.head, variant=args.variant, loss=args.loss, reference_target=args.reference_target,
                          steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
                          final_lr_fraction=args.final_lr_fraction, checkpoint_every=args.checkpoint_every,
-                         augment=not args.no_augment, bf16=args.bf16, seed=args.seed)
-    provenance = {"kind": "trained from scratch by xrefine-sfm train (no official weights used)",
+                         augment=not args.no_augment, bf16=args.bf16, seed=args.seed,
+                         init_weights=args.init_weights)
+    provenance = {"kind": "trained from scratch by xrefine-sfm train (no official weights used)"
+                  + (f", continued from {args.init_weights}" if args.init_weights else ""),
                   "data": {"cache": cache_config.todict(), "train_samples": len(train_set),
                            "val_samples": len(val_set)}}
     state = train(config, train_set, val_set, args.run_dir, resume=args.resume, quiet=args.quiet,

@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from .. import XRefineError, logger
 from ..model import XRefineNet
-from ..weights import save_weights
+from ..weights import load_weights, save_weights
 from .batches import training_batch
 from .checkpoint import CHECKPOINT_NAME, TrainState, generator_from_state, load_checkpoint, save_checkpoint
 from .curves import plot, write_csv
@@ -54,6 +54,9 @@ class TrainConfig:
     # soft-argmax stay float32, since bfloat16 would quantise the deltas to ~0.04 px. Validation is float32.
     bf16: bool = False
     seed: int = 0
+    # Start from these weights (a shipped name or a path) instead of He initialisation: a further training
+    # cycle with a fresh schedule, e.g. to continue a run whose cosine has decayed.
+    init_weights: str | None = None
 
     def validate(self) -> None:
         if self.loss not in LOSSES:
@@ -112,6 +115,18 @@ def training_indices(samples: SampleSet, config: TrainConfig) -> np.ndarray:
     return index
 
 
+def start_from(model: XRefineNet, weights: str) -> None:
+    """Copy the weights of ``weights`` into ``model``, refusing another variant or head, and official weights,
+    whose licence (AGPL-3.0) would pass to everything trained from them."""
+    source = load_weights(weights)
+    if source.metadata.get("provenance", {}).get("kind") == "official":
+        raise XRefineError(f"{weights}: official XRefine weights (AGPL-3.0) cannot seed our weights")
+    if (source.variant, source.head) != (model.variant, model.head):
+        raise XRefineError(f"{weights}: is a {source.variant} {source.head} network; this run trains a "
+                           f"{model.variant} {model.head} one")
+    model.load_state_dict(source.state_dict())
+
+
 def check_resume(saved: dict, config: TrainConfig, path: Path) -> None:
     current = asdict(config)
     changed = [k for k in current if k not in RESUMABLE_CHANGES and saved.get(k) != current[k]]
@@ -133,6 +148,8 @@ def train(config: TrainConfig, train_set: SampleSet, val_set: SampleSet, run_dir
     ckpt_path = run_dir / CHECKPOINT_NAME
     torch.manual_seed(config.seed)
     model = initialise(XRefineNet(config.variant, config.head)).train()
+    if config.init_weights is not None:
+        start_from(model, config.init_weights)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     if resume:
         state, saved = load_checkpoint(ckpt_path, model, optimizer)
