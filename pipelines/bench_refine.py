@@ -33,7 +33,8 @@ from xrefine_sfm.weights import load_weights
 
 WIDTH, HEIGHT = 640, 480
 LENGTHS = (2, 4, 8, 16, 32, 64)
-SCALING_KEYPOINTS = 65536  # track keypoints of every run of the track-length sweep
+SCALING_KEYPOINTS = 262144  # track keypoints of every run of the track-length sweep (~5 s a run)
+SCALING_REPEATS = 3  # runs per track length; the fastest counts (the machine is shared)
 MEMORY_TRACK_LENGTH = 8
 
 
@@ -144,16 +145,20 @@ def main(weights: str, work: Path, sizes: list[int], lengths: list[int], threads
                      "scaling": [], "memory": []}
     names = make_images(work / "images", 400)
 
-    print(f"1. track-length sweep, {SCALING_KEYPOINTS} track keypoints per run, {max(lengths)} images")
+    print(f"1. track-length sweep, {SCALING_KEYPOINTS} track keypoints per run (best of {SCALING_REPEATS}), "
+          f"{max(lengths)} images")
     print(f"{'length':>6} {'refined':>8} {'total s':>8} {'us/kp':>7} {'us/track kp':>11} {'infer us/kp':>11} "
           f"{'net kp/s':>9}")
     for length in lengths:
         db = work / f"scaling_{length}.db"
         make_database(db, names[:max(lengths)], SCALING_KEYPOINTS // max(lengths), length)
         output = work / f"scaling_{length}_refined.db"
-        output.unlink(missing_ok=True)
-        report = refine_database(db, work / "images", output, options(threads), model)
-        row = {"track_length": length, **per_keypoint(asdict(report)),
+        reports = []
+        for _ in range(SCALING_REPEATS):
+            output.unlink(missing_ok=True)
+            reports.append(asdict(refine_database(db, work / "images", output, options(threads), model)))
+        report = min(reports, key=lambda r: sum(r["seconds"].values()))
+        row = {"track_length": length, **per_keypoint(report),
                "network_kp_per_s": network_throughput(model, length, network)}
         results["scaling"].append(row)
         print(f"{length:>6} {row['refined']:>8} {row['total_s']:>8.2f} {row['us_per_kp']:>7.1f} "
