@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from . import XRefineError, __version__, logger
@@ -49,6 +50,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if getattr(args, "quiet", False):
         logger.setLevel("WARNING")
+    if "GLOG_minloglevel" not in os.environ:  # COLMAP's per-image INFO lines drown our own progress and summary
+        import pycolmap
+
+        pycolmap.logging.minloglevel = int(pycolmap.logging.WARNING)
     try:
         return int(args._module.run(args) or 0)
     except XRefineError as err:
