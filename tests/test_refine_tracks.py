@@ -168,3 +168,16 @@ def test_a_million_edges_in_seconds():
     elapsed = time.perf_counter() - start
     assert len(edges) > 1_500_000 and tracks.num_tracks > 0.95 * num_tracks
     assert elapsed < 10, f"{elapsed:.1f} s"
+
+
+def test_decoding_overlaps_the_network_only_with_cores_to_spare(monkeypatch):
+    """Decoding threads next to torch's threads on too few cores slowed short tracks by 15-40% (2 cores)."""
+    from xrefine_sfm.inference import InferenceOptions
+    from xrefine_sfm.refine import DECODE_WORKERS, decoding_overlaps_inference
+
+    monkeypatch.setattr("os.cpu_count", lambda: 2)
+    assert not decoding_overlaps_inference(InferenceOptions(threads=2))
+    assert not decoding_overlaps_inference(InferenceOptions(threads=1))
+    monkeypatch.setattr("os.cpu_count", lambda: 2 + DECODE_WORKERS)
+    assert decoding_overlaps_inference(InferenceOptions(threads=2))
+    assert not decoding_overlaps_inference(InferenceOptions(threads=3))

@@ -4,8 +4,8 @@
 1. check and lock the database, work on a private copy (``atomic.DatabaseUpdate``);
 2. read images, keypoints and matches (``database``), build tracks and pick references (``tracks``);
 3. decode each image once, in threads, at the working resolution, cut the patches of its track members into
-   an on-disk store (``images``, ``patch_store``); tracks whose last image is decoded go to the network
-   while later images are still being decoded;
+   an on-disk store (``images``, ``patch_store``); tracks whose last image is decoded go to the network,
+   while later images keep decoding only if that leaves the network its cores (GPU, or spare CPU cores);
 4. one ``refine_tracks`` call per chunk of whole tracks (``inference``);
 5. write x, y of the refined members back; references, keypoints in no track, all other columns, descriptors
    and matches stay bit-identical; commit the copy atomically.
@@ -13,12 +13,14 @@
 
 from __future__ import annotations
 
+import os
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from . import XRefineError, logger
@@ -384,6 +386,7 @@ def _refine(tracks: Tracks, contents: DatabaseContents, images: dict[int, ImageI
             accepted[refs] = True
 
     done = 0
+    overlap = decoding_overlaps_inference(options.inference)
     with PatchStore(len(tracks)) as store, ThreadPoolExecutor(DECODE_WORKERS) as pool:
         pending = deque(pool.submit(cut, r) for r in range(min(len(by_image), DECODE_WORKERS + 1)))
         try:
@@ -394,6 +397,10 @@ def _refine(tracks: Tracks, contents: DatabaseContents, images: dict[int, ImageI
                     pending.append(pool.submit(cut, rank + DECODE_WORKERS + 1))
                 ready = int(ready_after[rank])
                 if ready - done >= chunk or (rank == len(by_image) - 1 and ready > done):
+                    if not overlap:  # images in flight would compete with the network for the cores
+                        with report.timed("decode_patches"):
+                            for future in pending:
+                                future.result()
                     with report.timed("inference"):
                         infer(done, ready)
                     done = ready
@@ -403,6 +410,17 @@ def _refine(tracks: Tracks, contents: DatabaseContents, images: dict[int, ImageI
             raise
     moved = np.flatnonzero(accepted)
     return moved, new_xy[moved], confidence[members], int(gated.sum())
+
+
+def decoding_overlaps_inference(inference: InferenceOptions) -> bool:
+    """Whether images keep decoding while the network runs: only when that does not take cores from it (a GPU
+    network, or CPU threads that leave cores free). Measured on 2 cores, 262k track keypoints: overlapping made
+    tracks of 2 take 4.9 s instead of 3.4 s (torch's threads wait on busy cores), tracks of 64 3.9 instead of 3.7.
+    """
+    if inference.resolve_device().type == "cuda":
+        return True
+    threads = inference.threads or torch.get_num_threads()
+    return threads + DECODE_WORKERS <= (os.cpu_count() or 1)
 
 
 def _processing_order(tracks: Tracks, by_image: list[tuple[int, np.ndarray]]
