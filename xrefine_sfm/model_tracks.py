@@ -25,6 +25,7 @@ MATCH_TOLERANCE_PX = 1e-3  # model 2D point vs database keypoint: float32 keypoi
 
 
 NORMAL_NEIGHBOURS = 16  # 3D points whose plane gives a point's surface normal (frontal references)
+GEOMETRY_STRATEGIES = ("frontal", "highest-resolution")  # need the view geometry of every observation
 
 
 @dataclass
@@ -35,8 +36,8 @@ class ModelObservations:
     keypoint: np.ndarray  # [N] int64 keypoint index (= the model's point2D index)
     point3D_id: np.ndarray  # [N] int64
     error: np.ndarray  # [N] float64 reprojection error in pixels
-    pixels_per_metre: np.ndarray  # [N] float64 focal length / depth of the point, full-resolution pixels
-    cos_incidence: np.ndarray  # [N] float64 |cos| of the angle between viewing ray and surface normal
+    pixels_per_metre: np.ndarray  # [N] float64 focal length / depth of the point, full-resolution pixels (or NaN)
+    cos_incidence: np.ndarray  # [N] float64 |cos| of the angle between viewing ray and surface normal (or NaN)
 
     @property
     def image_ids(self) -> set[int]:
@@ -69,12 +70,15 @@ class ModelObservations:
         raise ValueError(f"{strategy!r} is not a model reference strategy")
 
 
-def read_observations(model_dir: Path, contents: DatabaseContents) -> ModelObservations:
+def read_observations(model_dir: Path, contents: DatabaseContents, view_geometry: bool = True
+                      ) -> ModelObservations:
     """The observations of ``model_dir``'s 3D points, checked against the database's keypoints.
 
     Every 2D point of every registered image must be the database keypoint with the same index (within
     ``MATCH_TOLERANCE_PX``), found by image name; otherwise refining would move keypoints the model does not
     mean. A keypoint observed twice by one 3D point (possible after merges) keeps its lowest-error observation.
+    Without ``view_geometry`` (needed only by ``GEOMETRY_STRATEGIES``) the normals are not estimated and the
+    view geometry is NaN.
     """
     model_dir = Path(model_dir)
     model = load_model(model_dir)
@@ -110,7 +114,8 @@ def read_observations(model_dir: Path, contents: DatabaseContents) -> ModelObser
                 len(np.unique(point3D_id)), len(np.unique(image_id)))
     image_id, point3D_id = image_id[unique].astype(np.int64), point3D_id[unique].astype(np.int64)
     by_db_id = {db_id[im.name]: im for im in model.images.values() if im.name in db_id}
-    resolution, incidence = _view_geometry(model, by_db_id, image_id, point3D_id)
+    resolution, incidence = (_view_geometry(model, by_db_id, image_id, point3D_id) if view_geometry
+                             else (np.full(len(image_id), np.nan), np.full(len(image_id), np.nan)))
     return ModelObservations(image_id, keypoint[unique].astype(np.int64), point3D_id,
                              error[unique].astype(np.float64), resolution, incidence)
 

@@ -29,7 +29,7 @@ from .database import MATCH_SOURCES, DatabaseContents, ImageInfo, read_database,
 from .images import load_image, missing_images, working_size
 from .inference import InferenceOptions, refine_tracks
 from .model import RGB_TO_GRAY, XRefineNet
-from .model_tracks import ModelObservations, read_observations
+from .model_tracks import GEOMETRY_STRATEGIES, ModelObservations, read_observations
 from .patch_store import PatchStore
 from .patches import extract_patches, extract_patches_bilinear, patch_base
 from .report import RefinementReport
@@ -197,7 +197,8 @@ def refine_database(database: str | Path, image_path: str | Path, output: str | 
         report.num_pairs = len(contents.pairs)
         report.keypoints_total = sum(len(k) for k in contents.keypoints.values())
         with report.timed("tracks"):
-            observations = (read_observations(Path(options.tracks_from), contents)
+            observations = (read_observations(Path(options.tracks_from), contents,
+                                              view_geometry=options.reference in GEOMETRY_STRATEGIES)
                             if options.tracks_from is not None else None)
         skipped = _check_images(contents, image_path, options.skip_missing, observations)
         report.images_skipped = [images[i].name for i in sorted(skipped)]

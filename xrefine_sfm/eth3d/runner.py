@@ -2,7 +2,8 @@
 
 Steps, each resumable (skipped when its output exists, unless ``overwrite``):
 1. ``<out>/<scene>/<features>/matches.db``: the reference model's cameras/images (model ids), keypoints
-   detected at max 1600 px and mapped back to full resolution, exhaustive pairs, mutual-NN matches (+ ratio test or similarity floor per detector),
+   detected at max 1600 px and mapped back to full resolution, exhaustive pairs, mutual-NN matches (plus the
+   detector's ratio test or similarity floor),
    RANSAC-verified two-view geometries (the tracks that refinement follows).
 2. ``<out>/<scene>/<features>/<method>/database.db``: the keypoints of that method (``none`` = raw, ``xrefine``
    = refined copy of matches.db).
