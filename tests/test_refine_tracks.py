@@ -181,3 +181,32 @@ def test_decoding_overlaps_the_network_only_with_cores_to_spare(monkeypatch):
     monkeypatch.setattr("os.cpu_count", lambda: 2 + DECODE_WORKERS)
     assert decoding_overlaps_inference(InferenceOptions(threads=2))
     assert not decoding_overlaps_inference(InferenceOptions(threads=3))
+
+
+def test_inference_chunks_stay_bounded_when_all_tracks_complete_at_the_last_image():
+    """Tracks that all end in the last decoded image must still go to the network chunk by chunk, on track
+    boundaries, covering every slot once (otherwise the whole patch store is read into memory at once)."""
+    from xrefine_sfm.refine import _chunk_stop, _nodes_by_image, _processing_order
+
+    rng = np.random.default_rng(1)
+    edges, lengths = [], []
+    for point in range(300):  # tracks of 2..6 images, every one through image 9 (decoded last)
+        images = np.r_[rng.choice(9, rng.integers(1, 6), replace=False), 9]
+        edges += [[images[0], point, j, point] for j in images[1:]]
+        lengths.append(len(images))
+    tracks = build(np.array(edges, np.int64), np.ones(len(edges)))
+    order, slot, ready_after, track_ends = _processing_order(tracks, _nodes_by_image(tracks))
+    assert ready_after[:-1].max() == 0 and ready_after[-1] == len(tracks) == sum(lengths)
+    assert len(track_ends) == tracks.num_tracks  # each slot range [previous end, end) is one whole track
+    slot_track = [set(tracks.track[order[a:b]].tolist()) for a, b in zip(np.r_[0, track_ends[:-1]], track_ends)]
+    assert all(len(t) == 1 for t in slot_track) and len(set.union(*slot_track)) == tracks.num_tracks
+    chunk, done, pieces = 40, 0, []
+    while done < len(tracks):
+        stop = _chunk_stop(track_ends, done, chunk, len(tracks))
+        pieces.append((done, stop))
+        done = stop
+    assert pieces[0][0] == 0 and pieces[-1][1] == len(tracks)
+    assert all(a[1] == b[0] for a, b in zip(pieces, pieces[1:]))
+    assert all(set(p) <= set(track_ends.tolist()) | {0} for p in pieces)  # whole tracks
+    assert max(stop - start for start, stop in pieces) < chunk + 6 and len(pieces) >= len(tracks) // (chunk + 6)
+    assert _chunk_stop(track_ends, 0, chunk, 17) == 17  # never beyond what is ready

@@ -343,7 +343,7 @@ def _refine(tracks: Tracks, contents: DatabaseContents, images: dict[int, ImageI
     by_image = _nodes_by_image(tracks)
     xy_work = _node_xy(tracks, contents, np.arange(len(tracks))) * scales
     image_size = _per_node(tracks, images, lambda im: (im.width, im.height))
-    order, slot, ready_after = _processing_order(tracks, by_image)
+    order, slot, ready_after, track_ends = _processing_order(tracks, by_image)
     reference = tracks.reference_of_node()
     members = np.flatnonzero(~tracks.is_reference)
     new_xy = np.empty((len(tracks), 2))
@@ -359,9 +359,11 @@ def _refine(tracks: Tracks, contents: DatabaseContents, images: dict[int, ImageI
         im = images[image_id]
         work = working_size(im.width, im.height, options.max_edge)
         pixels = load_image(image_path / im.name, (im.width, im.height), work)
-        store.write(slot[nodes], extract_patches(pixels, xy_work[nodes]))
+        is_ref = tracks.is_reference[nodes]
+        stored = nodes[~is_ref] if resample else nodes  # resample: references are cut at sub-pixel positions
+        store.write(slot[stored], extract_patches(pixels, xy_work[stored]))
         if resample:
-            refs = nodes[tracks.is_reference[nodes]]
+            refs = nodes[is_ref]
             resampled[tracks.track[refs]] = reference_patches_resampled(pixels, xy_work[refs])
 
     def infer(start: int, stop: int) -> None:
@@ -403,8 +405,10 @@ def _refine(tracks: Tracks, contents: DatabaseContents, images: dict[int, ImageI
                             for future in pending:
                                 future.result()
                     with report.timed("inference"):
-                        infer(done, ready)
-                    done = ready
+                        while done < ready:  # chunk by chunk, even when many tracks complete at once
+                            stop = _chunk_stop(track_ends, done, chunk, ready)
+                            infer(done, stop)
+                            done = stop
         except BaseException:
             for future in pending:
                 future.cancel()
@@ -424,13 +428,22 @@ def decoding_overlaps_inference(inference: InferenceOptions) -> bool:
     return threads + DECODE_WORKERS <= (os.cpu_count() or 1)
 
 
+def _chunk_stop(track_ends: np.ndarray, start: int, chunk: int, ready: int) -> int:
+    """End of the inference chunk from slot ``start``: the first track end at least ``chunk`` slots on, at
+    most ``ready``. Only one chunk of patches is ever read from the store, so memory stays bounded even when
+    most tracks complete with the last image."""
+    index = int(np.searchsorted(track_ends, start + chunk))
+    return ready if index == len(track_ends) else min(ready, int(track_ends[index]))
+
+
 def _processing_order(tracks: Tracks, by_image: list[tuple[int, np.ndarray]]
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Where each node waits in the patch store, so that the network can read whole tracks sequentially.
 
     Tracks are ordered by the image after which they are complete (images decode in ``by_image`` order),
     the nodes of a track contiguous. Returns ``order`` (node of each slot), ``slot`` (slot of each node) and
-    ``ready_after`` [images]: how many leading slots hold complete tracks once images 0..r are decoded.
+    ``ready_after`` [images]: how many leading slots hold complete tracks once images 0..r are decoded, and
+    ``track_ends``: the slot after each track, in processing order.
     """
     image_rank = np.zeros(len(tracks), np.int64)
     for rank, (_, nodes) in enumerate(by_image):
@@ -444,7 +457,7 @@ def _processing_order(tracks: Tracks, by_image: list[tuple[int, np.ndarray]]
     slot = np.empty(len(tracks), np.int64)
     slot[order] = np.arange(len(tracks))
     ready_after = np.cumsum(np.bincount(complete_after, weights=tracks.lengths, minlength=len(by_image)))
-    return order, slot, ready_after.astype(np.int64)
+    return order, slot, ready_after.astype(np.int64), np.cumsum(lengths)
 
 
 def _updated_keypoints(tracks: Tracks, contents: DatabaseContents, moved: np.ndarray, new_xy: np.ndarray
