@@ -5,6 +5,9 @@ its attention keys/values, once in fp32 (the algorithmic gain alone) and once at
 (bf16 convolutions on CPUs with AMX, what ``refine`` runs); the baseline evaluates every (reference, member) pair as the official code does:
 both patches encoded, both attention directions through ``nn.MultiheadAttention``. Both run in the same
 process with the same threads on the same random patches, so the ratio is meaningful on a noisy machine.
+The "work ratio" column is the pairwise path's multiply-add count over the n-view path's (torch's
+FlopCounterMode on one batch): the speed-up that sharing the reference alone gives at equal efficiency per
+operation. Beyond it, a speed-up needs cheaper operations (the bf16 convolutions), not less work.
 
     python pipelines/bench_model.py --weights-dir ../shared/reference/weights --output bench_model.json
 """
@@ -20,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
+from torch.utils.flop_counter import FlopCounterMode
 
 from xrefine_sfm.inference import InferenceOptions, refine_tracks
 from xrefine_sfm.model import XRefineNet
@@ -61,6 +65,13 @@ def best_time(fn, repeats: int) -> float:
     return min(times)
 
 
+def counted_flops(fn) -> int:
+    """Multiply-add FLOPs (convolutions and matrix products) of one call of ``fn``."""
+    with torch.inference_mode(), FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops()
+
+
 def measure(net: XRefineNet, track_length: int, members: int, batch_size: int | None, repeats: int) -> dict:
     rng = np.random.default_rng(track_length)
     num_tracks = max(1, members // (track_length - 1))
@@ -84,8 +95,13 @@ def measure(net: XRefineNet, track_length: int, members: int, batch_size: int | 
             baseline(ref_t[track_t[start:stop]], mem_t[start:stop])
 
     pairwise = best_time(run_baseline, repeats)
+    first = slice(0, batch_size)
+    first_tracks = torch.unique(track_t[first])
+    work_ratio = (counted_flops(lambda: baseline(ref_t[track_t[first]], mem_t[first]))
+                  / counted_flops(lambda: net.refine_members(ref_t[first_tracks], mem_t[first],
+                                                             track_t[first] - first_tracks[0])))
     n = len(member_track)
-    return {"track_length": track_length, "refined": n, "batch_size": batch_size,
+    return {"track_length": track_length, "refined": n, "batch_size": batch_size, "work_ratio": work_ratio,
             "nview_fp32_kps_per_s": n / nview_fp32, "nview_default_kps_per_s": n / nview_default,
             "pairwise_kps_per_s": n / pairwise, "speedup_fp32": pairwise / nview_fp32,
             "speedup_default": pairwise / nview_default}
@@ -106,13 +122,14 @@ def main(weights: dict[str, Path | None], members: int, batch_size: int | None, 
             print(f"{variant:6s} L={length:3d}  n-view fp32 {row['nview_fp32_kps_per_s']:7.0f}  "
                   f"n-view {precision} {row['nview_default_kps_per_s']:7.0f}  "
                   f"pairwise {row['pairwise_kps_per_s']:7.0f} kp/s   speed-up {row['speedup_fp32']:.2f}x / "
-                  f"{row['speedup_default']:.2f}x", flush=True)
+                  f"{row['speedup_default']:.2f}x (work ratio {row['work_ratio']:.2f}x)", flush=True)
     print(f"\n| variant | track length | n-view fp32 kp/s | n-view default ({precision} encoder) kp/s | "
-          "pairwise (official design, fp32) kp/s | speed-up fp32 | speed-up default |")
-    print("|---|---|---|---|---|---|---|")
+          "pairwise (official design, fp32) kp/s | work ratio | speed-up fp32 | speed-up default |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['variant']} | {r['track_length']} | {r['nview_fp32_kps_per_s']:.0f} | "
-              f"{r['nview_default_kps_per_s']:.0f} | {r['pairwise_kps_per_s']:.0f} | {r['speedup_fp32']:.2f}x | "
+              f"{r['nview_default_kps_per_s']:.0f} | {r['pairwise_kps_per_s']:.0f} | {r['work_ratio']:.2f}x | "
+              f"{r['speedup_fp32']:.2f}x | "
               f"{r['speedup_default']:.2f}x |")
     if output:
         output.write_text(json.dumps({"threads": torch.get_num_threads(), "members": members,
