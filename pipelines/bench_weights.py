@@ -11,6 +11,8 @@ refinement) are left out. Rows:
 Refinement runs as the official code does: reference patch at trunc(ref), member = floor(member) + 0.5 + delta.
 ``+ref offset`` also adds the reference's sub-pixel offset from its pixel centre to the member, which is what
 aligning with the sub-pixel reference needs when the network aligns with the reference's pixel centre.
+``resampled ref`` runs second-only weights as ``refine`` does by default (``--reference-mode resample``): the
+reference patch cut by bilinear sampling centred exactly on the sub-pixel reference.
 Two-view weights (both keypoints move) are scored by how far the refined pair is from corresponding:
 |refined2 - true correspondence of refined1| (exact, by ray casting), under the method name ``<name> [match]``.
 
@@ -26,8 +28,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from xrefine_sfm.inference import image_to_tensor, refine_pair
+from xrefine_sfm.inference import InferenceOptions, image_to_tensor, refine_pair, refine_tracks
 from xrefine_sfm.matching import match_mutual_nn
+from xrefine_sfm.patches import extract_patches, extract_patches_bilinear, patch_base
 from xrefine_sfm.synthetic import SceneGroundTruth
 from xrefine_sfm.training.keypoints import detect_sift, quantise
 from xrefine_sfm.training.scenes import overlapping_pairs, render_scenes, split_specs
@@ -67,6 +70,14 @@ def scene_matches(gt: SceneGroundTruth, max_error: float) -> list[dict]:
     return pairs
 
 
+def resampled_reference(model, pair: dict, ref: np.ndarray, member: np.ndarray) -> np.ndarray:
+    """Refined members with the reference patch cut exactly at the sub-pixel reference (refine's default)."""
+    references = extract_patches_bilinear(pair["image1"], ref)
+    members = extract_patches(pair["image2"], member)
+    delta, _ = refine_tracks(model, references, members, np.arange(len(ref)), InferenceOptions(precision="fp32"))
+    return patch_base(member) + delta
+
+
 def stats(errors: np.ndarray) -> dict:
     return {"median": float(np.median(errors)), "p90": float(np.percentile(errors, 90)),
             "mean": float(errors.mean()), "count": int(len(errors))}
@@ -98,6 +109,7 @@ def main(cache_dir: Path, official_dir: Path, candidates: dict[str, str], max_er
                     rows[name] = refined2
                     if kind == "sift":
                         rows[f"{name} +ref offset"] = refined2 + offset
+                        rows[f"{name} resampled ref"] = resampled_reference(model, pair, ref, member)
                 for method, xy in rows.items():
                     xy, target = xy if isinstance(xy, tuple) else (xy, truth)
                     err = np.linalg.norm(xy - target, axis=1)

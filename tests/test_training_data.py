@@ -178,3 +178,23 @@ def test_sample_set_round_trip_and_concatenation(tmp_path, shifted_pair):
     np.testing.assert_array_equal(a.gt2, b.gt2)
     both = SampleSet.concatenate([b, b])
     assert len(both) == 2 * len(a) and np.all(both.pair == -1)
+
+
+def test_exact_reference_patch_is_centred_on_the_sub_pixel_reference():
+    """On a linear ramp I(x, y) = 10 + (x - 0.5) + 2 (y - 0.5) (integers at pixel centres; bilinear sampling
+    reproduces it exactly), ``patch1_exact`` reads I at the sub-pixel reference + the patch grid, ``patch1``
+    at the reference's pixel centre + the grid."""
+    ramp = lambda x, y: 10 + (x - 0.5) + 2 * (y - 0.5)  # noqa: E731
+    ys, xs = np.mgrid[0:80, 0:100] + 0.5
+    view = view_pair_from_homographies(ramp(xs, ys).astype(np.uint8), np.eye(3), translation([1.0, 1.0]),
+                                       size=(100, 80))
+    s = build_samples(view, "second", np.random.default_rng(3), SampleCounts(random=400, sift=0, detected=0))
+    kp1 = s.base1 + s.offset1
+    interior = ((kp1 > 15) & (kp1 < [85, 65])).all(1)  # away from the warp's zero border
+    assert interior.sum() > 50 and (np.abs(s.offset1[interior]) > 0.05).any()  # sub-pixel references
+    grid = np.arange(-5, 6)
+    for i in np.flatnonzero(interior)[:40]:
+        exact = ramp(kp1[i, 0] + grid[None, :], kp1[i, 1] + grid[:, None])
+        pixel = ramp(s.base1[i, 0] + grid[None, :], s.base1[i, 1] + grid[:, None])
+        assert np.abs(s.patch1_exact[i] - exact).max() <= 0.5 + 1e-4  # uint8 rounding only
+        np.testing.assert_array_equal(s.patch1[i], pixel)

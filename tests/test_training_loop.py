@@ -95,6 +95,75 @@ def test_runs_are_not_mixed(tiny_set, tmp_path):
         train(TrainConfig(steps=1, loss="sampson"), tiny_set, tiny_set, tmp_path / "sampson", quiet=True)
 
 
+def test_loss_eps_sets_the_charbonnier_knee(tiny_set):
+    """The two-view objective is the mean Charbonnier distance of both keypoints at the configured eps."""
+    batch = gather(tiny_set, np.arange(32))
+    torch.manual_seed(0)
+    model = initialise(XRefineNet("small", "two-view"))
+    with torch.no_grad():
+        d1, d2 = model(batch["patch1"], batch["patch2"])
+        dist1 = torch.linalg.vector_norm(d1 - batch["gt1"], dim=-1)
+        dist2 = torch.linalg.vector_norm(d2 - batch["gt2"], dim=-1)
+        for eps in (0.25, 1.0):
+            expected = 0.5 * ((torch.sqrt(dist1**2 + eps**2) - eps).mean() + (torch.sqrt(dist2**2 + eps**2) - eps).mean())
+            got = objective(model, batch, TrainConfig(head="two-view", loss_eps=eps)).item()
+            assert got == pytest.approx(expected.item(), rel=1e-5)
+    with pytest.raises(XRefineError, match=r"--loss-eps 0.0: must be positive"):
+        TrainConfig(loss_eps=0.0).validate()
+
+
+def test_resume_of_a_checkpoint_older_than_a_setting(tiny_set, tmp_path):
+    """A checkpoint written before ``loss_eps`` existed resumes with the default and refuses another value."""
+    config = TrainConfig(steps=4, batch_size=16, checkpoint_every=2)
+    train(config, tiny_set, tiny_set, tmp_path, quiet=True, stop_after=2)
+    ckpt = torch.load(tmp_path / "last.ckpt", weights_only=True)
+    del ckpt["config"]["loss_eps"]
+    torch.save(ckpt, tmp_path / "last.ckpt")
+    with pytest.raises(XRefineError, match=r"cannot resume with different loss_eps \(checkpoint has loss_eps=0.25\)"):
+        train(TrainConfig(**{**config.__dict__, "loss_eps": 1.0}), tiny_set, tiny_set, tmp_path, resume=True,
+              quiet=True)
+    assert train(config, tiny_set, tiny_set, tmp_path, resume=True, quiet=True).step == 4
+
+
+def test_resampled_references_swap_patch_and_target_together(tiny_set):
+    from xrefine_sfm.training.batches import training_batch
+
+    index = np.arange(64)
+    plain = gather(tiny_set, index)
+    everything = training_batch(tiny_set, index, np.random.default_rng(0), dihedral=False, jitter=False,
+                                resampled=1.0)
+    assert torch.equal(everything["patch1"], plain["patch1_exact"]) and torch.equal(everything["gt2"], plain["gt2_exact"])
+    assert not torch.equal(plain["patch1"], plain["patch1_exact"])  # the references are sub-pixel
+    half = training_batch(tiny_set, index, np.random.default_rng(0), dihedral=False, jitter=False, resampled=0.5)
+    swapped = (half["patch1"] == plain["patch1_exact"]).flatten(1).all(1)
+    assert 10 < swapped.sum() < 54
+    assert torch.equal(half["gt2"][swapped], plain["gt2_exact"][swapped])
+    assert torch.equal(half["gt2"][~swapped], plain["gt2"][~swapped])
+    # Without resampling the batch draws nothing extra: earlier runs resume exactly as before.
+    rng_a, rng_b = np.random.default_rng(4), np.random.default_rng(4)
+    training_batch(tiny_set, index, rng_a, dihedral=True, jitter=True)
+    training_batch(tiny_set, index, rng_b, dihedral=True, jitter=True, resampled=0.0)
+    assert rng_a.bit_generator.state == rng_b.bit_generator.state
+    with pytest.raises(XRefineError, match="only for the second-only head"):
+        TrainConfig(head="two-view", resampled_references=0.5).validate()
+    with pytest.raises(XRefineError, match="must be between 0 and 1"):
+        TrainConfig(resampled_references=1.5).validate()
+
+
+def test_validation_reports_the_resampled_reference_row(tiny_set):
+    from xrefine_sfm.training.samples import KINDS
+    from xrefine_sfm.training.validation import summarise
+
+    detected = tiny_set.subset(np.arange(64))
+    detected.kind[:] = KINDS.index("photo-detected")
+    torch.manual_seed(0)
+    metrics = summarise(initialise(XRefineNet("small", "second")), detected)
+    assert {"resampled_after_median", "resampled_after_p90", "sift_after_median"} <= metrics.keys()
+    assert metrics["resampled_after_median"] != metrics["sift_after_median"]
+    two_view = summarise(initialise(XRefineNet("small", "two-view")), detected)
+    assert "resampled_after_median" not in two_view
+
+
 def test_init_weights_start_a_new_cycle_from_our_weights(tiny_set, tmp_path):
     """Step 0 of a run seeded with the shipped weights is those weights; training then moves on from them."""
     config = TrainConfig(steps=3, batch_size=16, checkpoint_every=1000, lr=1e-4, warmup_steps=1,
@@ -148,6 +217,13 @@ def test_cli_trains_two_view_on_a_rendered_cache(tmp_path):
     assert len(list((tmp_path / "run" / "snapshots").glob("step_*.pt"))) == 5  # steps 0, 2, 4, 6, 8
     # Other cache settings in the same folder are refused rather than mixed (exit status 2, one-line error).
     assert main(args(8, 3, "--resume")) == 2
+    config_path = tmp_path / "cache" / "samples" / "two-view" / "config.json"
+    old = {k: v for k, v in json.loads(config_path.read_text()).items() if k != "shard_format"}
+    config_path.write_text(json.dumps(old))  # as written before shards held the resampled reference patch
+    with pytest.raises(XRefineError, match=r"config.json: the cache's shards are of an older format \(1, this "
+                                           r"version writes 2\); delete .*two-view to rebuild"):
+        from xrefine_sfm.training.cache import CacheConfig, check_config
+        check_config(tmp_path / "cache", "two-view", CacheConfig())
 
 
 def test_bf16_objective_matches_float32(tiny_set):

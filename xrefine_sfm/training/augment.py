@@ -14,6 +14,7 @@ import torch
 FLIP_X = np.array([[-1.0, 0.0], [0.0, 1.0]])
 FLIP_Y = np.array([[1.0, 0.0], [0.0, -1.0]])
 SWAP = np.array([[0.0, 1.0], [1.0, 0.0]])
+PATCH_KEYS = {"patch1", "patch2", "patch1_exact"}
 GAIN_RANGE = (0.8, 1.25)
 BIAS_RANGE = (-0.08, 0.08)
 
@@ -51,7 +52,7 @@ def random_dihedral(batch: dict[str, torch.Tensor], rng: np.random.Generator) ->
         if len(idx) == 0:
             continue
         A = torch.from_numpy(dihedral_matrix(t)).float()
-        for key in ("patch1", "patch2"):
+        for key in PATCH_KEYS & batch.keys():
             out[key][idx] = dihedral_patches(batch[key][idx], t)
         for key in ("gt1", "gt2", "gt2_exact", "offset1", "offset2"):
             out[key][idx] = batch[key][idx] @ A.T

@@ -38,6 +38,8 @@ class CacheConfig:
     photo_pairs: int = 300  # training only: validation is on held-out rendered scenes
     counts: SampleCounts = field(default_factory=SampleCounts)
     seed: int = 0
+    # What a shard holds: 2 added the bilinearly resampled reference patch (``patch1_exact``).
+    shard_format: int = 2
 
     def todict(self) -> dict:
         return asdict(self)
@@ -52,6 +54,10 @@ def check_config(cache_dir: Path, head: str, config: CacheConfig) -> None:
     path = cache_dir / "samples" / head / "config.json"
     if path.exists():
         recorded = json.loads(path.read_text())
+        if recorded.get("shard_format", 1) != config.shard_format:
+            raise XRefineError(f"{path}: the cache's shards are of an older format ({recorded.get('shard_format', 1)}, "
+                               f"this version writes {config.shard_format}); delete {path.parent} to rebuild them "
+                               "(the rendered scenes are reused)")
         if recorded != config.todict():
             raise XRefineError(f"{path}: the cache was built with other settings ({recorded}); "
                                "use another --cache-dir or the same settings")

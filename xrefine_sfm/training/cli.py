@@ -36,9 +36,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loss", choices=LOSSES, default=DEFAULTS.loss,
                         help="epe: robust end-point distance to the exact correspondence; sampson: the paper's "
                         "truncated epipolar loss (uses posed scenes only)")
+    parser.add_argument("--loss-eps", type=float, default=DEFAULTS.loss_eps,
+                        help="Charbonnier eps of the epe loss in px (quadratic below, linear above): larger "
+                        "values weight the 0.5-2 px errors more and pull in the tail, smaller ones the median")
     parser.add_argument("--reference-target", choices=REFERENCE_TARGETS, default=DEFAULTS.reference_target,
                         help="second head: align the member with the correspondence of the reference's pixel "
                         "centre, or of the exact sub-pixel reference")
+    parser.add_argument("--resampled-references", type=float, default=DEFAULTS.resampled_references,
+                        metavar="FRACTION",
+                        help="second head: this fraction of samples has its reference patch cut by bilinear "
+                        "sampling at the sub-pixel reference, as refine's default --reference-mode resample "
+                        "does, with the exact correspondence as target")
     parser.add_argument("--steps", type=int, default=DEFAULTS.steps, help="total optimisation steps of the run")
     parser.add_argument("--batch-size", type=int, default=DEFAULTS.batch_size, help="patch pairs per step")
     parser.add_argument("--lr", type=float, default=DEFAULTS.lr, help="peak Adam learning rate")
@@ -93,10 +101,12 @@ def run(args: argparse.Namespace) -> int:
     if len(val_set) > args.val_samples:
         val_set = val_set.subset(np.sort(np.random.default_rng(0).permutation(len(val_set))[:args.val_samples]))
     logger.info(f"{len(train_set)} training and {len(val_set)} validation samples")
-    config = TrainConfig(head=args.head, variant=args.variant, loss=args.loss, reference_target=args.reference_target,
+    config = TrainConfig(head=args.head, variant=args.variant, loss=args.loss, loss_eps=args.loss_eps,
+                         reference_target=args.reference_target,
                          steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
                          final_lr_fraction=args.final_lr_fraction, checkpoint_every=args.checkpoint_every,
-                         augment=not args.no_augment, bf16=args.bf16, seed=args.seed,
+                         augment=not args.no_augment, resampled_references=args.resampled_references,
+                         bf16=args.bf16, seed=args.seed,
                          init_weights=args.init_weights)
     provenance = {"kind": "trained from scratch by xrefine-sfm train (no official weights used)"
                   + (f", continued from {args.init_weights}" if args.init_weights else ""),

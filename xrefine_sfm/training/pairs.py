@@ -24,7 +24,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..patches import extract_patches
+from ..patches import extract_patches, extract_patches_bilinear
 from .keypoints import gaussian_noise, nearest_detections, quantise, random_positions
 from .samples import KINDS, SampleSet
 
@@ -153,6 +153,7 @@ def build_samples(view: ViewPair, head: str, rng: np.random.Generator, counts: S
         parts.append(SampleSet(
             patch1=extract_patches(view.gray1, t["kp1"][idx])[:, 0],
             patch2=extract_patches(view.gray2, t["kp2"][idx])[:, 0],
+            patch1_exact=np.rint(255 * extract_patches_bilinear(view.gray1, t["kp1"][idx])[:, 0]).astype(np.uint8),
             offset1=(t["kp1"][idx] - t["base1"][idx]).astype(np.float32),
             offset2=(t["kp2"][idx] - t["base2"][idx]).astype(np.float32),
             pair=np.full(len(idx), -1, np.int32),

@@ -2,6 +2,8 @@
 
 Per sample (all positions in COLMAP's pixel convention, all deltas in pixels):
 - ``patch1``, ``patch2``: uint8 [11, 11] gray patches, cut at trunc(keypoint) exactly as at inference.
+- ``patch1_exact``: the first patch cut by bilinear sampling centred exactly on the sub-pixel keypoint
+  (rounded to uint8), as ``refine``'s default reference mode cuts references; its target is ``gt2_exact``.
 - ``base1``, ``base2``: the pixel centres floor(kp) + 0.5 the network's deltas are added to.
 - ``offset1``, ``offset2``: keypoint - base, the sub-pixel part the network cannot see.
 - ``gt1``, ``gt2``: where the refined keypoints must go, as deltas from the bases (see ``pairs``).
@@ -20,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 KINDS = ("scene-random", "scene-sift", "scene-detected", "photo-random", "photo-sift", "photo-detected")
-PER_SAMPLE = ("patch1", "patch2", "base1", "base2", "offset1", "offset2", "gt1", "gt2", "gt2_exact",
+PER_SAMPLE = ("patch1", "patch2", "patch1_exact", "base1", "base2", "offset1", "offset2", "gt1", "gt2", "gt2_exact",
               "jacobian", "pair", "kind")
 
 
@@ -28,6 +30,7 @@ PER_SAMPLE = ("patch1", "patch2", "base1", "base2", "offset1", "offset2", "gt1",
 class SampleSet:
     patch1: np.ndarray  # [N, 11, 11] uint8
     patch2: np.ndarray
+    patch1_exact: np.ndarray  # [N, 11, 11] uint8
     base1: np.ndarray  # [N, 2] float32
     base2: np.ndarray
     offset1: np.ndarray
@@ -79,7 +82,8 @@ class SampleSet:
 
 def empty() -> SampleSet:
     vec = np.zeros((0, 2), np.float32)
-    return SampleSet(patch1=np.zeros((0, 11, 11), np.uint8), patch2=np.zeros((0, 11, 11), np.uint8),
+    patches = np.zeros((0, 11, 11), np.uint8)
+    return SampleSet(patch1=patches, patch2=patches, patch1_exact=patches,
                      base1=vec, base2=vec, offset1=vec, offset2=vec, gt1=vec, gt2=vec, gt2_exact=vec,
                      jacobian=np.zeros((0, 2, 2), np.float32), pair=np.zeros(0, np.int32),
                      kind=np.zeros(0, np.uint8), essential=np.zeros((0, 3, 3)), intrinsics1=np.zeros((0, 4)),

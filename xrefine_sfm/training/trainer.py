@@ -25,7 +25,7 @@ from .batches import training_batch
 from .checkpoint import CHECKPOINT_NAME, TrainState, generator_from_state, load_checkpoint, save_checkpoint
 from .curves import plot, write_csv
 from .init import initialise
-from .losses import endpoint_loss, sampson_loss
+from .losses import CHARBONNIER_EPS, endpoint_loss, sampson_loss
 from .samples import SampleSet
 from .validation import summarise
 
@@ -40,6 +40,9 @@ class TrainConfig:
     head: str = "second"
     variant: str = "small"
     loss: str = "epe"
+    # Charbonnier eps of the end-point loss (px): quadratic below, linear above. Small = median-seeking and
+    # robust; larger weights the 0.5-2 px errors more, which pulls in the tail (the p90) at some cost in median.
+    loss_eps: float = CHARBONNIER_EPS
     # Second-only head: "centre" = the member goes to the correspondence of the reference's pixel centre,
     # "exact" = to the correspondence of the sub-pixel reference (which the network cannot see).
     reference_target: str = "centre"
@@ -50,6 +53,9 @@ class TrainConfig:
     final_lr_fraction: float = 0.05
     checkpoint_every: int = 250
     augment: bool = True
+    # Second-only head: fraction of samples trained with the reference patch cut by bilinear sampling at the
+    # sub-pixel reference (``refine``'s default reference mode) and the exact correspondence as target.
+    resampled_references: float = 0.0
     # Encoder and attention in bfloat16 autocast (~1.8x faster on CPUs with AMX/AVX-512-BF16); the score map and
     # soft-argmax stay float32, since bfloat16 would quantise the deltas to ~0.04 px. Validation is float32.
     bf16: bool = False
@@ -63,6 +69,12 @@ class TrainConfig:
             raise XRefineError(f"--loss {self.loss}: choose from {', '.join(LOSSES)}")
         if self.reference_target not in REFERENCE_TARGETS:
             raise XRefineError(f"--reference-target {self.reference_target}: choose from {', '.join(REFERENCE_TARGETS)}")
+        if not 0.0 <= self.resampled_references <= 1.0:
+            raise XRefineError(f"--resampled-references {self.resampled_references}: must be between 0 and 1")
+        if self.resampled_references and (self.head != "second" or self.loss != "epe"):
+            raise XRefineError("--resampled-references: only for the second-only head with the epe loss")
+        if not self.loss_eps > 0:
+            raise XRefineError(f"--loss-eps {self.loss_eps}: must be positive")
         if self.steps < 1 or self.batch_size < 1 or self.checkpoint_every < 1:
             raise XRefineError("--steps, --batch-size and --checkpoint-every must be positive")
 
@@ -103,8 +115,8 @@ def objective(model: XRefineNet, batch: dict[str, torch.Tensor], config: TrainCo
         x2 = batch["base2"] + d2
         return sampson_loss(x1, x2, batch["essential"], batch["intrinsics1"], batch["intrinsics2"])
     if config.head == "second":
-        return endpoint_loss(d2, gt2)
-    return 0.5 * (endpoint_loss(d1, gt1) + endpoint_loss(d2, gt2))
+        return endpoint_loss(d2, gt2, config.loss_eps)
+    return 0.5 * (endpoint_loss(d1, gt1, config.loss_eps) + endpoint_loss(d2, gt2, config.loss_eps))
 
 
 def training_indices(samples: SampleSet, config: TrainConfig) -> np.ndarray:
@@ -128,11 +140,12 @@ def start_from(model: XRefineNet, weights: str) -> None:
 
 
 def check_resume(saved: dict, config: TrainConfig, path: Path) -> None:
-    current = asdict(config)
-    changed = [k for k in current if k not in RESUMABLE_CHANGES and saved.get(k) != current[k]]
+    current, defaults = asdict(config), asdict(TrainConfig())
+    # A setting added after the checkpoint was written counts as its default there.
+    changed = [k for k in current if k not in RESUMABLE_CHANGES and saved.get(k, defaults[k]) != current[k]]
     if changed:
         raise XRefineError(f"{path}: cannot resume with different {', '.join(changed)} "
-                           f"(checkpoint has {', '.join(f'{k}={saved.get(k)!r}' for k in changed)})")
+                           f"(checkpoint has {', '.join(f'{k}={saved.get(k, defaults[k])!r}' for k in changed)})")
 
 
 def train(config: TrainConfig, train_set: SampleSet, val_set: SampleSet, run_dir: Path, resume: bool = False,
@@ -191,7 +204,7 @@ def train(config: TrainConfig, train_set: SampleSet, val_set: SampleSet, run_dir
         for group in optimizer.param_groups:
             group["lr"] = lr_at(state.step, config)
         batch = training_batch(train_set, index[rng.integers(0, len(index), config.batch_size)], rng,
-                               dihedral=dihedral, jitter=config.augment)
+                               dihedral=dihedral, jitter=config.augment, resampled=config.resampled_references)
         loss = objective(model, batch, config)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()

@@ -6,6 +6,8 @@ Rows (validation uses held-out scenes; photo-warp samples count the same way whe
 - ``sift``: the same detections at their sub-pixel positions; the truth is the correspondence of the
   sub-pixel reference. ``engine`` adds the reference's sub-pixel offset (times the Jacobian) to the member.
 - ``gauss``: random and SIFT positions with N(0, 1.5 px) member noise (the paper's synthetic matches).
+- ``resampled`` (second-only head): the sift row's detections with the reference patch cut by bilinear
+  sampling at the sub-pixel reference, as ``refine``'s default reference mode runs; truth as in ``sift``.
 Second-only head: distance of the member to its truth. Two-view head: *match* error, how far the refined
 pair is from corresponding, |(x2 - g2) - J (x1 - g1)|, which needs no choice of where the pair should meet.
 """
@@ -25,14 +27,15 @@ EVAL_BATCH = 4096
 
 
 @torch.no_grad()
-def predict(model: XRefineNet, samples: SampleSet, batch_size: int = EVAL_BATCH) -> tuple[np.ndarray, np.ndarray]:
-    """Deltas (d1, d2) [N, 2] of the model for every sample."""
+def predict(model: XRefineNet, samples: SampleSet, batch_size: int = EVAL_BATCH, first: str = "patch1"
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Deltas (d1, d2) [N, 2] of the model for every sample; ``first`` names the first patch's field."""
     was_training = model.training
     model.eval()
     d1, d2 = [], []
     for start in range(0, len(samples), batch_size):
         batch = gather(samples, np.arange(start, min(start + batch_size, len(samples))))
-        a, b = model(batch["patch1"], batch["patch2"])
+        a, b = model(batch[first], batch["patch2"])
         d1.append(a.numpy())
         d2.append(b.numpy())
     model.train(was_training)
@@ -75,6 +78,12 @@ def summarise(model: XRefineNet, samples: SampleSet) -> dict[str, float]:
         for stage, err in errors(sub, model.head, d1[mask], d2[mask], row).items():
             out[f"{row}_{stage}_median"] = float(np.median(err))
             out[f"{row}_{stage}_p90"] = float(np.percentile(err, 90))
+    detected = np.flatnonzero(np.isin(samples.kind, [KINDS.index(k) for k in ROWS["sift"]]))
+    if model.head == "second" and len(detected):
+        sub = samples.subset(detected)
+        err = np.linalg.norm(predict(model, sub, first="patch1_exact")[1] - sub.gt2_exact, axis=1)
+        out["resampled_after_median"] = float(np.median(err))
+        out["resampled_after_p90"] = float(np.percentile(err, 90))
     key = "pixel" if "pixel_after_median" in out else "gauss"
     out["score"] = 0.5 * (out[f"{key}_after_median"] + out[f"{key}_after_p90"])
     return out
