@@ -105,7 +105,8 @@ def test_loss_eps_sets_the_charbonnier_knee(tiny_set):
         dist1 = torch.linalg.vector_norm(d1 - batch["gt1"], dim=-1)
         dist2 = torch.linalg.vector_norm(d2 - batch["gt2"], dim=-1)
         for eps in (0.25, 1.0):
-            expected = 0.5 * ((torch.sqrt(dist1**2 + eps**2) - eps).mean() + (torch.sqrt(dist2**2 + eps**2) - eps).mean())
+            charbonnier = [(torch.sqrt(d**2 + eps**2) - eps).mean() for d in (dist1, dist2)]
+            expected = 0.5 * (charbonnier[0] + charbonnier[1])
             got = objective(model, batch, TrainConfig(head="two-view", loss_eps=eps)).item()
             assert got == pytest.approx(expected.item(), rel=1e-5)
     with pytest.raises(XRefineError, match=r"--loss-eps 0.0: must be positive"):
@@ -132,7 +133,8 @@ def test_resampled_references_swap_patch_and_target_together(tiny_set):
     plain = gather(tiny_set, index)
     everything = training_batch(tiny_set, index, np.random.default_rng(0), dihedral=False, jitter=False,
                                 resampled=1.0)
-    assert torch.equal(everything["patch1"], plain["patch1_exact"]) and torch.equal(everything["gt2"], plain["gt2_exact"])
+    assert torch.equal(everything["patch1"], plain["patch1_exact"])
+    assert torch.equal(everything["gt2"], plain["gt2_exact"])
     assert not torch.equal(plain["patch1"], plain["patch1_exact"])  # the references are sub-pixel
     half = training_batch(tiny_set, index, np.random.default_rng(0), dihedral=False, jitter=False, resampled=0.5)
     swapped = (half["patch1"] == plain["patch1_exact"]).flatten(1).all(1)

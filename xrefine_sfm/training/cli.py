@@ -38,7 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "truncated epipolar loss (uses posed scenes only)")
     parser.add_argument("--loss-eps", type=float, default=DEFAULTS.loss_eps,
                         help="Charbonnier eps of the epe loss in px (quadratic below, linear above): larger "
-                        "values weight the 0.5-2 px errors more and pull in the tail, smaller ones the median")
+                        "values weight the 0.5-2 px errors more, smaller ones seek the median")
     parser.add_argument("--reference-target", choices=REFERENCE_TARGETS, default=DEFAULTS.reference_target,
                         help="second head: align the member with the correspondence of the reference's pixel "
                         "centre, or of the exact sub-pixel reference")

@@ -41,7 +41,7 @@ class TrainConfig:
     variant: str = "small"
     loss: str = "epe"
     # Charbonnier eps of the end-point loss (px): quadratic below, linear above. Small = median-seeking and
-    # robust; larger weights the 0.5-2 px errors more, which pulls in the tail (the p90) at some cost in median.
+    # robust; larger weights the 0.5-2 px errors more (1.0 and 3.0 did not improve the two-view tail, session 3).
     loss_eps: float = CHARBONNIER_EPS
     # Second-only head: "centre" = the member goes to the correspondence of the reference's pixel centre,
     # "exact" = to the correspondence of the sub-pixel reference (which the network cannot see).
