@@ -96,10 +96,9 @@ def measure(net: XRefineNet, track_length: int, members: int, batch_size: int | 
 
     pairwise = best_time(run_baseline, repeats)
     first = slice(0, batch_size)
-    first_tracks = torch.unique(track_t[first])
+    first_tracks, local_track = torch.unique(track_t[first], return_inverse=True)
     work_ratio = (counted_flops(lambda: baseline(ref_t[track_t[first]], mem_t[first]))
-                  / counted_flops(lambda: net.refine_members(ref_t[first_tracks], mem_t[first],
-                                                             track_t[first] - first_tracks[0])))
+                  / counted_flops(lambda: net.refine_members(ref_t[first_tracks], mem_t[first], local_track)))
     n = len(member_track)
     return {"track_length": track_length, "refined": n, "batch_size": batch_size, "work_ratio": work_ratio,
             "nview_fp32_kps_per_s": n / nview_fp32, "nview_default_kps_per_s": n / nview_default,
