@@ -176,9 +176,20 @@ def test_init_weights_start_a_new_cycle_from_our_weights(tiny_set, tmp_path):
     trained.load_state_dict(torch.load(tmp_path / "a" / "last.ckpt", weights_only=True)["model"])
     change = max((a - b).abs().max().item() for a, b in zip(trained.parameters(), shipped.parameters()))
     assert first.step == 1 and 0 < change < 1e-3  # one small Adam step away from the shipped weights
-    with pytest.raises(XRefineError, match="is a small two-view network; this run trains a small second one"):
-        train(TrainConfig(**{**config.__dict__, "init_weights": "xrefine_small_twoview"}), tiny_set, tiny_set,
-              tmp_path / "b", quiet=True)
+
+
+def test_init_weights_may_come_from_the_other_head(tiny_set, tmp_path):
+    """A two-view run can start from the second-only weights (same parameters); another variant is refused."""
+    config = TrainConfig(head="two-view", steps=1, batch_size=16, checkpoint_every=1000, lr=1e-4, warmup_steps=1,
+                         init_weights="xrefine_small_second")
+    train(config, tiny_set, tiny_set, tmp_path / "a", quiet=True)
+    step0 = load_weights(tmp_path / "a" / "snapshots" / "step_000000.pt")
+    second = load_weights("xrefine_small_second")
+    assert step0.head == "two-view"
+    assert all(torch.equal(a, b) for a, b in zip(step0.parameters(), second.parameters()))
+    large = TrainConfig(**{**config.__dict__, "variant": "large"})
+    with pytest.raises(XRefineError, match="is a small network; this run trains a large one"):
+        train(large, tiny_set, tiny_set, tmp_path / "b", quiet=True)
 
 
 @pytest.mark.parity

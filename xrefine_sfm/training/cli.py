@@ -64,7 +64,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true", help="continue from --run-dir/last.ckpt")
     parser.add_argument("--init-weights", default=None,
                         help="start from these weights of ours (shipped name or .pt path) with a fresh schedule "
-                             "instead of from scratch; recorded in the weights' provenance")
+                             "instead of from scratch, also from the other head of the same variant (e.g. a "
+                             "two-view run from xrefine_small_second); recorded in the weights' provenance")
     parser.add_argument("--time-limit", type=float, default=None,
                         help="minutes to train in this call; then checkpoint and stop (resume later)")
     parser.add_argument("--stop-after", type=int, default=None,

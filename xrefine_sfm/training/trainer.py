@@ -128,14 +128,17 @@ def training_indices(samples: SampleSet, config: TrainConfig) -> np.ndarray:
 
 
 def start_from(model: XRefineNet, weights: str) -> None:
-    """Copy the weights of ``weights`` into ``model``, refusing another variant or head, and official weights,
-    whose licence (AGPL-3.0) would pass to everything trained from them."""
+    """Copy the weights of ``weights`` into ``model``, refusing another variant, and official weights, whose
+    licence (AGPL-3.0) would pass to everything trained from them.
+
+    The other head of the same variant is accepted: both heads have the same parameters and differ only in
+    which score maps they read, so a two-view run can start from the second-only network's matching features.
+    """
     source = load_weights(weights)
     if source.metadata.get("provenance", {}).get("kind") == "official":
         raise XRefineError(f"{weights}: official XRefine weights (AGPL-3.0) cannot seed our weights")
-    if (source.variant, source.head) != (model.variant, model.head):
-        raise XRefineError(f"{weights}: is a {source.variant} {source.head} network; this run trains a "
-                           f"{model.variant} {model.head} one")
+    if source.variant != model.variant:
+        raise XRefineError(f"{weights}: is a {source.variant} network; this run trains a {model.variant} one")
     model.load_state_dict(source.state_dict())
 
 
