@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 
 from xrefine_sfm import XRefineError
-from xrefine_sfm.features import detector_spec
+from xrefine_sfm.features import detector_spec, l2_normalised
 from xrefine_sfm.matching import match_mutual_nn
 from xrefine_sfm.synthetic.textures import load_photo
+from xrefine_sfm.training.keypoints import detect_sift
 
 
 def photo_pair() -> tuple[np.ndarray, np.ndarray]:
@@ -31,9 +32,7 @@ def test_detector_keypoints_follow_an_exact_2x_downscale(name):
     big, small = photo_pair()
     kp1, d1 = detect(big)
     kp2, d2 = detect(small)
-    d1 /= np.linalg.norm(d1, axis=1, keepdims=True)
-    d2 /= np.linalg.norm(d2, axis=1, keepdims=True)
-    matches, _ = match_mutual_nn(d1, d2, spec.ratio, spec.min_similarity)
+    matches, _ = match_mutual_nn(l2_normalised(d1), l2_normalised(d2), spec.ratio, spec.min_similarity)
     residual = kp1[matches[:, 0], :2] / 2 - kp2[matches[:, 1], :2]
     inliers = residual[np.linalg.norm(residual, axis=1) < 1.5]
     assert len(inliers) > 60
@@ -51,3 +50,16 @@ def test_xfeat_keypoints_are_on_the_pixel_grid_at_multiples_of_32():
 def test_unknown_detector_is_named():
     with pytest.raises(XRefineError, match="unknown detector 'superpoint'; available: sift, xfeat"):
         detector_spec("superpoint")
+
+
+def test_matcher_refuses_descriptors_that_are_not_unit_rows():
+    """COLMAP's SIFT rows have norm ~512: 2 - 2 * similarity would then be ~0 for every pair, so the ratio test
+    would keep every mutual match. The matcher refuses them; the training detector hands out unit rows."""
+    big, small = photo_pair()
+    (_, d1), (_, d2) = detect_sift(big), detect_sift(small)
+    np.testing.assert_allclose(np.linalg.norm(d1, axis=1), 1.0, atol=1e-5)
+    strict, _ = match_mutual_nn(d1, d2, ratio=0.8)
+    loose, _ = match_mutual_nn(d1, d2, ratio=None)
+    assert 60 < len(strict) < len(loose)  # the ratio test removes ambiguous mutual matches
+    with pytest.raises(ValueError, match="L2-normalised"):
+        match_mutual_nn(d1 * 512, d2, ratio=0.8)

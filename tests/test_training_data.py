@@ -10,7 +10,7 @@ from xrefine_sfm.training.augment import dihedral_matrix, dihedral_patches, rand
 from xrefine_sfm.training.homography import view_pair_from_homographies, warp
 from xrefine_sfm.training.keypoints import detect_sift, gaussian_noise, nearest_detections
 from xrefine_sfm.training.losses import sampson_loss
-from xrefine_sfm.training.pairs import SampleCounts, build_samples
+from xrefine_sfm.training.pairs import MEMBER_RULES, MemberRule, SampleCounts, build_samples
 from xrefine_sfm.training.samples import KINDS, SampleSet
 from xrefine_sfm.training.scenes import overlapping_pairs, scene_view_pair
 
@@ -119,6 +119,61 @@ def test_scene_targets_satisfy_the_epipolar_geometry(synthetic_scene_small):
     moved, valid = gt.correspondences(src, (s.base1 + d)[:200], dst)
     predicted = (s.base2 + s.gt2)[:200] + s.jacobian[:200] @ d
     assert np.median(np.linalg.norm(moved[valid] - predicted[valid], axis=1)) < 0.01
+
+
+def detected_member_errors(gt, src: str, dst: str, view, rule: MemberRule) -> tuple[np.ndarray, np.ndarray]:
+    """(members, distance of each member to the true match of its sub-pixel reference) of detected samples."""
+    s = build_samples(view, "second", np.random.default_rng(5), SampleCounts(random=0, sift=0, detected=600), rule)
+    assert set(np.unique(s.kind)) == {KINDS.index("scene-detected")}
+    reference, member = s.base1 + s.offset1, s.base2 + s.offset2
+    truth, valid = gt.correspondences(src, reference, dst)
+    assert valid.all()
+    return reference, member, np.linalg.norm(member - truth, axis=1)
+
+
+def test_detected_members_lie_within_the_detection_radius(synthetic_scene_small):
+    """Real detections as members: their error is what refinement must undo, up to the radius we accept."""
+    from xrefine_sfm.synthetic import SceneGroundTruth
+
+    gt = SceneGroundTruth.load(synthetic_scene_small)
+    src, dst, _ = max(overlapping_pairs(gt), key=lambda p: p[2])
+    view = scene_view_pair(gt, src, dst, {}, {})
+    error = {}
+    for members in MEMBER_RULES:
+        for radius in (2.5, 4.0):
+            *_, error[members, radius] = detected_member_errors(gt, src, dst, view, MemberRule(members, radius))
+            assert error[members, radius].max() <= radius + 1e-4
+        # The wider radius keeps every match of the narrower one (same draws) and adds those 2.5-4 px off.
+        np.testing.assert_array_equal(np.sort(error[members, 4.0][error[members, 4.0] <= 2.5]),
+                                      np.sort(error[members, 2.5]))
+    # The nearest detection also pairs neighbouring features that no descriptor would match: many more errors
+    # beyond 2.5 px than real matches have.
+    far = {m: (error[m, 4.0] > 2.5).sum() for m in MEMBER_RULES}
+    assert far["nearest"] >= 5 and far["nearest"] > 3 * far["matched"]
+
+
+def test_matched_members_are_mutual_descriptor_matches(synthetic_scene_small):
+    """``matched`` members are the detections a SIFT matcher pairs with the reference (brute force here)."""
+    from xrefine_sfm.synthetic import SceneGroundTruth
+
+    gt = SceneGroundTruth.load(synthetic_scene_small)
+    src, dst, _ = max(overlapping_pairs(gt), key=lambda p: p[2])
+    detections: dict = {}
+    view = scene_view_pair(gt, src, dst, {}, detections)
+    reference, member, _ = detected_member_errors(gt, src, dst, view, MemberRule("matched", 4.0))
+    (kp1, desc1), (kp2, desc2) = detections[src], detections[dst]
+    similarity = desc1.astype(np.float64) @ desc2.T.astype(np.float64)
+    distance = np.sqrt(np.maximum(2 - 2 * similarity, 0))  # unit descriptors
+    best2, best1 = distance.argmin(axis=1), distance.argmin(axis=0)
+    second = np.sort(distance, axis=1)[:, 1]
+
+    def is_match(i: int, j: int) -> bool:
+        return best2[i] == j and best1[j] == i and distance[i, j] <= 0.8 * second[i] + 1e-6  # mutual + ratio
+
+    assert len(reference) > 100
+    for r, m in zip(reference, member):  # SIFT repeats a position for each orientation: any of them may match
+        rows, cols = np.flatnonzero(np.all(kp1 == r, axis=1)), np.flatnonzero(np.all(kp2 == m, axis=1))
+        assert any(is_match(i, j) for i in rows for j in cols)
 
 
 def test_sift_keypoints_use_the_colmap_convention():

@@ -109,6 +109,12 @@ class Features:
     descriptors: np.ndarray  # [N, D] float32, L2-normalised
 
 
+def l2_normalised(descriptors: np.ndarray) -> np.ndarray:
+    """Unit rows, which the matcher's distance 2 - 2 * similarity assumes (COLMAP's uint8 SIFT rows are ~512)."""
+    norms = np.linalg.norm(descriptors, axis=1, keepdims=True)
+    return (descriptors / np.maximum(norms, 1e-12)).astype(np.float32)
+
+
 def read_gray(path: Path) -> np.ndarray:
     image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
     if image is None:
@@ -135,8 +141,7 @@ def detect_image(path: Path, detector: Detector, max_edge: int) -> Features:
     keypoints[:, 1] /= sy
     if keypoints.shape[1] >= 3:  # scale columns follow the image
         keypoints[:, 2] /= (sx + sy) / 2
-    norms = np.linalg.norm(descriptors, axis=1, keepdims=True)
-    return Features(keypoints, descriptors / np.maximum(norms, 1e-12))
+    return Features(keypoints, l2_normalised(descriptors))
 
 
 def extract_features(image_dir: Path, names: list[str], detector: str = "sift", max_edge: int = 1600,

@@ -22,6 +22,10 @@ def match_mutual_nn(desc0: np.ndarray, desc1: np.ndarray, ratio: float | None = 
     """Matches [M, 2] (uint32 indices into desc0, desc1) and their similarity scores [M]."""
     if len(desc0) == 0 or len(desc1) == 0:
         return np.zeros((0, 2), np.uint32), np.zeros(0, np.float32)
+    for desc in (desc0, desc1):  # raw SIFT rows (norm ~512) would make every squared distance 0 and pass any ratio
+        norms = np.linalg.norm(desc, axis=1)
+        if not np.allclose(norms, 1.0, atol=1e-3):
+            raise ValueError(f"descriptors must be L2-normalised (row norms {norms.min():.3g}-{norms.max():.3g})")
     d0, d1 = torch.from_numpy(desc0).float(), torch.from_numpy(desc1).float()
     sim = d0 @ d1.T
     k = 2 if (ratio is not None and len(desc1) > 1) else 1

@@ -19,7 +19,7 @@ from tqdm import tqdm
 from .. import XRefineError, logger
 from ..synthetic import SceneGroundTruth
 from .homography import random_photo_pair
-from .pairs import SampleCounts, build_samples
+from .pairs import MemberRule, SampleCounts, build_samples
 from .samples import SampleSet, load_shards
 from .scenes import overlapping_pairs, render_scenes, scene_view_pair, split_specs
 
@@ -37,6 +37,8 @@ class CacheConfig:
     val_images: int = 6
     photo_pairs: int = 300  # training only: validation is on held-out rendered scenes
     counts: SampleCounts = field(default_factory=SampleCounts)
+    # members of detected samples (cycles 1-3 of the shipped weights: MemberRule("nearest", 2.5))
+    members: MemberRule = field(default_factory=MemberRule)
     seed: int = 0
     # What a shard holds: 2 added the bilinearly resampled reference patch (``patch1_exact``).
     shard_format: int = 2
@@ -66,18 +68,20 @@ def check_config(cache_dir: Path, head: str, config: CacheConfig) -> None:
         path.write_text(json.dumps(config.todict(), indent=1) + "\n")
 
 
-def scene_shard(scene_dir: Path, head: str, rng: np.random.Generator, counts: SampleCounts) -> SampleSet:
+def scene_shard(scene_dir: Path, head: str, rng: np.random.Generator, config: CacheConfig) -> SampleSet:
     """Samples of every overlapping ordered pair of one scene."""
     gt = SceneGroundTruth.load(scene_dir)
     grays: dict[str, np.ndarray] = {}
     detections: dict[str, np.ndarray] = {}
-    sets = [build_samples(scene_view_pair(gt, src, dst, grays, detections), head, rng, counts)
+    sets = [build_samples(scene_view_pair(gt, src, dst, grays, detections), head, rng, config.counts,
+                          config.members)
             for src, dst, _ in overlapping_pairs(gt)]
     return SampleSet.concatenate(sets)
 
 
-def photo_shard(head: str, rng: np.random.Generator, num_pairs: int, counts: SampleCounts) -> SampleSet:
-    return SampleSet.concatenate([build_samples(random_photo_pair(rng), head, rng, counts) for _ in range(num_pairs)])
+def photo_shard(head: str, rng: np.random.Generator, num_pairs: int, config: CacheConfig) -> SampleSet:
+    return SampleSet.concatenate([build_samples(random_photo_pair(rng), head, rng, config.counts, config.members)
+                                  for _ in range(num_pairs)])
 
 
 def build_cache(cache_dir: Path, head: str, config: CacheConfig = CacheConfig(), quiet: bool = True
@@ -97,7 +101,7 @@ def build_cache(cache_dir: Path, head: str, config: CacheConfig = CacheConfig(),
             if not path.exists():
                 (scene_dir,) = render_scenes(scene_root, [spec])
                 rng = np.random.default_rng([config.seed, HEAD_INDEX[head], spec.seed])
-                samples = scene_shard(scene_dir, head, rng, config.counts)
+                samples = scene_shard(scene_dir, head, rng, config)
                 samples.save(path)
                 logger.info(f"{path.name}: {len(samples)} samples")
             shards[split].append(path)
@@ -108,7 +112,7 @@ def build_cache(cache_dir: Path, head: str, config: CacheConfig = CacheConfig(),
         if not path.exists():
             rng = np.random.default_rng([config.seed, HEAD_INDEX[head], 10**6 + k])
             count = min(PHOTO_PAIRS_PER_SHARD, config.photo_pairs - k * PHOTO_PAIRS_PER_SHARD)
-            samples = photo_shard(head, rng, count, config.counts)
+            samples = photo_shard(head, rng, count, config)
             samples.save(path)
             logger.info(f"{path.name}: {len(samples)} samples")
         shards["train"].append(path)

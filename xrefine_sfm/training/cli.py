@@ -17,7 +17,7 @@ import torch
 from .. import logger
 from ..model import HEADS, VARIANTS
 from .cache import CacheConfig, build_cache, load_split
-from .pairs import SampleCounts
+from .pairs import MEMBER_RULES, MemberRule, SampleCounts
 from .trainer import LOSSES, REFERENCE_TARGETS, TrainConfig, train
 
 DEFAULT_CACHE = Path("/tmp/xrefine_train_cache")
@@ -84,6 +84,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                  CACHE_DEFAULTS.counts.detected],
                         help="reference keypoints drawn per view pair: random positions, SIFT with Gaussian "
                         "member noise, SIFT with the nearest image-2 detection as member")
+    parser.add_argument("--detected-members", choices=MEMBER_RULES, default=CACHE_DEFAULTS.members.members,
+                        help="members of the detected samples: the SIFT keypoint the reference's descriptor matches "
+                        "(as a real pipeline pairs them) or the one nearest the true correspondence (cycles 1-3)")
+    parser.add_argument("--detection-radius", type=float, default=CACHE_DEFAULTS.members.radius,
+                        help="px: the farthest that member may lie from the true correspondence (default: COLMAP's "
+                        "RANSAC max_error, the largest error verified matches have; cycles 1-3 used 2.5)")
     parser.add_argument("--val-samples", type=int, default=40000,
                         help="validation samples used at each checkpoint (a fixed random subset)")
     parser.add_argument("--build-only", action="store_true", help="build the cache and stop")
@@ -94,7 +100,8 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     cache_config = CacheConfig(train_scenes=args.train_scenes, val_scenes=args.val_scenes,
                                train_images=args.train_images, val_images=args.val_images,
-                               photo_pairs=args.photo_pairs, counts=SampleCounts(*args.samples_per_pair))
+                               photo_pairs=args.photo_pairs, counts=SampleCounts(*args.samples_per_pair),
+                               members=MemberRule(args.detected_members, args.detection_radius))
     shards = build_cache(args.cache_dir, args.head, cache_config, quiet=args.quiet)
     if args.build_only:
         return 0

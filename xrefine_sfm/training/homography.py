@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 from scipy.ndimage import map_coordinates
 
-from .keypoints import detect_sift
+from .keypoints import descriptor_matches, detect_sift
 from .pairs import ViewPair, to_gray_u8
 from .photometric import PhotoChange, apply
 
@@ -95,8 +95,10 @@ def view_pair_from_homographies(photo: np.ndarray, H1: np.ndarray, H2: np.ndarra
             return np.where(valid[:, None], dst, np.nan), valid
         return correspond
 
+    (sift1, descriptors1), (sift2, descriptors2) = detect_sift(views[0]), detect_sift(views[1])
     return ViewPair(gray1=views[0], gray2=views[1], forward=mapping(H1, H2), backward=mapping(H2, H1),
-                    sift1=detect_sift(views[0])[0], sift2=detect_sift(views[1])[0], source="photo")
+                    sift1=sift1, sift2=sift2, sift_matches=descriptor_matches(descriptors1, descriptors2),
+                    source="photo")
 
 
 def random_photo_pair(rng: np.random.Generator, size: tuple[int, int] = VIEW_SIZE) -> ViewPair:

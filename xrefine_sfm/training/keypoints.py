@@ -13,7 +13,8 @@ from functools import lru_cache
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..features import Detector, sift_detector
+from ..features import Detector, l2_normalised, sift_detector
+from ..matching import match_mutual_nn
 
 NOISE_SIGMA = 1.5  # px, per coordinate (the paper's choice)
 NOISE_LIMIT = 5.0  # px: values this large are redrawn (the patch radius)
@@ -36,7 +37,12 @@ def detect_sift(gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     about +0.25 px per axis from its image doubling, which would bias the references).
     """
     keypoints, descriptors = _sift()(np.ascontiguousarray(gray))
-    return keypoints[:, :2].astype(np.float64), descriptors
+    return keypoints[:, :2].astype(np.float64), l2_normalised(descriptors)
+
+
+def descriptor_matches(descriptors1: np.ndarray, descriptors2: np.ndarray) -> np.ndarray:
+    """[M, 2] indices of mutual nearest-neighbour descriptor matches with the ratio test (the pipeline's matcher)."""
+    return match_mutual_nn(descriptors1, descriptors2)[0].astype(np.int64)
 
 
 def quantise(xy: np.ndarray) -> np.ndarray:

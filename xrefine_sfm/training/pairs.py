@@ -14,7 +14,11 @@ floor(kp) + 0.5), so every target is a function of those pixels alone and traini
   is the best estimate when both keypoints are equally noisy.
 
 Member keypoints are either the true correspondence plus N(0, 1.5 px) noise (both keypoints for the
-two-view head) or a real detection: the image-2 SIFT keypoint nearest the true correspondence.
+two-view head) or a real detection, picked one of two ways (``MemberRule``):
+- ``matched``: the SIFT keypoint its descriptor matches (mutual nearest neighbour, ratio test), as a real
+  pipeline pairs them; it counts when it lies within the detection radius of the true correspondence.
+- ``nearest``: the image-2 SIFT keypoint nearest the true correspondence (mutual, within the radius), which
+  also pairs neighbouring features that no descriptor would match (cycles 1-3 were trained on these).
 """
 
 from __future__ import annotations
@@ -32,7 +36,9 @@ Correspondence = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]  # xy [N,
 
 JACOBIAN_STEP = 0.5  # px, central differences
 MAX_TARGET = 6.0  # px per axis: beyond the network's reach (~3.4 px), such samples only add noise
-DETECTION_RADIUS = 2.5  # px: how far a detection may lie from the true correspondence to count as a match
+# px: how far a detection may lie from the true correspondence to count as a match. COLMAP's RANSAC keeps
+# matches up to 4 px off (its default max_error), so refinement meets such errors and must be trained on them.
+DETECTION_RADIUS = 4.0
 RGB_TO_GRAY = np.array([0.299, 0.587, 0.114])
 
 
@@ -46,6 +52,7 @@ class ViewPair:
     backward: Correspondence  # view 2 -> view 1
     sift1: np.ndarray  # [K, 2] detections (COLMAP convention)
     sift2: np.ndarray
+    sift_matches: np.ndarray  # [M, 2] indices into sift1, sift2 of their descriptor matches
     source: str  # "scene" or "photo"
     essential: np.ndarray | None = None  # 3x3, None for views without a pose (photo warps)
     intrinsics1: np.ndarray | None = None  # (fx, fy, cx, cy)
@@ -59,6 +66,17 @@ class SampleCounts:
     random: int = 512
     sift: int = 512
     detected: int = 1024
+
+
+@dataclass(frozen=True)
+class MemberRule:
+    """Which image-2 detection serves as the member of a ``detected`` sample (see the module docstring)."""
+
+    members: str = "matched"  # "matched" or "nearest"
+    radius: float = DETECTION_RADIUS  # px from the true correspondence
+
+
+MEMBER_RULES = ("matched", "nearest")
 
 
 def to_gray_u8(rgb: np.ndarray) -> np.ndarray:
@@ -87,44 +105,52 @@ def inside(xy: np.ndarray, image: np.ndarray) -> np.ndarray:
     return np.isfinite(xy).all(1) & (xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)
 
 
-def reference_keypoints(view: ViewPair, rng: np.random.Generator, counts: SampleCounts
-                        ) -> list[tuple[str, np.ndarray]]:
-    """(kind name suffix, image-1 keypoints) for each keypoint source."""
+def reference_keypoints(view: ViewPair, rng: np.random.Generator, counts: SampleCounts, rule: MemberRule
+                        ) -> list[tuple[str, np.ndarray, np.ndarray | None]]:
+    """(kind name suffix, image-1 keypoints, their paired image-2 detections or None) per keypoint source."""
     h, w = view.gray1.shape[:2]
+    random = random_positions(rng, w, h, counts.random)
+    sift = view.sift1[rng.permutation(len(view.sift1))[:counts.sift]]
+    if rule.members == "matched":
+        chosen = view.sift_matches[rng.permutation(len(view.sift_matches))[:counts.detected]]
+        detected = view.sift1[chosen[:, 0]], view.sift2[chosen[:, 1]]
+    else:
+        detected = view.sift1[rng.permutation(len(view.sift1))[:counts.detected]], None
+    return [("random", random, None), ("sift", sift, None), ("detected", *detected)]
 
-    def pick(xy: np.ndarray, n: int) -> np.ndarray:
-        return xy[rng.permutation(len(xy))[:n]]
-    return [("random", random_positions(rng, w, h, counts.random)),
-            ("sift", pick(view.sift1, counts.sift)),
-            ("detected", pick(view.sift1, counts.detected))]
 
-
-def member_keypoints(view: ViewPair, kind: str, truth2: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Image-2 keypoints for true correspondences ``truth2``: noisy copies, or the nearest detections (NaN: none)."""
+def member_keypoints(view: ViewPair, kind: str, truth2: np.ndarray, rng: np.random.Generator, rule: MemberRule,
+                     paired: np.ndarray | None) -> np.ndarray:
+    """Image-2 keypoints for true correspondences ``truth2``: noisy copies or detections (NaN: none)."""
     if kind != "detected":
         return truth2 + gaussian_noise(rng, truth2.shape)
+    if paired is not None:
+        near = np.linalg.norm(paired - truth2, axis=1) <= rule.radius  # False where the truth is NaN
+        return np.where(near[:, None], paired, np.nan)
     if len(view.sift2) == 0:
         return np.full_like(truth2, np.nan)
-    index = nearest_detections(truth2, view.sift2, DETECTION_RADIUS)
+    index = nearest_detections(truth2, view.sift2, rule.radius)
     return np.where((index >= 0)[:, None], view.sift2[np.maximum(index, 0)], np.nan)
 
 
-def second_only_targets(view: ViewPair, kind: str, ref: np.ndarray, rng: np.random.Generator) -> dict:
+def second_only_targets(view: ViewPair, kind: str, ref: np.ndarray, paired: np.ndarray | None,
+                        rng: np.random.Generator, rule: MemberRule) -> dict:
     anchor = quantise(ref)
     truth2, valid = view.forward(anchor)
     exact2, valid_exact = view.forward(ref)
     jac, valid_jac = jacobian(view.forward, anchor)
-    member = member_keypoints(view, kind, exact2, rng)
+    member = member_keypoints(view, kind, exact2, rng, rule, paired)
     keep = valid & valid_exact & valid_jac & inside(member, view.gray2)
     base2 = quantise(member)
     return dict(keep=keep, kp1=ref, kp2=member, base1=anchor, base2=base2, gt1=np.zeros_like(ref),
                 gt2=truth2 - base2, gt2_exact=exact2 - base2, jacobian=jac)
 
 
-def two_view_targets(view: ViewPair, kind: str, points: np.ndarray, rng: np.random.Generator) -> dict:
+def two_view_targets(view: ViewPair, kind: str, points: np.ndarray, paired: np.ndarray | None,
+                     rng: np.random.Generator, rule: MemberRule) -> dict:
     truth2, valid = view.forward(points)
     kp1 = points + gaussian_noise(rng, points.shape) if kind != "detected" else points
-    kp2 = member_keypoints(view, kind, truth2, rng)
+    kp2 = member_keypoints(view, kind, truth2, rng, rule, paired)
     keep = valid & inside(kp1, view.gray1) & inside(kp2, view.gray2)
     base1, base2 = quantise(kp1), quantise(kp2)
     back, valid_back = view.backward(np.where(keep[:, None], base2, 0.0))
@@ -136,15 +162,15 @@ def two_view_targets(view: ViewPair, kind: str, points: np.ndarray, rng: np.rand
                 gt2_exact=mid2 - base2, jacobian=jac)
 
 
-def build_samples(view: ViewPair, head: str, rng: np.random.Generator, counts: SampleCounts = SampleCounts()
-                  ) -> SampleSet:
+def build_samples(view: ViewPair, head: str, rng: np.random.Generator, counts: SampleCounts = SampleCounts(),
+                  rule: MemberRule = MemberRule()) -> SampleSet:
     """All samples of one ordered view pair for ``head`` ("second" or "two-view")."""
     has_pose = view.essential is not None
     parts = []
-    for kind, ref in reference_keypoints(view, rng, counts):
+    for kind, ref, paired in reference_keypoints(view, rng, counts, rule):
         if len(ref) == 0:
             continue
-        t = (second_only_targets if head == "second" else two_view_targets)(view, kind, ref, rng)
+        t = (second_only_targets if head == "second" else two_view_targets)(view, kind, ref, paired, rng, rule)
         keep = t["keep"] & (np.abs(t["gt2"]) <= MAX_TARGET).all(1) & (np.abs(t["gt1"]) <= MAX_TARGET).all(1)
         idx = np.flatnonzero(keep)
         if len(idx) == 0:
