@@ -150,6 +150,8 @@ def test_detected_members_lie_within_the_detection_radius(synthetic_scene_small)
     # beyond 2.5 px than real matches have.
     far = {m: (error[m, 4.0] > 2.5).sum() for m in MEMBER_RULES}
     assert far["nearest"] >= 5 and far["nearest"] > 3 * far["matched"]
+    with pytest.raises(ValueError, match="detected members 'closest': expected one of matched, nearest"):
+        MemberRule("closest")
 
 
 def test_matched_members_are_mutual_descriptor_matches(synthetic_scene_small):

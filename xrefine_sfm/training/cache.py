@@ -72,7 +72,7 @@ def scene_shard(scene_dir: Path, head: str, rng: np.random.Generator, config: Ca
     """Samples of every overlapping ordered pair of one scene."""
     gt = SceneGroundTruth.load(scene_dir)
     grays: dict[str, np.ndarray] = {}
-    detections: dict[str, np.ndarray] = {}
+    detections: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     sets = [build_samples(scene_view_pair(gt, src, dst, grays, detections), head, rng, config.counts,
                           config.members)
             for src, dst, _ in overlapping_pairs(gt)]

@@ -72,8 +72,12 @@ class SampleCounts:
 class MemberRule:
     """Which image-2 detection serves as the member of a ``detected`` sample (see the module docstring)."""
 
-    members: str = "matched"  # "matched" or "nearest"
+    members: str = "matched"  # one of MEMBER_RULES
     radius: float = DETECTION_RADIUS  # px from the true correspondence
+
+    def __post_init__(self) -> None:
+        if self.members not in MEMBER_RULES:
+            raise ValueError(f"detected members {self.members!r}: expected one of {', '.join(MEMBER_RULES)}")
 
 
 MEMBER_RULES = ("matched", "nearest")
@@ -109,14 +113,14 @@ def reference_keypoints(view: ViewPair, rng: np.random.Generator, counts: Sample
                         ) -> list[tuple[str, np.ndarray, np.ndarray | None]]:
     """(kind name suffix, image-1 keypoints, their paired image-2 detections or None) per keypoint source."""
     h, w = view.gray1.shape[:2]
-    random = random_positions(rng, w, h, counts.random)
+    uniform = random_positions(rng, w, h, counts.random)
     sift = view.sift1[rng.permutation(len(view.sift1))[:counts.sift]]
     if rule.members == "matched":
         chosen = view.sift_matches[rng.permutation(len(view.sift_matches))[:counts.detected]]
         detected = view.sift1[chosen[:, 0]], view.sift2[chosen[:, 1]]
     else:
         detected = view.sift1[rng.permutation(len(view.sift1))[:counts.detected]], None
-    return [("random", random, None), ("sift", sift, None), ("detected", *detected)]
+    return [("random", uniform, None), ("sift", sift, None), ("detected", *detected)]
 
 
 def member_keypoints(view: ViewPair, kind: str, truth2: np.ndarray, rng: np.random.Generator, rule: MemberRule,
