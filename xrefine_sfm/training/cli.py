@@ -83,7 +83,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         default=[CACHE_DEFAULTS.counts.random, CACHE_DEFAULTS.counts.sift,
                                  CACHE_DEFAULTS.counts.detected],
                         help="reference keypoints drawn per view pair: random positions, SIFT with Gaussian "
-                        "member noise, SIFT with the nearest image-2 detection as member")
+                        "member noise, SIFT with a real image-2 detection as member (see --detected-members)")
     parser.add_argument("--detected-members", choices=MEMBER_RULES, default=CACHE_DEFAULTS.members.members,
                         help="members of the detected samples: the SIFT keypoint the reference's descriptor matches "
                         "(as a real pipeline pairs them) or the one nearest the true correspondence (cycles 1-3)")
