@@ -15,6 +15,8 @@ aligning with the sub-pixel reference needs when the network aligns with the ref
 reference patch cut by bilinear sampling centred exactly on the sub-pixel reference.
 Two-view weights (both keypoints move) are scored by how far the refined pair is from corresponding:
 |refined2 - true correspondence of refined1| (exact, by ray casting), under the method name ``<name> [match]``.
+A second table splits every all-scene row by the unrefined member's distance to the truth (0-1, 1-2, 2-3,
+3-4 px): the few matches that start far off are where networks differ most and decide ETH3D's 2/5 cm entries.
 
     .venv/bin/python pipelines/bench_weights.py --output outputs/bench_weights.json
 """
@@ -40,6 +42,7 @@ OFFICIAL = {"official second-only": "xrefine_small_general_adjust_only_second_ke
             "official two-view": "xrefine_small_general.pth"}
 BENCH_SCENES, BENCH_IMAGES, BENCH_WIDTH = 4, 6, 800
 MAX_ERROR = 4.0  # px
+INITIAL_ERROR_BINS = (0.0, 1.0, 2.0, 3.0, MAX_ERROR)  # px, the last bin closed
 
 
 def read_rgb(gt: SceneGroundTruth, name: str) -> np.ndarray:
@@ -83,13 +86,22 @@ def stats(errors: np.ndarray) -> dict:
             "mean": float(errors.mean()), "count": int(len(errors))}
 
 
+def initial_error_bin(initial: np.ndarray) -> np.ndarray:
+    """Bin index of each unrefined member's distance to the truth (``INITIAL_ERROR_BINS``, the top edge in the last)."""
+    return np.digitize(initial, INITIAL_ERROR_BINS[1:-1])
+
+
+def bin_label(index: int) -> str:
+    return f"{INITIAL_ERROR_BINS[index]:g}-{INITIAL_ERROR_BINS[index + 1]:g} px"
+
+
 def main(cache_dir: Path, official_dir: Path, candidates: dict[str, str], max_error: float = MAX_ERROR,
          threads: int = 1) -> dict:
     torch.set_num_threads(threads)
     models = {name: load_weights(official_dir / file) for name, file in OFFICIAL.items()}
     models.update({name: load_weights(spec) for name, spec in candidates.items()})
     specs = split_specs("bench", BENCH_SCENES, BENCH_IMAGES, BENCH_WIDTH)
-    errors: dict[tuple[str, str, str], list[np.ndarray]] = {}
+    errors: dict[tuple[str, str, str], list[np.ndarray]] = {}  # rows of (initial error, error)
     for spec, folder in zip(specs, render_scenes(cache_dir / "scenes", specs)):
         gt = SceneGroundTruth.load(folder)
         for pair in scene_matches(gt, max_error):
@@ -98,6 +110,7 @@ def main(cache_dir: Path, official_dir: Path, candidates: dict[str, str], max_er
                 ref, member, truth = pair[kind]
                 if len(ref) == 0:
                     continue
+                initial = np.linalg.norm(member - truth, axis=1)
                 rows = {"unrefined": member}
                 offset = ref - quantise(ref)
                 for name, model in models.items():
@@ -113,20 +126,36 @@ def main(cache_dir: Path, official_dir: Path, candidates: dict[str, str], max_er
                 for method, xy in rows.items():
                     xy, target = xy if isinstance(xy, tuple) else (xy, truth)
                     err = np.linalg.norm(xy - target, axis=1)
-                    err = err[np.isfinite(err)]
+                    finite = np.isfinite(err)
                     for preset in (spec.preset, "all"):
-                        errors.setdefault((preset, kind, method), []).append(err)
+                        errors.setdefault((preset, kind, method), []).append(
+                            np.stack([initial[finite], err[finite]], axis=1))
     order = {"all": 0, "indoor": 1, "outdoor": 2, "pixel": 0, "sift": 1}
     keys = sorted(errors, key=lambda k: (order[k[0]], order[k[1]]))  # stable: methods keep their order
-    table = {f"{preset}/{kind}/{method}": stats(np.concatenate(errors[(preset, kind, method)]))
-             for preset, kind, method in keys}
-    return {"scenes": [s.name for s in specs], "max_error_px": max_error, "rows": table}
+    table, by_initial = {}, {}
+    for preset, kind, method in keys:
+        rows = np.concatenate(errors[(preset, kind, method)])
+        table[f"{preset}/{kind}/{method}"] = stats(rows[:, 1])
+        if preset != "all" or method == "unrefined":  # unrefined: the bin edges themselves
+            continue
+        bins = initial_error_bin(rows[:, 0])
+        by_initial[f"{kind}/{method}"] = {bin_label(b): stats(rows[bins == b, 1])
+                                          for b in range(len(INITIAL_ERROR_BINS) - 1) if (bins == b).any()}
+    return {"scenes": [s.name for s in specs], "max_error_px": max_error, "rows": table,
+            "by_initial_error": by_initial}
 
 
 def print_table(result: dict) -> None:
     print(f"{'scenes / keypoints / method':<62} {'median':>8} {'p90':>8} {'mean':>8} {'count':>7}")
     for key, row in result["rows"].items():
         print(f"{key:<62} {row['median']:8.3f} {row['p90']:8.3f} {row['mean']:8.3f} {row['count']:7d}")
+    labels = [bin_label(b) for b in range(len(INITIAL_ERROR_BINS) - 1)]
+    print(f"\nall scenes, by unrefined error: median / p90 px (count)\n{'keypoints / method':<52}"
+          + "".join(f"{label:>22}" for label in labels))
+    for key, bins in result["by_initial_error"].items():
+        cells = [f"{bins[label]['median']:.3f} / {bins[label]['p90']:.3f} ({bins[label]['count']})"
+                 if label in bins else "-" for label in labels]
+        print(f"{key:<52}" + "".join(f"{cell:>22}" for cell in cells))
 
 
 if __name__ == "__main__":

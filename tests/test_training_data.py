@@ -154,6 +154,27 @@ def test_detected_members_lie_within_the_detection_radius(synthetic_scene_small)
         MemberRule("closest")
 
 
+def test_member_noise_sets_how_far_noisy_members_start(synthetic_scene_small):
+    """--member-noise: the random and SIFT samples' members lie N(0, sigma) per axis from the exact truth,
+    truncated at the patch radius (5 px) as ``gaussian_noise`` redraws."""
+    from scipy.stats import truncnorm
+
+    from xrefine_sfm import XRefineError
+    from xrefine_sfm.synthetic import SceneGroundTruth
+
+    gt = SceneGroundTruth.load(synthetic_scene_small)
+    src, dst, _ = max(overlapping_pairs(gt), key=lambda p: p[2])
+    view = scene_view_pair(gt, src, dst, {}, {})
+    for sigma in (1.5, 2.5):
+        s = build_samples(view, "second", np.random.default_rng(2), SampleCounts(random=600, sift=300, detected=0),
+                          MemberRule(noise=sigma))
+        member, truth = s.base2 + s.offset2, s.base2 + s.gt2_exact  # truth: the exact reference's match
+        expected = truncnorm(-5.0 / sigma, 5.0 / sigma, scale=sigma).std()  # 1.47 and 2.20 px
+        assert len(s) > 500 and abs((member - truth).std() - expected) < 0.05 * expected
+    with pytest.raises(XRefineError, match=r"--member-noise 0.0: must be a positive standard deviation"):
+        MemberRule(noise=0.0)
+
+
 def test_matched_members_are_mutual_descriptor_matches(synthetic_scene_small):
     """``matched`` members are the detections a SIFT matcher pairs with the reference (brute force here)."""
     from xrefine_sfm.synthetic import SceneGroundTruth

@@ -19,12 +19,15 @@ from tqdm import tqdm
 from .. import XRefineError, logger
 from ..synthetic import SceneGroundTruth
 from .homography import random_photo_pair
+from .keypoints import NOISE_SIGMA
 from .pairs import MemberRule, SampleCounts, build_samples
 from .samples import SampleSet, load_shards
 from .scenes import overlapping_pairs, render_scenes, scene_view_pair, split_specs
 
 PHOTO_PAIRS_PER_SHARD = 50
 HEAD_INDEX = {"second": 0, "two-view": 1}
+# Settings added after caches had been built without them: (section, key) -> the value those builds used.
+LATER_SETTINGS = {("members", "noise"): NOISE_SIGMA}
 
 
 @dataclass(frozen=True)
@@ -56,6 +59,9 @@ def check_config(cache_dir: Path, head: str, config: CacheConfig) -> None:
     path = cache_dir / "samples" / head / "config.json"
     if path.exists():
         recorded = json.loads(path.read_text())
+        for (section, key), value in LATER_SETTINGS.items():
+            if section in recorded:
+                recorded[section].setdefault(key, value)
         if recorded.get("shard_format", 1) != config.shard_format:
             raise XRefineError(f"{path}: the cache's shards are of an older format ({recorded.get('shard_format', 1)}, "
                                f"this version writes {config.shard_format}); delete {path.parent} to rebuild them "

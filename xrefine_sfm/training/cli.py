@@ -90,6 +90,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--detection-radius", type=float, default=CACHE_DEFAULTS.members.radius,
                         help="px: the farthest that member may lie from the true correspondence (default: COLMAP's "
                         "RANSAC max_error, the largest error verified matches have; cycles 1-3 used 2.5)")
+    parser.add_argument("--member-noise", type=float, default=CACHE_DEFAULTS.members.noise, metavar="PX",
+                        help="standard deviation per axis of the Gaussian noise that makes the members of the random "
+                        "and SIFT samples (both keypoints for two-view); larger values teach larger corrections")
     parser.add_argument("--val-samples", type=int, default=40000,
                         help="validation samples used at each checkpoint (a fixed random subset)")
     parser.add_argument("--build-only", action="store_true", help="build the cache and stop")
@@ -101,7 +104,8 @@ def run(args: argparse.Namespace) -> int:
     cache_config = CacheConfig(train_scenes=args.train_scenes, val_scenes=args.val_scenes,
                                train_images=args.train_images, val_images=args.val_images,
                                photo_pairs=args.photo_pairs, counts=SampleCounts(*args.samples_per_pair),
-                               members=MemberRule(args.detected_members, args.detection_radius))
+                               members=MemberRule(args.detected_members, args.detection_radius,
+                                                  args.member_noise))
     shards = build_cache(args.cache_dir, args.head, cache_config, quiet=args.quiet)
     if args.build_only:
         return 0

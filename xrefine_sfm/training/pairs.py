@@ -13,8 +13,8 @@ floor(kp) + 0.5), so every target is a function of those pixels alone and traini
   exact correspondence. The two refined keypoints then correspond exactly, and each moves half way, which
   is the best estimate when both keypoints are equally noisy.
 
-Member keypoints are either the true correspondence plus N(0, 1.5 px) noise (both keypoints for the
-two-view head) or a real detection, picked one of two ways (``MemberRule``):
+Member keypoints are either the true correspondence plus Gaussian noise (the paper's 1.5 px per axis by
+default; both keypoints for the two-view head) or a real detection, picked one of two ways (``MemberRule``):
 - ``matched``: the SIFT keypoint its descriptor matches (mutual nearest neighbour, ratio test), as a real
   pipeline pairs them; it counts when it lies within the detection radius of the true correspondence.
 - ``nearest``: the image-2 SIFT keypoint nearest the true correspondence (mutual, within the radius), which
@@ -28,8 +28,9 @@ from typing import Callable
 
 import numpy as np
 
+from .. import XRefineError
 from ..patches import extract_patches, extract_patches_bilinear
-from .keypoints import gaussian_noise, nearest_detections, quantise, random_positions
+from .keypoints import NOISE_SIGMA, gaussian_noise, nearest_detections, quantise, random_positions
 from .samples import KINDS, SampleSet
 
 Correspondence = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]  # xy [N, 2] -> (xy [N, 2], valid [N])
@@ -70,14 +71,18 @@ class SampleCounts:
 
 @dataclass(frozen=True)
 class MemberRule:
-    """Which image-2 detection serves as the member of a ``detected`` sample (see the module docstring)."""
+    """How members are made (see the module docstring): which image-2 detection serves as the member of a
+    ``detected`` sample, and how far the noisy members of the other samples stray from the truth."""
 
     members: str = "matched"  # one of MEMBER_RULES
     radius: float = DETECTION_RADIUS  # px from the true correspondence
+    noise: float = NOISE_SIGMA  # px per axis, the Gaussian noise of random and sift samples
 
     def __post_init__(self) -> None:
         if self.members not in MEMBER_RULES:
             raise ValueError(f"detected members {self.members!r}: expected one of {', '.join(MEMBER_RULES)}")
+        if not self.noise > 0:
+            raise XRefineError(f"--member-noise {self.noise}: must be a positive standard deviation (px)")
 
 
 MEMBER_RULES = ("matched", "nearest")
@@ -127,7 +132,7 @@ def member_keypoints(view: ViewPair, kind: str, truth2: np.ndarray, rng: np.rand
                      paired: np.ndarray | None) -> np.ndarray:
     """Image-2 keypoints for true correspondences ``truth2``: noisy copies or detections (NaN: none)."""
     if kind != "detected":
-        return truth2 + gaussian_noise(rng, truth2.shape)
+        return truth2 + gaussian_noise(rng, truth2.shape, rule.noise)
     if paired is not None:
         near = np.linalg.norm(paired - truth2, axis=1) <= rule.radius  # False where the truth is NaN
         return np.where(near[:, None], paired, np.nan)
@@ -153,7 +158,7 @@ def second_only_targets(view: ViewPair, kind: str, ref: np.ndarray, paired: np.n
 def two_view_targets(view: ViewPair, kind: str, points: np.ndarray, paired: np.ndarray | None,
                      rng: np.random.Generator, rule: MemberRule) -> dict:
     truth2, valid = view.forward(points)
-    kp1 = points + gaussian_noise(rng, points.shape) if kind != "detected" else points
+    kp1 = points + gaussian_noise(rng, points.shape, rule.noise) if kind != "detected" else points
     kp2 = member_keypoints(view, kind, truth2, rng, rule, paired)
     keep = valid & inside(kp1, view.gray1) & inside(kp2, view.gray2)
     base1, base2 = quantise(kp1), quantise(kp2)
