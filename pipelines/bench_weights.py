@@ -150,12 +150,13 @@ def print_table(result: dict) -> None:
     for key, row in result["rows"].items():
         print(f"{key:<62} {row['median']:8.3f} {row['p90']:8.3f} {row['mean']:8.3f} {row['count']:7d}")
     labels = [bin_label(b) for b in range(len(INITIAL_ERROR_BINS) - 1)]
-    print(f"\nall scenes, by unrefined error: median / p90 px (count)\n{'keypoints / method':<52}"
+    width = max(len(key) for key in result["by_initial_error"]) + 1
+    print(f"\nall scenes, by unrefined error: median / p90 px (count)\n{'keypoints / method':<{width}}"
           + "".join(f"{label:>22}" for label in labels))
     for key, bins in result["by_initial_error"].items():
         cells = [f"{bins[label]['median']:.3f} / {bins[label]['p90']:.3f} ({bins[label]['count']})"
                  if label in bins else "-" for label in labels]
-        print(f"{key:<52}" + "".join(f"{cell:>22}" for cell in cells))
+        print(f"{key:<{width}}" + "".join(f"{cell:>22}" for cell in cells))
 
 
 if __name__ == "__main__":
