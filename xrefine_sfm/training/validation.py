@@ -5,7 +5,8 @@ Rows (validation uses held-out scenes; photo-warp samples count the same way whe
   the truth is the correspondence of the reference's pixel centre.
 - ``sift``: the same detections at their sub-pixel positions; the truth is the correspondence of the
   sub-pixel reference. ``engine`` adds the reference's sub-pixel offset (times the Jacobian) to the member.
-- ``gauss``: random and SIFT positions with N(0, 1.5 px) member noise (the paper's synthetic matches).
+- ``gauss``: random and SIFT positions with Gaussian member noise (the paper's synthetic matches; 1.5 px
+  unless the cache was built with another ``--member-noise``, so compare such rows within one cache).
 - ``resampled`` (second-only head): the sift row's detections with the reference patch cut by bilinear
   sampling at the sub-pixel reference, as ``refine``'s default reference mode runs; truth as in ``sift``.
 Second-only head: distance of the member to its truth. Two-view head: *match* error, how far the refined
