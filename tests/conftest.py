@@ -3,6 +3,7 @@ XREFINE_REFERENCE_DIR; with XREFINE_REQUIRE_REFERENCE=1 (set by .ci/run) its abs
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import shutil
 from dataclasses import dataclass
@@ -31,6 +32,17 @@ def reference_dir() -> Path:
             pytest.fail(message)
         pytest.skip(message)
     return path
+
+
+@pytest.fixture(scope="session")
+def load_pipeline():
+    """``load_pipeline("name")``: the module ``pipelines/name.py`` (the folder is scripts, not a package)."""
+    def load(name: str):
+        spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[1] / "pipelines" / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module
+    return load
 
 
 @pytest.fixture(scope="session")

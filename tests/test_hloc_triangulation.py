@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import h5py
 import numpy as np
 import pytest
@@ -12,15 +9,10 @@ import pytest
 from hloc_files import write_hloc_files
 from xrefine_sfm import XRefineError
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 @pytest.fixture(scope="module")
-def pipeline():
-    spec = importlib.util.spec_from_file_location("hloc_triangulation", ROOT / "pipelines" / "hloc_triangulation.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def pipeline(load_pipeline):
+    return load_pipeline("hloc_triangulation")
 
 
 @pytest.fixture(scope="module")

@@ -110,13 +110,19 @@ def evaluate_ply(ply: Path, mlp: Path, tolerances: tuple[float, ...]) -> dict:
     return result.to_dict()
 
 
-def run_scene(scene: Scene, output_root: Path, features: str, method: str, config: RunConfig) -> dict:
-    """All steps for one (scene, features, method); returns the content of its results.json."""
+def run_scene(scene: Scene, output_root: Path, features: str, method: str, config: RunConfig,
+              label: str | None = None) -> dict:
+    """All steps for one (scene, features, method); returns the content of its results.json.
+
+    ``label`` (default: the method) names the method's folder and its rows in the tables, so that several
+    weights can refine the same ``matches.db`` side by side (``pipelines/bench_weights_eth3d.py``).
+    """
+    label = label or method
     base = Path(output_root) / scene.name / features
     base.mkdir(parents=True, exist_ok=True)
-    results_path = base / method / "results.json"
+    results_path = base / label / "results.json"
     if results_path.exists() and not config.overwrite:
-        logger.info("%s/%s/%s: done before, skipped (use --overwrite to redo)", scene.name, features, method)
+        logger.info("%s/%s/%s: done before, skipped (use --overwrite to redo)", scene.name, features, label)
         return json.loads(results_path.read_text())
     timings: dict[str, float] = {}
     matches_db = base / "matches.db"
@@ -124,7 +130,7 @@ def run_scene(scene: Scene, output_root: Path, features: str, method: str, confi
         start = time.perf_counter()
         build_matches_database(scene, features, matches_db, config)
         timings["features_matching"] = time.perf_counter() - start
-    method_dir = base / method
+    method_dir = base / label
     method_dir.mkdir(exist_ok=True)
     db = matches_db if method == "none" else method_dir / "database.db"
     refinement = {}
@@ -139,13 +145,13 @@ def run_scene(scene: Scene, output_root: Path, features: str, method: str, confi
     start = time.perf_counter()
     scores = evaluate_ply(method_dir / "triangulation" / "reconstruction.ply", scene.mlp_path, config.tolerances)
     timings["evaluation"] = time.perf_counter() - start
-    results = {"scene": scene.name, "category": scene.category, "features": features, "method": method,
-               "weights": config.weights if method != "none" else None, "triangulation": asdict(summary),
+    results = {"scene": scene.name, "category": scene.category, "features": features, "method": label,
+               "refinement_method": method, "weights": config.weights if method != "none" else None, "triangulation": asdict(summary),
                "evaluation": scores, "refinement": refinement, "timings_s": timings}
     results_path.write_text(json.dumps(results, indent=2, default=_json_default) + "\n")
     acc = ", ".join(f"{100 * a:.2f}" for a in scores["accuracies"])
     comp = ", ".join(f"{100 * c:.2f}" for c in scores["completenesses"])
-    logger.info("%s/%s/%s: %d points, accuracy [%s], completeness [%s] %%", scene.name, features, method,
+    logger.info("%s/%s/%s: %d points, accuracy [%s], completeness [%s] %%", scene.name, features, label,
                 summary.num_points3D, acc, comp)
     return results
 
