@@ -275,3 +275,37 @@ def test_sampson_training_runs_on_posed_scene_samples(synthetic_scene_small, tmp
     state = train(config, samples, samples, tmp_path, quiet=True)
     losses = [row["train_loss"] for row in state.history[1:]]
     assert len(losses) == 2 and all(0.0 < v <= 1.0 for v in losses)  # truncated per match at 1
+
+
+def test_device_is_checked_before_any_work(tmp_path, capsys):
+    from xrefine_sfm.cli import main
+
+    def train_on(device: str) -> int:
+        return main(["train", "--run-dir", str(tmp_path / "run"), "--cache-dir", str(tmp_path / "cache"),
+                     "--device", device, "--quiet"])
+
+    assert train_on("gpu") == 2
+    assert "--device 'gpu': use cpu, cuda, cuda:N or auto" in capsys.readouterr().err
+    if not torch.cuda.is_available():
+        assert train_on("cuda") == 2
+        assert "--device cuda was asked for but torch sees no CUDA device" in capsys.readouterr().err
+    assert not (tmp_path / "cache").exists() and not (tmp_path / "run").exists()
+
+
+@pytest.mark.slow
+def test_parallel_cache_build_writes_the_shards_one_process_writes(tmp_path):
+    from xrefine_sfm.training.cache import CacheConfig, build_cache
+    from xrefine_sfm.training.samples import PER_SAMPLE, SampleSet
+
+    config = CacheConfig(train_scenes=1, val_scenes=1, train_images=2, val_images=2, photo_pairs=60)
+    serial = build_cache(tmp_path / "serial", "second", config)
+    (tmp_path / "parallel").mkdir()
+    (tmp_path / "parallel" / "scenes").symlink_to(tmp_path / "serial" / "scenes")  # same renders, built shards anew
+    parallel = build_cache(tmp_path / "parallel", "second", config, workers=2)
+    assert [p.name for p in parallel["train"]] == ["indoor_1000_640.npz", "photos_000.npz", "photos_001.npz"]
+    for split in ("train", "val"):
+        for a, b in zip(serial[split], parallel[split], strict=True):
+            first, second = SampleSet.load(a), SampleSet.load(b)
+            assert len(first) > 0
+            for name in (*PER_SAMPLE, "essential"):
+                np.testing.assert_array_equal(getattr(first, name), getattr(second, name), err_msg=f"{b}: {name}")

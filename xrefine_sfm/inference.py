@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from . import XRefineError
 from .model import XRefineNet
 from .patches import extract_patches, patch_base, patches_to_tensor
 
@@ -33,6 +34,19 @@ def cpu_has_native_bf16() -> bool:
     return bool(probe and probe())
 
 
+def resolve_device(name: str) -> torch.device:
+    """"cpu", "cuda[:N]" or "auto" (cuda when torch sees one) as a torch device, refusing a missing GPU."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise XRefineError(f"--device {name!r}: use cpu, cuda, cuda:N or auto") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise XRefineError("--device cuda was asked for but torch sees no CUDA device")
+    return device
+
+
 @dataclass
 class InferenceOptions:
     """How to run the network; batch size, device and threads never change the result beyond float rounding,
@@ -46,11 +60,7 @@ class InferenceOptions:
     precision: str = "auto"
 
     def resolve_device(self) -> torch.device:
-        if self.device == "auto":
-            return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-        if self.device.startswith("cuda") and not torch.cuda.is_available():
-            raise RuntimeError("--device cuda was asked for but torch sees no CUDA device")
-        return torch.device(self.device)
+        return resolve_device(self.device)
 
 
     def resolved_precision(self, device: torch.device) -> str:

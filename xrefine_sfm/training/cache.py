@@ -10,7 +10,9 @@ Each shard is written atomically and skipped when present, so an interrupted bui
 from __future__ import annotations
 
 import json
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
+from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -90,38 +92,62 @@ def photo_shard(head: str, rng: np.random.Generator, num_pairs: int, config: Cac
                                   for _ in range(num_pairs)])
 
 
-def build_cache(cache_dir: Path, head: str, config: CacheConfig = CacheConfig(), quiet: bool = True
-                ) -> dict[str, list[Path]]:
-    """Make (or complete) the cache for ``head``; returns the shard files per split."""
+def _scene_task(cache_dir: Path, head: str, config: CacheConfig, spec, path: Path) -> int:
+    (scene_dir,) = render_scenes(cache_dir / "scenes", [spec])
+    rng = np.random.default_rng([config.seed, HEAD_INDEX[head], spec.seed])
+    samples = scene_shard(scene_dir, head, rng, config)
+    samples.save(path)
+    return len(samples)
+
+
+def _photo_task(head: str, config: CacheConfig, k: int, path: Path) -> int:
+    rng = np.random.default_rng([config.seed, HEAD_INDEX[head], 10**6 + k])
+    count = min(PHOTO_PAIRS_PER_SHARD, config.photo_pairs - k * PHOTO_PAIRS_PER_SHARD)
+    samples = photo_shard(head, rng, count, config)
+    samples.save(path)
+    return len(samples)
+
+
+def build_cache(cache_dir: Path, head: str, config: CacheConfig = CacheConfig(), quiet: bool = True,
+                workers: int = 1) -> dict[str, list[Path]]:
+    """Make (or complete) the cache for ``head``; returns the shard files per split.
+
+    Every shard draws from its own generator (seeded by the cache seed, the head and the scene seed or photo
+    batch), so ``workers`` processes build exactly the shards one process would, in any order.
+    """
     cache_dir = Path(cache_dir)
     check_config(cache_dir, head, config)
-    scene_root = cache_dir / "scenes"
     shards: dict[str, list[Path]] = {"train": [], "val": []}
+    tasks = []  # (function, arguments) of every missing shard
     specs = {"train": split_specs("train", config.train_scenes, config.train_images),
              "val": split_specs("val", config.val_scenes, config.val_images)}
     for split, split_scenes in specs.items():
         out = shard_dir(cache_dir, head, split)
         out.mkdir(parents=True, exist_ok=True)
-        for spec in tqdm(split_scenes, desc=f"{head} {split} scenes", disable=quiet):
+        for spec in split_scenes:
             path = out / f"{spec.name}.npz"
-            if not path.exists():
-                (scene_dir,) = render_scenes(scene_root, [spec])
-                rng = np.random.default_rng([config.seed, HEAD_INDEX[head], spec.seed])
-                samples = scene_shard(scene_dir, head, rng, config)
-                samples.save(path)
-                logger.info(f"{path.name}: {len(samples)} samples")
             shards[split].append(path)
+            if not path.exists():
+                tasks.append((_scene_task, (cache_dir, head, config, spec, path)))
     out = shard_dir(cache_dir, head, "train")
-    num_photo_shards = -(-config.photo_pairs // PHOTO_PAIRS_PER_SHARD)
-    for k in tqdm(range(num_photo_shards), desc=f"{head} photo warps", disable=quiet):
+    for k in range(-(-config.photo_pairs // PHOTO_PAIRS_PER_SHARD)):
         path = out / f"photos_{k:03d}.npz"
-        if not path.exists():
-            rng = np.random.default_rng([config.seed, HEAD_INDEX[head], 10**6 + k])
-            count = min(PHOTO_PAIRS_PER_SHARD, config.photo_pairs - k * PHOTO_PAIRS_PER_SHARD)
-            samples = photo_shard(head, rng, count, config)
-            samples.save(path)
-            logger.info(f"{path.name}: {len(samples)} samples")
         shards["train"].append(path)
+        if not path.exists():
+            tasks.append((_photo_task, (head, config, k, path)))
+    bar = tqdm(total=len(tasks), desc=f"{head} cache shards", disable=quiet or not tasks)
+    if workers > 1 and len(tasks) > 1:
+        # spawn, not fork: the children import cv2 before pycolmap themselves, and inherit no torch threads
+        with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=get_context("spawn")) as pool:
+            futures = {pool.submit(fn, *task_args): task_args[-1] for fn, task_args in tasks}
+            for future in as_completed(futures):
+                logger.info(f"{futures[future].name}: {future.result()} samples")
+                bar.update(1)
+    else:
+        for fn, task_args in tasks:
+            logger.info(f"{task_args[-1].name}: {fn(*task_args)} samples")
+            bar.update(1)
+    bar.close()
     return shards
 
 

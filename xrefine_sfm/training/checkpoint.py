@@ -30,10 +30,22 @@ class TrainState:
 def save_checkpoint(path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer, state: TrainState,
                     config: dict) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": state.step,
+    torch.save({"model": {k: v.cpu() for k, v in model.state_dict().items()},
+                "optimizer": _to_cpu(optimizer.state_dict()), "step": state.step,
                 "seconds": state.seconds, "best_score": state.best_score, "best_step": state.best_step, "history": state.history,
                 "rng_state": state.rng_state, "torch_rng": torch.get_rng_state(), "config": config}, tmp)
     tmp.replace(path)
+
+
+def _to_cpu(value):
+    """The optimizer's state with every tensor on the CPU: a checkpoint written on a GPU resumes anywhere."""
+    if isinstance(value, torch.Tensor):
+        return value.cpu()
+    if isinstance(value, dict):
+        return {k: _to_cpu(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_to_cpu(v) for v in value]
+    return value
 
 
 def load_checkpoint(path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> tuple[TrainState, dict]:

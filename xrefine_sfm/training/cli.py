@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from .. import logger
+from ..inference import resolve_device
 from ..model import HEADS, VARIANTS
 from .cache import CacheConfig, build_cache, load_split
 from .pairs import MEMBER_RULES, MemberRule, SampleCounts
@@ -71,6 +72,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stop-after", type=int, default=None,
                         help="steps to train in this call; then checkpoint and stop (resume later)")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (the machine is shared)")
+    parser.add_argument("--device", default="cpu",
+                        help="cpu, cuda[:N] or auto (cuda when torch sees one); batches are drawn on the CPU, "
+                             "checkpoints hold CPU tensors, so a run can resume on another device")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="processes that build missing cache shards in parallel (the same shards as one "
+                             "process builds)")
     parser.add_argument("--train-scenes", type=int, default=CACHE_DEFAULTS.train_scenes,
                         help="rendered training scenes (alternating indoor/outdoor)")
     parser.add_argument("--val-scenes", type=int, default=CACHE_DEFAULTS.val_scenes,
@@ -101,12 +108,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
+    resolve_device(args.device)  # a missing GPU fails now, not after the cache build
     cache_config = CacheConfig(train_scenes=args.train_scenes, val_scenes=args.val_scenes,
                                train_images=args.train_images, val_images=args.val_images,
                                photo_pairs=args.photo_pairs, counts=SampleCounts(*args.samples_per_pair),
                                members=MemberRule(args.detected_members, args.detection_radius,
                                                   args.member_noise))
-    shards = build_cache(args.cache_dir, args.head, cache_config, quiet=args.quiet)
+    shards = build_cache(args.cache_dir, args.head, cache_config, quiet=args.quiet, workers=args.workers)
     if args.build_only:
         return 0
     train_set, val_set = load_split(shards, "train"), load_split(shards, "val")
@@ -126,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
                            "val_samples": len(val_set)}}
     state = train(config, train_set, val_set, args.run_dir, resume=args.resume, quiet=args.quiet,
                   time_limit_s=None if args.time_limit is None else 60 * args.time_limit,
-                  stop_after=args.stop_after, provenance=provenance)
+                  stop_after=args.stop_after, provenance=provenance, device=args.device)
     logger.info(f"stopped at step {state.step}/{config.steps}; best validation score {state.best_score:.4f} "
                 f"at step {state.best_step} ({args.run_dir / 'best.pt'})")
     return 0

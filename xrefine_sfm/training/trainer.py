@@ -19,6 +19,7 @@ import torch
 from tqdm import tqdm
 
 from .. import XRefineError, logger
+from ..inference import resolve_device
 from ..model import XRefineNet
 from ..weights import load_weights, save_weights
 from .batches import training_batch
@@ -100,7 +101,7 @@ def deltas(model: XRefineNet, patch1: torch.Tensor, patch2: torch.Tensor, bf16: 
     """The network's (delta1, delta2), optionally with the encoder and attention in bfloat16."""
     if not bf16:
         return model(patch1, patch2)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
+    with torch.autocast(patch1.device.type, dtype=torch.bfloat16):
         tokens1, tokens2 = model.exchange(model.encode(patch1), model.encode(patch2))
     delta2 = model.score_tokens(tokens2.float()).delta
     delta1 = torch.zeros_like(delta2) if model.head == "second" else model.score_tokens(tokens1.float()).delta
@@ -153,10 +154,12 @@ def check_resume(saved: dict, config: TrainConfig, path: Path) -> None:
 
 def train(config: TrainConfig, train_set: SampleSet, val_set: SampleSet, run_dir: Path, resume: bool = False,
           quiet: bool = False, time_limit_s: float | None = None, stop_after: int | None = None,
-          provenance: dict | None = None) -> TrainState:
+          provenance: dict | None = None, device: str = "cpu") -> TrainState:
     """Train until ``config.steps`` (or the time limit / ``stop_after`` steps of this call); returns the state.
 
-    Validation, checkpoint and curve happen every ``checkpoint_every`` steps and when the call ends.
+    Validation, checkpoint and curve happen every ``checkpoint_every`` steps and when the call ends. Batches
+    are drawn and augmented on the CPU and sent to ``device`` ("cpu", "cuda", "auto"); the device is not part
+    of the run's configuration, so a run may be resumed on another one (checkpoints hold CPU tensors).
     """
     config.validate()
     run_dir = Path(run_dir)
@@ -166,6 +169,8 @@ def train(config: TrainConfig, train_set: SampleSet, val_set: SampleSet, run_dir
     model = initialise(XRefineNet(config.variant, config.head)).train()
     if config.init_weights is not None:
         start_from(model, config.init_weights)
+    target = resolve_device(device)
+    model.to(target)  # after the seeded initialisation, so a run starts from the same weights on any device
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     if resume:
         state, saved = load_checkpoint(ckpt_path, model, optimizer)
@@ -208,6 +213,8 @@ def train(config: TrainConfig, train_set: SampleSet, val_set: SampleSet, run_dir
             group["lr"] = lr_at(state.step, config)
         batch = training_batch(train_set, index[rng.integers(0, len(index), config.batch_size)], rng,
                                dihedral=dihedral, jitter=config.augment, resampled=config.resampled_references)
+        if target.type != "cpu":
+            batch = {k: v.to(target, non_blocking=True) for k, v in batch.items()}
         loss = objective(model, batch, config)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()

@@ -33,12 +33,13 @@ def predict(model: XRefineNet, samples: SampleSet, batch_size: int = EVAL_BATCH,
     """Deltas (d1, d2) [N, 2] of the model for every sample; ``first`` names the first patch's field."""
     was_training = model.training
     model.eval()
+    device = next(model.parameters()).device
     d1, d2 = [], []
     for start in range(0, len(samples), batch_size):
         batch = gather(samples, np.arange(start, min(start + batch_size, len(samples))))
-        a, b = model(batch[first], batch["patch2"])
-        d1.append(a.numpy())
-        d2.append(b.numpy())
+        a, b = model(batch[first].to(device), batch["patch2"].to(device))
+        d1.append(a.cpu().numpy())
+        d2.append(b.cpu().numpy())
     model.train(was_training)
     if not d1:
         return np.zeros((0, 2)), np.zeros((0, 2))
