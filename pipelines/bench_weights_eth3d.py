@@ -1,5 +1,6 @@
-"""Benchmark: the ETH3D protocol on rendered held-out scenes, raw keypoints against several XRefine weights,
-every set of weights refining the same matches of a scene.
+"""Benchmark: ETH3D protocol on held-out scenes, raw vs several weights on the same matches, paired by scene.
+
+Every set of weights refines the same matches of a scene, so the scenes pair up.
 
 Why paired, and why many scenes: the weights differ by tenths of a percent at 2 cm, and one render moves a
 row by more than that (session 6: re-rendering the same seeds moved even the raw rows). Four scenes per
