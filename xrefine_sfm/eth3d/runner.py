@@ -146,8 +146,9 @@ def run_scene(scene: Scene, output_root: Path, features: str, method: str, confi
     scores = evaluate_ply(method_dir / "triangulation" / "reconstruction.ply", scene.mlp_path, config.tolerances)
     timings["evaluation"] = time.perf_counter() - start
     results = {"scene": scene.name, "category": scene.category, "features": features, "method": label,
-               "refinement_method": method, "weights": config.weights if method != "none" else None, "triangulation": asdict(summary),
-               "evaluation": scores, "refinement": refinement, "timings_s": timings}
+               "refinement_method": method, "weights": config.weights if method != "none" else None,
+               "triangulation": asdict(summary), "evaluation": scores, "refinement": refinement,
+               "timings_s": timings}
     results_path.write_text(json.dumps(results, indent=2, default=_json_default) + "\n")
     acc = ", ".join(f"{100 * a:.2f}" for a in scores["accuracies"])
     comp = ", ".join(f"{100 * c:.2f}" for c in scores["completenesses"])

@@ -24,7 +24,7 @@ from .homography import random_photo_pair
 from .keypoints import NOISE_SIGMA
 from .pairs import MemberRule, SampleCounts, build_samples
 from .samples import SampleSet, load_shards
-from .scenes import overlapping_pairs, render_scenes, scene_view_pair, split_specs
+from .scenes import SceneSpec, overlapping_pairs, render_scenes, scene_view_pair, split_specs
 
 PHOTO_PAIRS_PER_SHARD = 50
 HEAD_INDEX = {"second": 0, "two-view": 1}
@@ -92,7 +92,7 @@ def photo_shard(head: str, rng: np.random.Generator, num_pairs: int, config: Cac
                                   for _ in range(num_pairs)])
 
 
-def _scene_task(cache_dir: Path, head: str, config: CacheConfig, spec, path: Path) -> int:
+def _scene_task(cache_dir: Path, head: str, config: CacheConfig, spec: SceneSpec, path: Path) -> int:
     (scene_dir,) = render_scenes(cache_dir / "scenes", [spec])
     rng = np.random.default_rng([config.seed, HEAD_INDEX[head], spec.seed])
     samples = scene_shard(scene_dir, head, rng, config)
