@@ -309,3 +309,25 @@ def test_parallel_cache_build_writes_the_shards_one_process_writes(tmp_path):
             assert len(first) > 0
             for name in (*PER_SAMPLE, "essential"):
                 np.testing.assert_array_equal(getattr(first, name), getattr(second, name), err_msg=f"{b}: {name}")
+
+
+def test_far_detections_weight_repeats_only_far_detected_members(tiny_set):
+    from dataclasses import replace
+
+    from xrefine_sfm.training.samples import KINDS
+    from xrefine_sfm.training.trainer import training_indices
+
+    kind = np.full(len(tiny_set), KINDS.index("scene-random"), dtype=tiny_set.kind.dtype)
+    kind[:10] = KINDS.index("scene-detected")
+    gt2 = np.zeros_like(tiny_set.gt2)
+    gt2[:5] = (2.5, 1.0)  # detected, 2.7 px off: far
+    gt2[5:10] = (1.2, 1.2)  # detected, 1.7 px off: near
+    gt2[10:15] = (3.0, 0.0)  # far, but random samples are not detections
+    samples = replace(tiny_set, kind=kind, gt2=gt2)
+    index = training_indices(samples, TrainConfig(far_detections_weight=4))
+    counts = np.bincount(index, minlength=len(samples))
+    assert len(index) == len(samples) + 5 * 3
+    assert (counts[:5] == 4).all() and (counts[5:] == 1).all()
+    assert (training_indices(samples, TrainConfig()) == np.arange(len(samples))).all()
+    with pytest.raises(XRefineError, match="--far-detections-weight 0"):
+        TrainConfig(far_detections_weight=0).validate()

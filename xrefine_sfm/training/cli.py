@@ -48,6 +48,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="second head: this fraction of samples has its reference patch cut by bilinear "
                         "sampling at the sub-pixel reference, as refine's default --reference-mode resample "
                         "does, with the exact correspondence as target")
+    parser.add_argument("--far-detections-weight", type=int, default=DEFAULTS.far_detections_weight,
+                        metavar="W",
+                        help="draw detected members that start >= 2 px from their truth W times as often (they "
+                        "are rare in the cache but common in XFeat-like matches)")
     parser.add_argument("--steps", type=int, default=DEFAULTS.steps, help="total optimisation steps of the run")
     parser.add_argument("--batch-size", type=int, default=DEFAULTS.batch_size, help="patch pairs per step")
     parser.add_argument("--lr", type=float, default=DEFAULTS.lr, help="peak Adam learning rate")
@@ -126,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
                          steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
                          final_lr_fraction=args.final_lr_fraction, checkpoint_every=args.checkpoint_every,
                          augment=not args.no_augment, resampled_references=args.resampled_references,
+                         far_detections_weight=args.far_detections_weight,
                          bf16=args.bf16, seed=args.seed,
                          init_weights=args.init_weights)
     provenance = {"kind": "trained from scratch by xrefine-sfm train (no official weights used)"

@@ -27,13 +27,15 @@ from .checkpoint import CHECKPOINT_NAME, TrainState, generator_from_state, load_
 from .curves import plot, write_csv
 from .init import initialise
 from .losses import CHARBONNIER_EPS, endpoint_loss, sampson_loss
-from .samples import SampleSet
+from .samples import KINDS, SampleSet
 from .validation import summarise
 
 LOSSES = ("epe", "sampson")
 REFERENCE_TARGETS = ("centre", "exact")
 # Settings a resumed run may change; everything else must match the checkpoint.
 RESUMABLE_CHANGES = ("steps", "checkpoint_every", "bf16")
+DETECTED_KINDS = ("scene-detected", "photo-detected")
+FAR_DETECTION_PX = 2.0  # detected members that start at least this far from their truth count as far
 
 
 @dataclass(frozen=True)
@@ -57,6 +59,9 @@ class TrainConfig:
     # Second-only head: fraction of samples trained with the reference patch cut by bilinear sampling at the
     # sub-pixel reference (``refine``'s default reference mode) and the exact correspondence as target.
     resampled_references: float = 0.0
+    # Detected members that start >= FAR_DETECTION_PX from their truth are drawn this many times as often: they
+    # are ~4 % of the detections in the cache, yet XFeat-like matches have many of them (session 10 pilot).
+    far_detections_weight: int = 1
     # Encoder and attention in bfloat16 autocast (~1.8x faster on CPUs with AMX/AVX-512-BF16); the score map and
     # soft-argmax stay float32, since bfloat16 would quantise the deltas to ~0.04 px. Validation is float32.
     bf16: bool = False
@@ -74,6 +79,8 @@ class TrainConfig:
             raise XRefineError(f"--resampled-references {self.resampled_references}: must be between 0 and 1")
         if self.resampled_references and (self.head != "second" or self.loss != "epe"):
             raise XRefineError("--resampled-references: only for the second-only head with the epe loss")
+        if self.far_detections_weight < 1:
+            raise XRefineError(f"--far-detections-weight {self.far_detections_weight}: must be at least 1")
         if not self.loss_eps > 0:
             raise XRefineError(f"--loss-eps {self.loss_eps}: must be positive")
         if self.steps < 1 or self.batch_size < 1 or self.checkpoint_every < 1:
@@ -121,10 +128,15 @@ def objective(model: XRefineNet, batch: dict[str, torch.Tensor], config: TrainCo
 
 
 def training_indices(samples: SampleSet, config: TrainConfig) -> np.ndarray:
-    """Samples the loss can use: all for end-point losses, those with a pose for the epipolar one."""
+    """Samples the loss can use (all for end-point losses, those with a pose for the epipolar one), far
+    detections repeated ``far_detections_weight`` times, so that uniform draws from the result weight them."""
     index = np.flatnonzero(samples.pair >= 0) if config.loss == "sampson" else np.arange(len(samples))
     if len(index) == 0:
         raise XRefineError("no training samples usable with this loss (the Sampson loss needs posed scenes)")
+    if config.far_detections_weight > 1:
+        detected = np.isin(samples.kind[index], [KINDS.index(k) for k in DETECTED_KINDS])
+        far = index[detected & (np.linalg.norm(samples.gt2[index], axis=1) >= FAR_DETECTION_PX)]
+        index = np.concatenate([index] + [far] * (config.far_detections_weight - 1))
     return index
 
 
