@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 KINDS = ("scene-random", "scene-sift", "scene-detected", "photo-random", "photo-sift", "photo-detected")
+DETECTED_KINDS = ("scene-detected", "photo-detected")  # members that are real detections
 PER_SAMPLE = ("patch1", "patch2", "patch1_exact", "base1", "base2", "offset1", "offset2", "gt1", "gt2", "gt2_exact",
               "jacobian", "pair", "kind")
 

@@ -27,14 +27,13 @@ from .checkpoint import CHECKPOINT_NAME, TrainState, generator_from_state, load_
 from .curves import plot, write_csv
 from .init import initialise
 from .losses import CHARBONNIER_EPS, endpoint_loss, sampson_loss
-from .samples import KINDS, SampleSet
+from .samples import DETECTED_KINDS, KINDS, SampleSet
 from .validation import summarise
 
 LOSSES = ("epe", "sampson")
 REFERENCE_TARGETS = ("centre", "exact")
 # Settings a resumed run may change; everything else must match the checkpoint.
 RESUMABLE_CHANGES = ("steps", "checkpoint_every", "bf16")
-DETECTED_KINDS = ("scene-detected", "photo-detected")
 FAR_DETECTION_PX = 2.0  # detected members that start at least this far from their truth count as far
 
 

@@ -20,9 +20,9 @@ import torch
 
 from ..model import XRefineNet
 from .batches import gather
-from .samples import KINDS, SampleSet
+from .samples import DETECTED_KINDS, KINDS, SampleSet
 
-ROWS = {"pixel": ("scene-detected", "photo-detected"), "sift": ("scene-detected", "photo-detected"),
+ROWS = {"pixel": DETECTED_KINDS, "sift": DETECTED_KINDS,
         "gauss": ("scene-random", "scene-sift", "photo-random", "photo-sift")}
 EVAL_BATCH = 4096
 
