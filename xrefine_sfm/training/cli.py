@@ -19,7 +19,7 @@ from ..inference import resolve_device
 from ..model import HEADS, VARIANTS
 from .cache import CacheConfig, build_cache, load_split
 from .pairs import MEMBER_RULES, MemberRule, SampleCounts
-from .trainer import LOSSES, REFERENCE_TARGETS, TrainConfig, train
+from .trainer import FAR_DETECTION_PX, LOSSES, REFERENCE_TARGETS, TrainConfig, train
 
 DEFAULT_CACHE = Path("/tmp/xrefine_train_cache")
 DEFAULTS = TrainConfig()
@@ -50,8 +50,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "does, with the exact correspondence as target")
     parser.add_argument("--far-detections-weight", type=int, default=DEFAULTS.far_detections_weight,
                         metavar="W",
-                        help="draw detected members that start >= 2 px from their truth W times as often (they "
-                        "are rare in the cache but common in XFeat-like matches)")
+                        help=f"draw detected members that start >= {FAR_DETECTION_PX:g} px from their truth W times "
+                        "as often (they are rare in the cache but common in XFeat-like matches)")
     parser.add_argument("--steps", type=int, default=DEFAULTS.steps, help="total optimisation steps of the run")
     parser.add_argument("--batch-size", type=int, default=DEFAULTS.batch_size, help="patch pairs per step")
     parser.add_argument("--lr", type=float, default=DEFAULTS.lr, help="peak Adam learning rate")
