@@ -34,7 +34,7 @@ from xrefine_sfm.inference import InferenceOptions, image_to_tensor, refine_pair
 from xrefine_sfm.matching import match_mutual_nn
 from xrefine_sfm.patches import extract_patches, extract_patches_bilinear, patch_base
 from xrefine_sfm.synthetic import SceneGroundTruth
-from xrefine_sfm.training.keypoints import detect_sift, quantise
+from xrefine_sfm.training.keypoints import detect, quantise
 from xrefine_sfm.training.scenes import overlapping_pairs, render_scenes, split_specs
 from xrefine_sfm.weights import load_weights
 
@@ -56,7 +56,7 @@ def scene_matches(gt: SceneGroundTruth, max_error: float) -> list[dict]:
     for name in gt.image_names:
         rgb = read_rgb(gt, name)
         gray = np.clip(np.rint(rgb.astype(np.float64) @ [0.299, 0.587, 0.114]), 0, 255).astype(np.uint8)
-        features[name] = (rgb, *detect_sift(gray))
+        features[name] = (rgb, *detect(gray))
     pairs = []
     for src, dst, _ in overlapping_pairs(gt):
         if src > dst:

@@ -16,7 +16,7 @@ from xrefine_sfm import XRefineError
 from xrefine_sfm.features import detector_spec, l2_normalised
 from xrefine_sfm.matching import match_mutual_nn
 from xrefine_sfm.synthetic.textures import load_photo
-from xrefine_sfm.training.keypoints import detect_sift
+from xrefine_sfm.training.keypoints import detect
 
 
 def photo_pair() -> tuple[np.ndarray, np.ndarray]:
@@ -56,7 +56,7 @@ def test_matcher_refuses_descriptors_that_are_not_unit_rows():
     """COLMAP's SIFT rows have norm ~512: 2 - 2 * similarity would then be ~0 for every pair, so the ratio test
     would keep every mutual match. The matcher refuses them; the training detector hands out unit rows."""
     big, small = photo_pair()
-    (_, d1), (_, d2) = detect_sift(big), detect_sift(small)
+    (_, d1), (_, d2) = detect(big), detect(small)
     np.testing.assert_allclose(np.linalg.norm(d1, axis=1), 1.0, atol=1e-5)
     strict, _ = match_mutual_nn(d1, d2, ratio=0.8)
     loose, _ = match_mutual_nn(d1, d2, ratio=None)

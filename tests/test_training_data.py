@@ -8,7 +8,7 @@ import torch
 
 from xrefine_sfm.training.augment import dihedral_matrix, dihedral_patches, random_dihedral
 from xrefine_sfm.training.homography import view_pair_from_homographies, warp
-from xrefine_sfm.training.keypoints import detect_sift, gaussian_noise, nearest_detections
+from xrefine_sfm.training.keypoints import detect, gaussian_noise, nearest_detections
 from xrefine_sfm.training.losses import sampson_loss
 from xrefine_sfm.training.pairs import MEMBER_RULES, MemberRule, SampleCounts, build_samples
 from xrefine_sfm.training.samples import KINDS, SampleSet
@@ -154,6 +154,28 @@ def test_detected_members_lie_within_the_detection_radius(synthetic_scene_small)
         MemberRule("closest")
 
 
+def test_xfeat_detector_makes_the_detected_members_xfeat_matches(synthetic_scene_small):
+    """--detector xfeat: detected samples pair XFeat keypoints that XFeat's matcher pairs (mutual nearest
+    neighbours, cosine similarity >= 0.82, brute force here), within the detection radius of the truth."""
+    from xrefine_sfm import XRefineError
+    from xrefine_sfm.synthetic import SceneGroundTruth
+
+    gt = SceneGroundTruth.load(synthetic_scene_small)
+    src, dst, _ = max(overlapping_pairs(gt), key=lambda p: p[2])
+    detections: dict = {}
+    view = scene_view_pair(gt, src, dst, {}, detections, detector="xfeat")
+    (kp1, desc1), (kp2, desc2) = detections[src], detections[dst]
+    assert desc1.shape[1] == 64  # XFeat's descriptors, not SIFT's 128
+    reference, member, error = detected_member_errors(gt, src, dst, view, MemberRule(detector="xfeat"))
+    assert len(reference) > 100 and error.max() <= 4.0 + 1e-4
+    similarity = desc1.astype(np.float64) @ desc2.T.astype(np.float64)
+    for r, m in zip(reference, member):
+        (i,), (j,) = np.flatnonzero(np.all(kp1 == r, axis=1)), np.flatnonzero(np.all(kp2 == m, axis=1))
+        assert similarity[i].argmax() == j and similarity[:, j].argmax() == i and similarity[i, j] >= 0.82 - 1e-6
+    with pytest.raises(XRefineError, match="--detector superpoint: expected one of sift, xfeat"):
+        MemberRule(detector="superpoint")
+
+
 def test_member_noise_sets_how_far_noisy_members_start(synthetic_scene_small):
     """--member-noise: the random and SIFT samples' members lie N(0, sigma) per axis from the exact truth,
     truncated at the patch radius (5 px) as ``gaussian_noise`` redraws."""
@@ -204,7 +226,7 @@ def test_sift_keypoints_use_the_colmap_convention():
     ys, xs = np.mgrid[0:h, 0:w] + 0.5
     for cx, cy in ((40.5, 50.5), (60.8, 40.3)):
         blob = 40 + 180 * np.exp(-((xs - cx) ** 2 + (ys - cy) ** 2) / (2 * 3.0**2))
-        kp, desc = detect_sift(np.clip(np.rint(blob), 0, 255).astype(np.uint8))
+        kp, desc = detect(np.clip(np.rint(blob), 0, 255).astype(np.uint8))
         assert desc.shape == (len(kp), 128)
         assert np.linalg.norm(kp - [cx, cy], axis=1).min() < 0.05
 

@@ -239,19 +239,21 @@ def test_cli_trains_two_view_on_a_rendered_cache(tmp_path):
         check_config(tmp_path / "cache", "two-view", CacheConfig())
 
 
-def test_caches_built_before_the_member_noise_setting_still_load(tmp_path):
-    """A config.json without members.noise was built with the paper's 1.5 px: accepted as that, refused otherwise."""
+@pytest.mark.parametrize("key, other", [("noise", {"noise": 2.0}), ("detector", {"detector": "xfeat"})])
+def test_caches_built_before_a_member_setting_still_load(tmp_path, key, other):
+    """A config.json without members.noise (members.detector) was built with the paper's 1.5 px (with SIFT):
+    accepted as that, refused otherwise."""
     from xrefine_sfm.training.cache import CacheConfig, check_config
     from xrefine_sfm.training.pairs import MemberRule
 
     path = tmp_path / "samples" / "second" / "config.json"
     path.parent.mkdir(parents=True)
     recorded = CacheConfig().todict()
-    del recorded["members"]["noise"]
+    del recorded["members"][key]
     path.write_text(json.dumps(recorded))
     check_config(tmp_path, "second", CacheConfig())
     with pytest.raises(XRefineError, match="the cache was built with other settings"):
-        check_config(tmp_path, "second", CacheConfig(members=MemberRule(noise=2.0)))
+        check_config(tmp_path, "second", CacheConfig(members=MemberRule(**other)))
 
 
 def test_bf16_objective_matches_float32(tiny_set):

@@ -29,7 +29,7 @@ from .scenes import SceneSpec, overlapping_pairs, render_scenes, scene_view_pair
 PHOTO_PAIRS_PER_SHARD = 50
 HEAD_INDEX = {"second": 0, "two-view": 1}
 # Settings added after caches had been built without them: (section, key) -> the value those builds used.
-LATER_SETTINGS = {("members", "noise"): NOISE_SIGMA}
+LATER_SETTINGS = {("members", "noise"): NOISE_SIGMA, ("members", "detector"): "sift"}
 
 
 @dataclass(frozen=True)
@@ -81,15 +81,15 @@ def scene_shard(scene_dir: Path, head: str, rng: np.random.Generator, config: Ca
     gt = SceneGroundTruth.load(scene_dir)
     grays: dict[str, np.ndarray] = {}
     detections: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    sets = [build_samples(scene_view_pair(gt, src, dst, grays, detections), head, rng, config.counts,
-                          config.members)
+    sets = [build_samples(scene_view_pair(gt, src, dst, grays, detections, config.members.detector), head, rng,
+                          config.counts, config.members)
             for src, dst, _ in overlapping_pairs(gt)]
     return SampleSet.concatenate(sets)
 
 
 def photo_shard(head: str, rng: np.random.Generator, num_pairs: int, config: CacheConfig) -> SampleSet:
-    return SampleSet.concatenate([build_samples(random_photo_pair(rng), head, rng, config.counts, config.members)
-                                  for _ in range(num_pairs)])
+    return SampleSet.concatenate([build_samples(random_photo_pair(rng, detector=config.members.detector), head, rng,
+                                                config.counts, config.members) for _ in range(num_pairs)])
 
 
 def _scene_task(cache_dir: Path, head: str, config: CacheConfig, spec: SceneSpec, path: Path) -> int:

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 from scipy.ndimage import map_coordinates
 
-from .keypoints import descriptor_matches, detect_sift
+from .keypoints import descriptor_matches, detect
 from .pairs import ViewPair, to_gray_u8
 from .photometric import PhotoChange, apply
 
@@ -70,9 +70,10 @@ def random_view(rng: np.random.Generator, centre: np.ndarray, angle: float, scal
 
 def view_pair_from_homographies(photo: np.ndarray, H1: np.ndarray, H2: np.ndarray,
                                 size: tuple[int, int] = VIEW_SIZE, change1: PhotoChange | None = None,
-                                change2: PhotoChange | None = None, rng: np.random.Generator | None = None
-                                ) -> ViewPair:
-    """Two views ``H1``/``H2`` of ``photo`` (gray uint8); a point is valid where it shows the photo in both."""
+                                change2: PhotoChange | None = None, rng: np.random.Generator | None = None,
+                                detector: str = "sift") -> ViewPair:
+    """Two views ``H1``/``H2`` of ``photo`` (gray uint8), with ``detector``'s keypoints and matches; a point is
+    valid where it shows the photo in both."""
     rng = rng or np.random.default_rng(0)
     h, w = photo.shape
     views = []
@@ -95,13 +96,14 @@ def view_pair_from_homographies(photo: np.ndarray, H1: np.ndarray, H2: np.ndarra
             return np.where(valid[:, None], dst, np.nan), valid
         return correspond
 
-    (sift1, descriptors1), (sift2, descriptors2) = detect_sift(views[0]), detect_sift(views[1])
+    (detections1, descriptors1), (detections2, descriptors2) = detect(views[0], detector), detect(views[1], detector)
     return ViewPair(gray1=views[0], gray2=views[1], forward=mapping(H1, H2), backward=mapping(H2, H1),
-                    sift1=sift1, sift2=sift2, sift_matches=descriptor_matches(descriptors1, descriptors2),
+                    detections1=detections1, detections2=detections2,
+                    detection_matches=descriptor_matches(descriptors1, descriptors2, detector),
                     source="photo")
 
 
-def random_photo_pair(rng: np.random.Generator, size: tuple[int, int] = VIEW_SIZE) -> ViewPair:
+def random_photo_pair(rng: np.random.Generator, size: tuple[int, int] = VIEW_SIZE, detector: str = "sift") -> ViewPair:
     """A random photo, resampled to a random resolution, seen in two random related views."""
     photo = load_photo(PHOTO_NAMES[int(rng.integers(len(PHOTO_NAMES)))])
     zoom = PHOTO_MIN_SIDE / min(photo.shape) * float(rng.uniform(0.8, 1.6))
@@ -112,4 +114,5 @@ def random_photo_pair(rng: np.random.Generator, size: tuple[int, int] = VIEW_SIZ
     H1 = random_view(rng, centre, angle, scale, size)
     H2 = random_view(rng, centre + rng.normal(0, 20, 2), angle + float(rng.uniform(-0.5, 0.5)),
                      scale * float(np.exp(rng.uniform(-0.3, 0.3))), size)
-    return view_pair_from_homographies(photo, H1, H2, size, PhotoChange.sample(rng), PhotoChange.sample(rng), rng)
+    return view_pair_from_homographies(photo, H1, H2, size, PhotoChange.sample(rng), PhotoChange.sample(rng), rng,
+                                       detector)

@@ -1,8 +1,9 @@
 """Where training keypoints come from and how they are disturbed.
 
 Positions are in COLMAP's convention (pixel (i, j) covers [i, i+1) x [j, j+1)). Three sources:
-random positions (every pixel is a candidate, as in the paper's "general" recipe), SIFT detections (blob
-and corner locations that real detectors return), and SIFT quantised to pixel centres (what SuperPoint or
+random positions (every pixel is a candidate, as in the paper's "general" recipe), detections (blob and
+corner locations that real detectors return: SIFT by default, or XFeat, whose keypoints sit on the pixel
+grid and whose matches carry larger errors), and detections quantised to pixel centres (what SuperPoint or
 XFeat return). Perturbation is the paper's zero-mean Gaussian of 1.5 px per coordinate.
 """
 
@@ -13,7 +14,7 @@ from functools import lru_cache
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..features import Detector, l2_normalised, sift_detector
+from ..features import Detector, detector_spec, l2_normalised
 from ..matching import match_mutual_nn
 
 NOISE_SIGMA = 1.5  # px, per coordinate (the paper's choice)
@@ -25,24 +26,27 @@ def random_positions(rng: np.random.Generator, width: int, height: int, count: i
     return rng.uniform((0.0, 0.0), (width, height), size=(count, 2))
 
 
-@lru_cache(maxsize=1)
-def _sift() -> Detector:
-    return sift_detector()
+@lru_cache(maxsize=2)
+def _detector(name: str) -> Detector:
+    return detector_spec(name).create()
 
 
-def detect_sift(gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """SIFT keypoints (N, 2) in COLMAP convention and L2-normalised descriptors (N, 128).
+def detect(gray: np.ndarray, detector: str = "sift") -> tuple[np.ndarray, np.ndarray]:
+    """Keypoints (N, 2) in COLMAP convention and L2-normalised descriptors (N, D) of the ETH3D pipeline's
+    ``detector`` (``features.DETECTORS``).
 
-    pycolmap's SIFT with the settings the ETH3D pipeline uses (OpenCV's SIFT reports positions biased by
-    about +0.25 px per axis from its image doubling, which would bias the references).
+    SIFT is pycolmap's with the pipeline's settings (OpenCV's SIFT reports positions biased by about +0.25 px
+    per axis from its image doubling, which would bias the references).
     """
-    keypoints, descriptors = _sift()(np.ascontiguousarray(gray))
+    keypoints, descriptors = _detector(detector)(np.ascontiguousarray(gray))
     return keypoints[:, :2].astype(np.float64), l2_normalised(descriptors)
 
 
-def descriptor_matches(descriptors1: np.ndarray, descriptors2: np.ndarray) -> np.ndarray:
-    """[M, 2] indices of mutual nearest-neighbour descriptor matches with the ratio test (the pipeline's matcher)."""
-    return match_mutual_nn(descriptors1, descriptors2)[0].astype(np.int64)
+def descriptor_matches(descriptors1: np.ndarray, descriptors2: np.ndarray, detector: str = "sift") -> np.ndarray:
+    """[M, 2] indices of mutual nearest-neighbour descriptor matches, filtered as the pipeline filters
+    ``detector``'s (ratio test for SIFT, minimum similarity for XFeat)."""
+    spec = detector_spec(detector)
+    return match_mutual_nn(descriptors1, descriptors2, spec.ratio, spec.min_similarity)[0].astype(np.int64)
 
 
 def quantise(xy: np.ndarray) -> np.ndarray:

@@ -29,6 +29,7 @@ from typing import Callable
 import numpy as np
 
 from .. import XRefineError
+from ..features import DETECTORS
 from ..patches import extract_patches, extract_patches_bilinear
 from .keypoints import NOISE_SIGMA, gaussian_noise, nearest_detections, quantise, random_positions
 from .samples import KINDS, SampleSet
@@ -51,9 +52,9 @@ class ViewPair:
     gray2: np.ndarray
     forward: Correspondence  # view 1 -> view 2
     backward: Correspondence  # view 2 -> view 1
-    sift1: np.ndarray  # [K, 2] detections (COLMAP convention)
-    sift2: np.ndarray
-    sift_matches: np.ndarray  # [M, 2] indices into sift1, sift2 of their descriptor matches
+    detections1: np.ndarray  # [K, 2] detections (COLMAP convention)
+    detections2: np.ndarray
+    detection_matches: np.ndarray  # [M, 2] indices into detections1, detections2 of their descriptor matches
     source: str  # "scene" or "photo"
     essential: np.ndarray | None = None  # 3x3, None for views without a pose (photo warps)
     intrinsics1: np.ndarray | None = None  # (fx, fy, cx, cy)
@@ -77,10 +78,15 @@ class MemberRule:
     members: str = "matched"  # one of MEMBER_RULES
     radius: float = DETECTION_RADIUS  # px from the true correspondence
     noise: float = NOISE_SIGMA  # px per axis, the Gaussian noise of random and sift samples
+    # whose keypoints and descriptor matches the sift and detected samples use (features.DETECTORS); the kind
+    # names stay "sift"/"detected" whichever it is, and the cache's config.json records it
+    detector: str = "sift"
 
     def __post_init__(self) -> None:
         if self.members not in MEMBER_RULES:
             raise ValueError(f"detected members {self.members!r}: expected one of {', '.join(MEMBER_RULES)}")
+        if self.detector not in DETECTORS:
+            raise XRefineError(f"--detector {self.detector}: expected one of {', '.join(DETECTORS)}")
         if not self.noise > 0:
             raise XRefineError(f"--member-noise {self.noise}: must be a positive standard deviation (px)")
 
@@ -119,12 +125,12 @@ def reference_keypoints(view: ViewPair, rng: np.random.Generator, counts: Sample
     """(kind name suffix, image-1 keypoints, their paired image-2 detections or None) per keypoint source."""
     h, w = view.gray1.shape[:2]
     uniform = random_positions(rng, w, h, counts.random)
-    sift = view.sift1[rng.permutation(len(view.sift1))[:counts.sift]]
+    sift = view.detections1[rng.permutation(len(view.detections1))[:counts.sift]]
     if rule.members == "matched":
-        chosen = view.sift_matches[rng.permutation(len(view.sift_matches))[:counts.detected]]
-        detected = view.sift1[chosen[:, 0]], view.sift2[chosen[:, 1]]
+        chosen = view.detection_matches[rng.permutation(len(view.detection_matches))[:counts.detected]]
+        detected = view.detections1[chosen[:, 0]], view.detections2[chosen[:, 1]]
     else:
-        detected = view.sift1[rng.permutation(len(view.sift1))[:counts.detected]], None
+        detected = view.detections1[rng.permutation(len(view.detections1))[:counts.detected]], None
     return [("random", uniform, None), ("sift", sift, None), ("detected", *detected)]
 
 
@@ -136,10 +142,10 @@ def member_keypoints(view: ViewPair, kind: str, truth2: np.ndarray, rng: np.rand
     if paired is not None:
         near = np.linalg.norm(paired - truth2, axis=1) <= rule.radius  # False where the truth is NaN
         return np.where(near[:, None], paired, np.nan)
-    if len(view.sift2) == 0:
+    if len(view.detections2) == 0:
         return np.full_like(truth2, np.nan)
-    index = nearest_detections(truth2, view.sift2, rule.radius)
-    return np.where((index >= 0)[:, None], view.sift2[np.maximum(index, 0)], np.nan)
+    index = nearest_detections(truth2, view.detections2, rule.radius)
+    return np.where((index >= 0)[:, None], view.detections2[np.maximum(index, 0)], np.nan)
 
 
 def second_only_targets(view: ViewPair, kind: str, ref: np.ndarray, paired: np.ndarray | None,

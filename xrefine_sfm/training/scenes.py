@@ -16,7 +16,7 @@ from tqdm import tqdm
 
 from .. import XRefineError, logger
 from ..synthetic import SceneGroundTruth, generate_scene
-from .keypoints import descriptor_matches, detect_sift
+from .keypoints import descriptor_matches, detect
 from .pairs import ViewPair, to_gray_u8
 
 # Seeds of each split start here; scene k of a split gets seed base + k, the preset alternates.
@@ -99,19 +99,20 @@ def read_gray(gt: SceneGroundTruth, name: str) -> np.ndarray:
 
 
 def scene_view_pair(gt: SceneGroundTruth, src: str, dst: str, grays: dict[str, np.ndarray],
-                    detections: dict[str, tuple[np.ndarray, np.ndarray]]) -> ViewPair:
-    """One ordered pair of a rendered scene; ``grays``/``detections`` (keypoints, descriptors) are per-image
-    caches filled on demand."""
+                    detections: dict[str, tuple[np.ndarray, np.ndarray]], detector: str = "sift") -> ViewPair:
+    """One ordered pair of a rendered scene with ``detector``'s keypoints and matches; ``grays``/``detections``
+    (keypoints, descriptors) are per-image caches filled on demand."""
     for name in (src, dst):
         if name not in grays:
             grays[name] = read_gray(gt, name)
-            detections[name] = detect_sift(grays[name])
+            detections[name] = detect(grays[name], detector)
     cam1, cam2 = gt.camera(src), gt.camera(dst)
     return ViewPair(gray1=grays[src], gray2=grays[dst],
                     forward=lambda xy: gt.correspondences(src, xy, dst),
                     backward=lambda xy: gt.correspondences(dst, xy, src),
-                    sift1=detections[src][0], sift2=detections[dst][0],
-                    sift_matches=descriptor_matches(detections[src][1], detections[dst][1]), source="scene",
+                    detections1=detections[src][0], detections2=detections[dst][0],
+                    detection_matches=descriptor_matches(detections[src][1], detections[dst][1], detector),
+                    source="scene",
                     essential=essential_matrix(*relative_pose(gt, src, dst)),
                     intrinsics1=np.array([cam1.fx, cam1.fy, cam1.cx, cam1.cy]),
                     intrinsics2=np.array([cam2.fx, cam2.fy, cam2.cx, cam2.cy]))
