@@ -15,10 +15,12 @@ floor(kp) + 0.5), so every target is a function of those pixels alone and traini
 
 Member keypoints are either the true correspondence plus Gaussian noise (the paper's 1.5 px per axis by
 default; both keypoints for the two-view head) or a real detection, picked one of two ways (``MemberRule``):
-- ``matched``: the SIFT keypoint its descriptor matches (mutual nearest neighbour, ratio test), as a real
-  pipeline pairs them; it counts when it lies within the detection radius of the true correspondence.
-- ``nearest``: the image-2 SIFT keypoint nearest the true correspondence (mutual, within the radius), which
+- ``matched``: the detection its descriptor matches (mutual nearest neighbour filtered as the pipeline
+  filters that detector: ratio test for SIFT, similarity for XFeat), as a real pipeline pairs them; it
+  counts when it lies within the detection radius of the true correspondence.
+- ``nearest``: the image-2 detection nearest the true correspondence (mutual, within the radius), which
   also pairs neighbouring features that no descriptor would match (cycles 1-3 were trained on these).
+The detections are SIFT's unless ``MemberRule.detector`` names another detector of ``features.DETECTORS``.
 """
 
 from __future__ import annotations
