@@ -56,6 +56,7 @@ def test_weight_names_are_checked(bench):
                          (["none=x"], "taken by the raw keypoints"), (["a=x", "a=y"], "given twice")):
         with pytest.raises(XRefineError, match=message):
             bench.parse_weights(bad)
+    assert (bench.official_label(1), bench.official_label(2)) == ("official", "official_p2")  # no clash in a folder
 
 
 @pytest.mark.slow
@@ -92,3 +93,11 @@ def test_same_weights_under_two_names_tie_on_every_scene(bench, synthetic_scene_
         (m, c) for m in ("none", "a", "b") for c in ("indoor", "outdoor", "all")}
     for name in ("results.md", "results.csv", "results.png", "paired.md", "summary.json"):
         assert (out / name).stat().st_size > 0
+
+    # A finished folder is reused only for the weights and options that made it, never silently for others.
+    with pytest.raises(XRefineError, match=r"indoor_11/sift/b/results.json: made by xrefine with weights "
+                                           r"xrefine_small_second and options \{\}, asked for xrefine with "
+                                           r"weights /elsewhere.pt and options \{\}; give this run another name"):
+        bench.main(scenes, out, {"a": "xrefine_small_second", "b": "/elsewhere.pt"}, "a", quiet=True)
+    with pytest.raises(XRefineError, match=r"sift/a/results.json: .* asked for .* options \{'passes': 2\}"):
+        bench.main(scenes, out, {"a": "xrefine_small_second"}, "a", quiet=True, passes=2)

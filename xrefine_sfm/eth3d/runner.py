@@ -110,6 +110,16 @@ def evaluate_ply(ply: Path, mlp: Path, tolerances: tuple[float, ...]) -> dict:
     return result.to_dict()
 
 
+def check_reuse(results_path: Path, done: dict, method: str, weights: str | None, refine_options: dict) -> None:
+    """A finished run is reused only for what made it: the same method, weights and refine options (runs
+    from before options were recorded used the defaults). Else the tables would silently show old numbers."""
+    made = (done.get("refinement_method"), done.get("weights"), done.get("refine_options", {}))
+    if made != (method, weights, refine_options):
+        raise XRefineError(f"{results_path}: made by {made[0]} with weights {made[1]} and options {made[2]}, "
+                           f"asked for {method} with weights {weights} and options {refine_options}; "
+                           "give this run another name or output folder, or redo it with --overwrite")
+
+
 def run_scene(scene: Scene, output_root: Path, features: str, method: str, config: RunConfig,
               label: str | None = None) -> dict:
     """All steps for one (scene, features, method); returns the content of its results.json.
@@ -121,9 +131,13 @@ def run_scene(scene: Scene, output_root: Path, features: str, method: str, confi
     base = Path(output_root) / scene.name / features
     base.mkdir(parents=True, exist_ok=True)
     results_path = base / label / "results.json"
+    weights = config.weights if method != "none" else None
+    refine_options = config.refine_options if method != "none" else {}
     if results_path.exists() and not config.overwrite:
+        done = json.loads(results_path.read_text())
+        check_reuse(results_path, done, method, weights, refine_options)
         logger.info("%s/%s/%s: done before, skipped (use --overwrite to redo)", scene.name, features, label)
-        return json.loads(results_path.read_text())
+        return done
     timings: dict[str, float] = {}
     matches_db = base / "matches.db"
     if config.overwrite or not matches_db.exists():
@@ -146,7 +160,7 @@ def run_scene(scene: Scene, output_root: Path, features: str, method: str, confi
     scores = evaluate_ply(method_dir / "triangulation" / "reconstruction.ply", scene.mlp_path, config.tolerances)
     timings["evaluation"] = time.perf_counter() - start
     results = {"scene": scene.name, "category": scene.category, "features": features, "method": label,
-               "refinement_method": method, "weights": config.weights if method != "none" else None,
+               "refinement_method": method, "weights": weights, "refine_options": refine_options,
                "triangulation": asdict(summary), "evaluation": scores, "refinement": refinement,
                "timings_s": timings}
     results_path.write_text(json.dumps(results, indent=2, default=_json_default) + "\n")
