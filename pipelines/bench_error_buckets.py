@@ -181,20 +181,23 @@ def bucket_names(edges: list[float]) -> list[str]:
     return [f"{a:g}-{b:g} px" for a, b in zip(bounds[:-1], bounds[1:])] + [f"{bounds[-1]:g}+ px"]
 
 
+def median(values: np.ndarray) -> float:
+    return float(np.median(values)) if len(values) else float("nan")
+
+
+def share_within_1px(values: np.ndarray) -> float:
+    return float(np.mean(values < 1)) if len(values) else float("nan")
+
+
 def match_table(before: np.ndarray, after: dict[str, np.ndarray], edges: list[float]) -> dict:
     """Counts and before-medians per bucket; per method the median after and the share within 1 px."""
     index = bucket_index(before, edges)
     buckets = range(len(edges) + 1)
-
-    def median(values):
-        return float(np.median(values)) if len(values) else float("nan")
-
     return {"buckets": bucket_names(edges), "counts": [int((index == k).sum()) for k in buckets],
             "all_before_median": median(before), "before_median": [median(before[index == k]) for k in buckets],
-            "methods": {m: {"median": median(a), "within_1px": float(np.mean(a < 1)) if len(a) else float("nan"),
+            "methods": {m: {"median": median(a), "within_1px": share_within_1px(a),
                             "bucket_median": [median(a[index == k]) for k in buckets],
-                            "bucket_within_1px": [float(np.mean(a[index == k] < 1)) if (index == k).any()
-                                                  else float("nan") for k in buckets]}
+                            "bucket_within_1px": [share_within_1px(a[index == k]) for k in buckets]}
                         for m, a in after.items()}}
 
 
