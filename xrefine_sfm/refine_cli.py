@@ -44,8 +44,8 @@ def add_refinement_arguments(parser: argparse.ArgumentParser) -> None:
                              "(at the working resolution)")
     parser.add_argument("--passes", type=int, default=1,
                         help="refinement passes: a second pass re-cuts the member patches at the refined "
-                             "positions (measured: median error -0.01 to -0.03 px, 90th percentile -0.03 to "
-                             "-0.05 px, for twice the time)")
+                             "positions, for twice the time (measured with the shipped weights on rendered "
+                             "ETH3D-protocol scenes: accuracy at 1 cm +0.6 points with SIFT, +2.0 with XFeat)")
     parser.add_argument("--min-track-length", type=int, default=2, help="tracks with fewer keypoints are left alone")
     parser.add_argument("--batch-size", type=int,
                         help=f"keypoints per network call; unset: {CPU_TOKENS_PER_BATCH // 9} (small model) or "
