@@ -41,9 +41,11 @@ def sift_detector() -> Detector:
     options.sift.edge_threshold = 10.0
     options.sift.max_num_features = 1_000_000
     options.num_threads = 1
-    extractor = pycolmap.FeatureExtractor.create(options, device=pycolmap.Device.cpu)
 
     def detect(gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # A fresh extractor per image (0.04 ms): pycolmap 4.2.1's carries state from one image to the next, so
+        # after some images a reused one finds other keypoints on the same image (tests/test_features.py).
+        extractor = pycolmap.FeatureExtractor.create(options, device=pycolmap.Device.cpu)
         keypoints, descriptors = extractor.extract_from_uint8_array(np.ascontiguousarray(gray))
         xy_scale_angle = np.array([(k.x, k.y, k.compute_scale(), k.compute_orientation()) for k in keypoints],
                                   np.float32).reshape(-1, 4)
