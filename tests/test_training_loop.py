@@ -239,6 +239,38 @@ def test_cli_trains_two_view_on_a_rendered_cache(tmp_path):
         check_config(tmp_path / "cache", "two-view", CacheConfig())
 
 
+def test_extra_caches_join_the_training_samples_under_their_own_settings(tmp_path):
+    from xrefine_sfm.cli import main
+    from xrefine_sfm.training.cache import CacheConfig, build_cache, load_split
+    from xrefine_sfm.training.pairs import MemberRule
+
+    small = dict(train_scenes=1, val_scenes=1, train_images=2, val_images=2, photo_pairs=2)
+    main_shards = build_cache(tmp_path / "main", "second", CacheConfig(**small))
+    (tmp_path / "wide").mkdir()
+    (tmp_path / "wide" / "scenes").symlink_to(tmp_path / "main" / "scenes")  # same renders, other members
+    wide = CacheConfig(**small, members=MemberRule(radius=8.0, noise=3.0))
+    wide_shards = build_cache(tmp_path / "wide", "second", wide)
+    wide_shards["train"][-1].unlink()  # an interrupted build: completed under the recorded settings
+    counts = [len(load_split(main_shards, "train")), len(load_split(build_cache(tmp_path / "wide", "second", wide),
+                                                                      "train"))]
+    wide_shards["train"][-1].unlink()
+
+    def args(run: str, *extra: str) -> list[str]:
+        return ["train", "--run-dir", str(tmp_path / run), "--cache-dir", str(tmp_path / "main"), "--train-scenes",
+                "1", "--val-scenes", "1", "--train-images", "2", "--val-images", "2", "--photo-pairs", "2",
+                "--steps", "2", "--batch-size", "32", "--checkpoint-every", "2", "--quiet", *extra]
+
+    assert main(args("run", "--extra-cache", str(tmp_path / "wide"))) == 0
+    data = json.loads((tmp_path / "run" / "best.json").read_text())["provenance"]["data"]
+    assert data["train_samples"] == sum(counts) and data["val_samples"] == len(load_split(main_shards, "val"))
+    (extra,) = data["extra_caches"]
+    assert extra["train_samples"] == counts[1] and extra["cache"] == wide.todict()
+    assert wide_shards["train"][-1].exists()
+    assert main(args("other", "--extra-cache", str(tmp_path / "missing"))) == 2  # never built: refused
+    assert main(args("other", "--extra-cache", str(tmp_path / "main"))) == 2  # the main cache twice
+    assert not (tmp_path / "other" / "last.ckpt").exists()
+
+
 @pytest.mark.parametrize("key, other", [("noise", {"noise": 2.0}), ("detector", {"detector": "xfeat"})])
 def test_caches_built_before_a_member_setting_still_load(tmp_path, key, other):
     """A config.json without members.noise (members.detector) was built with the paper's 1.5 px (with SIFT):

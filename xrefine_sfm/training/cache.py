@@ -108,6 +108,21 @@ def _photo_task(head: str, config: CacheConfig, k: int, path: Path) -> int:
     return len(samples)
 
 
+def _colmap_log_level() -> int:
+    import cv2  # noqa: F401  (before pycolmap, always)
+    import pycolmap
+
+    return int(pycolmap.logging.minloglevel)
+
+
+def _child_logging(min_log_level: int) -> None:
+    """Workers log COLMAP as quietly as the parent (the CLI hides its per-image INFO lines)."""
+    import cv2  # noqa: F401  (before pycolmap, always)
+    import pycolmap
+
+    pycolmap.logging.minloglevel = min_log_level
+
+
 def build_cache(cache_dir: Path, head: str, config: CacheConfig = CacheConfig(), quiet: bool = True,
                 workers: int = 1) -> dict[str, list[Path]]:
     """Make (or complete) the cache for ``head``; returns the shard files per split.
@@ -138,7 +153,8 @@ def build_cache(cache_dir: Path, head: str, config: CacheConfig = CacheConfig(),
     bar = tqdm(total=len(tasks), desc=f"{head} cache shards", disable=quiet or not tasks)
     if workers > 1 and len(tasks) > 1:
         # spawn, not fork: the children import cv2 before pycolmap themselves, and inherit no torch threads
-        with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=get_context("spawn")) as pool:
+        with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=get_context("spawn"), initializer=_child_logging,
+                                 initargs=(_colmap_log_level(),)) as pool:
             futures = {pool.submit(fn, *task_args): task_args[-1] for fn, task_args in tasks}
             for future in as_completed(futures):
                 logger.info(f"{futures[future].name}: {future.result()} samples")
@@ -149,6 +165,20 @@ def build_cache(cache_dir: Path, head: str, config: CacheConfig = CacheConfig(),
             bar.update(1)
     bar.close()
     return shards
+
+
+def recorded_config(cache_dir: Path, head: str) -> CacheConfig:
+    """The settings a cache was built with (its config.json), so that its training samples can join another
+    cache's (``--extra-cache``) under their own settings; ``build_cache`` with it completes missing shards."""
+    path = Path(cache_dir) / "samples" / head / "config.json"
+    if not path.is_file():
+        raise XRefineError(f"{path}: missing; build that cache first (xrefine-sfm train --head {head} "
+                           f"--cache-dir {cache_dir} --build-only with its settings)")
+    recorded = json.loads(path.read_text())
+    members = {key: value for (section, key), value in LATER_SETTINGS.items() if section == "members"}
+    recorded.pop("shard_format", None)  # an older format is refused by check_config, not converted
+    return CacheConfig(**{**recorded, "counts": SampleCounts(**recorded["counts"]),
+                          "members": MemberRule(**{**members, **recorded["members"]})})
 
 
 def load_split(shards: dict[str, list[Path]], split: str) -> SampleSet:

@@ -14,12 +14,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .. import logger
+from .. import XRefineError, logger
 from ..features import DETECTORS
 from ..inference import resolve_device
 from ..model import HEADS, VARIANTS
-from .cache import CacheConfig, build_cache, load_split
+from .cache import CacheConfig, build_cache, load_split, recorded_config
 from .pairs import MEMBER_RULES, MemberRule, SampleCounts
+from .samples import SampleSet
 from .trainer import FAR_DETECTION_PX, LOSSES, REFERENCE_TARGETS, TrainConfig, train
 
 DEFAULT_CACHE = Path("/tmp/xrefine_train_cache")
@@ -112,7 +113,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "refine)")
     parser.add_argument("--val-samples", type=int, default=40000,
                         help="validation samples used at each checkpoint (a fixed random subset)")
-    parser.add_argument("--build-only", action="store_true", help="build the cache and stop")
+    parser.add_argument("--extra-cache", type=Path, nargs="+", default=[], metavar="DIR",
+                        help="also train on the training samples of these caches, built before with their own "
+                             "settings (e.g. an XFeat cache next to the default SIFT one; missing shards are "
+                             "completed); validation stays on --cache-dir's held-out scenes")
+    parser.add_argument("--build-only", action="store_true", help="build the cache(s) and stop")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -125,9 +130,17 @@ def run(args: argparse.Namespace) -> int:
                                members=MemberRule(args.detected_members, args.detection_radius,
                                                   args.member_noise, args.detector))
     shards = build_cache(args.cache_dir, args.head, cache_config, quiet=args.quiet, workers=args.workers)
+    folders = [Path(folder).resolve() for folder in (args.cache_dir, *args.extra_cache)]
+    if len(set(folders)) != len(folders):
+        raise XRefineError("--extra-cache: a cache is given twice (or is the --cache-dir itself)")
+    extra_configs = [recorded_config(extra, args.head) for extra in args.extra_cache]
+    extra_shards = [build_cache(extra, args.head, config, quiet=args.quiet, workers=args.workers)
+                    for extra, config in zip(args.extra_cache, extra_configs)]
     if args.build_only:
         return 0
-    train_set, val_set = load_split(shards, "train"), load_split(shards, "val")
+    extra_sets = [load_split(extra, "train") for extra in extra_shards]
+    train_set = SampleSet.concatenate([load_split(shards, "train"), *extra_sets])
+    val_set = load_split(shards, "val")
     if len(val_set) > args.val_samples:
         val_set = val_set.subset(np.sort(np.random.default_rng(0).permutation(len(val_set))[:args.val_samples]))
     logger.info(f"{len(train_set)} training and {len(val_set)} validation samples")
@@ -142,7 +155,10 @@ def run(args: argparse.Namespace) -> int:
     provenance = {"kind": "trained from scratch by xrefine-sfm train (no official weights used)"
                   + (f", continued from {args.init_weights}" if args.init_weights else ""),
                   "data": {"cache": cache_config.todict(), "train_samples": len(train_set),
-                           "val_samples": len(val_set)}}
+                           "val_samples": len(val_set),
+                           "extra_caches": [{"dir": str(extra), "cache": config.todict(), "train_samples": len(samples)}
+                                            for extra, config, samples in zip(args.extra_cache, extra_configs,
+                                                                              extra_sets)]}}
     state = train(config, train_set, val_set, args.run_dir, resume=args.resume, quiet=args.quiet,
                   time_limit_s=None if args.time_limit is None else 60 * args.time_limit,
                   stop_after=args.stop_after, provenance=provenance, device=args.device)
