@@ -157,7 +157,7 @@ def collect(features_dir: Path, scene: Scene, methods: list[str], tolerances: tu
         if any(moved[i].shape != raw[i].shape for i in raw):
             raise XRefineError(f"{features_dir / method / 'database.db'}: keypoints differ in number from "
                                f"{matches_db}; not a refined copy of it")
-        after, _ = match_errors(truth, names, pairs, moved)
+        after = before if method == RAW else match_errors(truth, names, pairs, moved)[0]
         pooled.after.setdefault(method, []).append(after[valid])  # the matches scored before
         reconstruction = pycolmap.Reconstruction(str(features_dir / method / "triangulation"))
         point_ids = sorted(reconstruction.points3D)
