@@ -143,6 +143,21 @@ def test_max_shift_bounds_every_move(sift_scene, small_aos, tmp_path, read_db):
     assert report.keypoints_gated > 0 and report.shift_px_max <= 0.5 + 1e-5
 
 
+def test_gates_count_over_all_passes(sift_scene, small_aos, tmp_path, read_db):
+    """With two passes a member kept in place by a gate in one pass may have moved in the other: gated are
+    the members kept in every pass, exactly those still where the database had them."""
+    tracks = scene_tracks(sift_scene, tmp_path)
+    report = refine_database(sift_scene.database, sift_scene.image_dir, tmp_path / "twice.db",
+                             RefineOptions(passes=2, max_shift=0.3, quiet=True), small_aos)
+    old, new = sift_scene.keypoints, read_db(tmp_path / "twice.db").keypoints
+    members = np.flatnonzero(~tracks.is_reference)
+    unchanged = np.array([np.array_equal(new[tracks.image_id[n]][tracks.keypoint[n]],
+                                         old[tracks.image_id[n]][tracks.keypoint[n]]) for n in members])
+    assert report.passes == 2 and "in 2 passes" in report.summary()
+    assert 0 < report.keypoints_gated == unchanged.sum() < len(members)
+    assert report.keypoints_refined == (~unchanged).sum()
+
+
 def test_two_passes_equal_refining_the_refined_database_again(grid_scene, small_aos, tmp_path, read_db):
     """``passes=2`` is the engine run twice: the same tracks, member patches re-cut at the refined positions."""
     once = tmp_path / "once.db"

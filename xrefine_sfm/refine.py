@@ -186,8 +186,8 @@ def refine_database(database: str | Path, image_path: str | Path, output: str | 
         weights=None if model is None else str(model.metadata.get("source", options.weights)),
         dry_run=options.dry_run, reference=options.reference, reference_mode=options.reference_mode,
         min_confidence=options.min_confidence, max_shift=options.max_shift, matches=options.matches,
-        max_edge=options.max_edge, min_track_length=options.min_track_length, device=device,
-        precision=precision,
+        max_edge=options.max_edge, min_track_length=options.min_track_length, passes=options.passes,
+        device=device, precision=precision,
         tracks_from=str(options.tracks_from) if options.tracks_from is not None else None)
     with DatabaseUpdate(database, output, options.backup, scratch=options.dry_run) as update:
         with report.timed("read"):
@@ -211,9 +211,11 @@ def refine_database(database: str | Path, image_path: str | Path, output: str | 
             report.keypoints_unchanged = report.keypoints_total
             return report
         current = contents
+        kept = np.ones(len(tracks), bool)  # by the gates in every pass, so still where the database had them
         for _ in range(options.passes):  # a later pass re-cuts the member patches at the refined positions
             moved, new_xy, confidence, gated = _refine(tracks, current, images, image_path, scales, model, options,
                                                        report)
+            kept &= gated
             if options.passes > 1:  # one pass writes its result directly below
                 refined, _ = _updated_keypoints(tracks, current, moved, new_xy)
                 current = replace(current, keypoints={**current.keypoints, **refined})
@@ -221,7 +223,7 @@ def refine_database(database: str | Path, image_path: str | Path, output: str | 
             moved = _changed_nodes(tracks, contents, current)
             new_xy = _node_xy(tracks, current, moved)
         report.keypoints_refined = len(moved)
-        report.keypoints_gated = gated
+        report.keypoints_gated = int(kept.sum())
         report.references_moved = int(tracks.is_reference[moved].sum())
         report.keypoints_unchanged = report.keypoints_total - len(moved)
         report.set_confidence(confidence)
@@ -336,10 +338,10 @@ def _nodes_by_image(tracks: Tracks) -> list[tuple[int, np.ndarray]]:
 
 def _refine(tracks: Tracks, contents: DatabaseContents, images: dict[int, ImageInfo], image_path: Path,
             scales: np.ndarray, model: XRefineNet, options: RefineOptions, report: RefinementReport
-            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Decode images in threads, cut patches into a store, and run the network on every track whose images
     are all decoded. Returns the moved nodes, their new positions [K, 2] (full resolution), the confidence of
-    every member and how many members the confidence/shift gates kept in place."""
+    every member and which nodes [N] bool the confidence/shift gates kept in place."""
     by_image = _nodes_by_image(tracks)
     xy_work = _node_xy(tracks, contents, np.arange(len(tracks))) * scales
     image_size = _per_node(tracks, images, lambda im: (im.width, im.height))
@@ -414,7 +416,7 @@ def _refine(tracks: Tracks, contents: DatabaseContents, images: dict[int, ImageI
                 future.cancel()
             raise
     moved = np.flatnonzero(accepted)
-    return moved, new_xy[moved], confidence[members], int(gated.sum())
+    return moved, new_xy[moved], confidence[members], gated
 
 
 def decoding_overlaps_inference(inference: InferenceOptions) -> bool:

@@ -34,6 +34,7 @@ class RefinementReport:
     matches: str
     max_edge: int
     min_track_length: int
+    passes: int
     device: str
     precision: str  # of the encoder's convolutions: fp32, bf16 or fp16
     tracks_from: str | None = None  # the model whose 3D points were the tracks (else: the database's matches)
@@ -47,12 +48,12 @@ class RefinementReport:
     keypoints_in_tracks: int = 0
     keypoints_refined: int = 0
     keypoints_unchanged: int = 0  # references, keypoints in no track, keypoints of skipped images
-    keypoints_gated: int = 0  # members kept in place by --min-confidence / --max-shift
+    keypoints_gated: int = 0  # members kept in place by --min-confidence / --max-shift (in every pass)
     references_moved: int = 0  # references snapped to their pixel centre (--reference-mode snap)
     shift_px_median: float | None = None
     shift_px_p95: float | None = None
     shift_px_max: float | None = None
-    confidence_histogram: dict[str, list] = field(default_factory=dict)  # {"edges": [...], "counts": [...]}
+    confidence_histogram: dict[str, list] = field(default_factory=dict)  # of the last pass: {"edges", "counts"}
     seconds: dict[str, float] = field(default_factory=lambda: {p: 0.0 for p in PHASES})
     backup: str | None = None
 
@@ -93,7 +94,8 @@ class RefinementReport:
         if self.dry_run:
             lines.append("dry run: nothing refined or written")
         else:
-            lines.append(f"refined {self.keypoints_refined} keypoints, {self.keypoints_unchanged} unchanged "
+            passes = f" in {self.passes} passes" if self.passes > 1 else ""
+            lines.append(f"refined {self.keypoints_refined} keypoints{passes}, {self.keypoints_unchanged} unchanged "
                          f"(reference mode {self.reference_mode}; {self.keypoints_gated} kept by the confidence/"
                          f"shift gates; {self.references_moved} references moved)")
             if self.shift_px_median is not None:
