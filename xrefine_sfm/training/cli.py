@@ -129,11 +129,11 @@ def run(args: argparse.Namespace) -> int:
                                photo_pairs=args.photo_pairs, counts=SampleCounts(*args.samples_per_pair),
                                members=MemberRule(args.detected_members, args.detection_radius,
                                                   args.member_noise, args.detector))
-    shards = build_cache(args.cache_dir, args.head, cache_config, quiet=args.quiet, workers=args.workers)
     folders = [Path(folder).resolve() for folder in (args.cache_dir, *args.extra_cache)]
     if len(set(folders)) != len(folders):
         raise XRefineError("--extra-cache: a cache is given twice (or is the --cache-dir itself)")
-    extra_configs = [recorded_config(extra, args.head) for extra in args.extra_cache]
+    extra_configs = [recorded_config(extra, args.head) for extra in args.extra_cache]  # refused before any build
+    shards = build_cache(args.cache_dir, args.head, cache_config, quiet=args.quiet, workers=args.workers)
     extra_shards = [build_cache(extra, args.head, config, quiet=args.quiet, workers=args.workers)
                     for extra, config in zip(args.extra_cache, extra_configs)]
     if args.build_only:
