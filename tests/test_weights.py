@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 
@@ -101,3 +102,6 @@ def test_shipped_weights_load_and_stay_small():
         assert shipped[name].stat().st_size < 2_000_000
         meta = json.loads(shipped[name].with_suffix(".json").read_text())
         assert meta["provenance"]["kind"].startswith("trained from scratch")
+        # weights are shipped by copying a snapshot and its sidecar by hand: they must belong together
+        assert meta["sha256"] == hashlib.sha256(shipped[name].read_bytes()).hexdigest()
+        assert meta["head"] == head and meta["provenance"]["config"]["head"] == head
