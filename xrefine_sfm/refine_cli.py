@@ -21,8 +21,10 @@ from .refine_model import main as refine_model
 from .tracks import REFERENCE_STRATEGIES
 
 
-def add_refinement_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options of how keypoints are refined, shared by `refine` and `refine-hloc`."""
+def add_refinement_arguments(parser: argparse.ArgumentParser, references: dict[str, str] = REFERENCE_STRATEGIES
+                             ) -> None:
+    """The options of how keypoints are refined, shared by `refine` and `refine-hloc` (``references``: the
+    --reference choices the command can honour)."""
     parser.add_argument("--weights",
                         help="shipped weights name (default: xrefine_small_second), or the path of an official "
                              "*_adjust_only_second_keypoint.pth checkpoint or of weights in our .pt format")
@@ -30,9 +32,9 @@ def add_refinement_arguments(parser: argparse.ArgumentParser) -> None:
                         help="override the head the weights imply (second = refine towards a fixed reference)")
     parser.add_argument("--max-edge", type=int, default=DEFAULT_MAX_EDGE,
                         help="refine at a working resolution with this long edge (px); 0 = full resolution")
-    parser.add_argument("--reference", choices=REFERENCE_STRATEGIES, default="degree",
+    parser.add_argument("--reference", choices=tuple(references), default="degree",
                         help="how each track's fixed reference keypoint is chosen: " + "; ".join(
-                            f"{k}: {v}" for k, v in REFERENCE_STRATEGIES.items()))
+                            f"{k}: {v}" for k, v in references.items()))
     parser.add_argument("--reference-mode", choices=tuple(REFERENCE_MODES), default=DEFAULT_REFERENCE_MODE,
                         help="how members are aligned with the reference: " + "; ".join(
                             f"{k}: {v}" for k, v in REFERENCE_MODES.items()))
