@@ -92,3 +92,99 @@ def test_bad_inputs_are_named(tmp_path):
         tri.load_model(tmp_path / "empty")
     with pytest.raises(XRefineError, match="nope.db: database not found"):
         tri.main(tmp_path / "empty", tmp_path / "nope.db", tmp_path, tmp_path / "out")
+
+
+# --- inputs and outputs checked before any work (a tiny two-view scene of exact projections) ----------------
+
+WIDTH, HEIGHT, FOCAL = 640, 480, 500.0
+
+
+def three_view_scene(folder, database_names=("a.png", "b.png", "c.png"), model_names=("a.png", "b.png", "c.png")):
+    """A text model of three posed cameras in a row 0.5 m apart and a database whose keypoints are the exact
+    projections of 200 points 4-6 m in front, matched one to one in every pair (three views, because COLMAP
+    ignores two-view tracks); triangulates without verification in well under a second."""
+    model_dir, image_dir = folder / "model", folder / "images"
+    model_dir.mkdir(parents=True)
+    image_dir.mkdir()
+    (model_dir / "cameras.txt").write_text(f"1 PINHOLE {WIDTH} {HEIGHT} {FOCAL} {FOCAL} {WIDTH / 2} {HEIGHT / 2}\n")
+    centres = [np.array([0.5 * k, 0, 0]) for k in range(len(model_names))]
+    (model_dir / "images.txt").write_text("".join(f"{k + 1} 1 0 0 0 {-c[0]} 0 0 1 {name}\n\n"
+                                                  for k, (c, name) in enumerate(zip(centres, model_names))))
+    (model_dir / "points3D.txt").write_text("")
+    rng = np.random.default_rng(0)
+    points = np.c_[rng.uniform(-1, 2, 200), rng.uniform(-1, 1, 200), rng.uniform(4, 6, 200)]
+    keypoints = {k + 1: (FOCAL * (points - c)[:, :2] / points[:, 2:] + [WIDTH / 2, HEIGHT / 2]).astype(np.float32)
+                 for k, c in enumerate(centres)}
+    keypoints.update({k + 1: keypoints[1] for k in range(len(centres), len(database_names))})
+    from xrefine_sfm.database import create_database
+    camera = pycolmap.Camera.create_from_model_id(1, pycolmap.CameraModelId.PINHOLE, FOCAL, WIDTH, HEIGHT)
+    database = folder / "database.db"
+    one_to_one = np.c_[np.arange(200), np.arange(200)]
+    create_database(database, [camera], [(k + 1, n, 1) for k, n in enumerate(database_names)], keypoints,
+                    matches={(i, j): one_to_one for i in keypoints for j in keypoints if i < j})
+    return model_dir, database, image_dir
+
+
+def run_cli(model_dir, database, image_dir, output, *extra):
+    """``xrefine-sfm triangulate`` in its own process, as a user runs it."""
+    import subprocess
+    import sys
+    from pathlib import Path
+    command = [sys.executable, "-m", "xrefine_sfm", "triangulate", "--reference-model", str(model_dir),
+               "--database", str(database), "--image-path", str(image_dir), "--output", str(output),
+               "--verification", "none", *extra]
+    return subprocess.run(command, capture_output=True, text=True, timeout=300, cwd=Path(__file__).parents[1])
+
+
+def error_line(done) -> str:
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1, done.stderr
+    return lines[0]
+
+
+def test_output_that_is_a_file_is_refused_untouched(tmp_path):
+    model_dir, database, image_dir = three_view_scene(tmp_path)
+    output = tmp_path / "model.bin"
+    output.write_bytes(b"not yours")
+    done = run_cli(model_dir, database, image_dir, output)
+    assert error_line(done) == f"xrefine-sfm triangulate: error: {output}: --output exists and is not a folder"
+    assert output.read_bytes() == b"not yours"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["database.db", "images", "model", "model.bin"]
+
+
+def test_no_image_name_in_common_is_an_error_and_writes_nothing(tmp_path):
+    model_dir, database, image_dir = three_view_scene(tmp_path, database_names=("x/a.png", "x/b.png", "x/c.png"))
+    done = run_cli(model_dir, database, image_dir, tmp_path / "out")
+    assert error_line(done) == (f"xrefine-sfm triangulate: error: {database}: none of its 3 image names is in the "
+                                f"reference model {model_dir} (database: 'x/a.png', 'x/b.png', ...; model: "
+                                "'a.png', 'b.png', ...)")
+    assert not (tmp_path / "out").exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging folder left behind
+
+
+def test_some_names_in_common_warns_with_the_counts(tmp_path):
+    model_dir, database, image_dir = three_view_scene(tmp_path, database_names=("a.png", "b.png", "c.png", "d.png"))
+    done = run_cli(model_dir, database, image_dir, tmp_path / "out")
+    assert done.returncode == 0, done.stderr
+    assert (f"{database}: 3 of its 4 image names are in the reference model (0 model images get no keypoints, "
+            "1 database images are ignored)") in done.stderr
+    assert pycolmap.Reconstruction(tmp_path / "out").num_points3D() == 200
+
+
+def test_missing_parent_and_previous_model_are_refused_before_any_work(tmp_path):
+    model_dir, database, image_dir = three_view_scene(tmp_path)
+    with pytest.raises(XRefineError, match=r"nowhere/out: the folder .*nowhere does not exist"):
+        tri.main(model_dir, database, image_dir, tmp_path / "nowhere" / "out", verification="none")
+    output = tmp_path / "out"
+    first = tri.main(model_dir, database, image_dir, output, verification="none")
+    assert first.num_points3D == 200
+    (output / "notes.txt").write_text("mine")
+    stamps = {p.name: p.stat().st_mtime_ns for p in output.iterdir()}
+    with pytest.raises(XRefineError, match=r"out: --output is not empty \(a previous model\?\); pass --overwrite"):
+        tri.main(model_dir, database, image_dir, output, verification="none")
+    assert {p.name: p.stat().st_mtime_ns for p in output.iterdir()} == stamps
+    again = tri.main(model_dir, database, image_dir, output, verification="none", overwrite=True)
+    assert again == first and (output / "notes.txt").read_text() == "mine"
+    assert sorted(stamps) == sorted(p.name for p in output.iterdir())  # the same files, replaced in place
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(tri.STAGING_SUFFIX)]

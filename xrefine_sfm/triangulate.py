@@ -7,14 +7,15 @@ As hloc's triangulation step, written for pycolmap 4.2.1:
 2. geometric verification: RANSAC on the essential matrix (COLMAP's defaults: 4 px, >= 15 inliers), or a
    known-pose epipolar check, or none (raw matches become the verified ones);
 3. ``pycolmap.triangulate_points`` with COLMAP's default options, the model's own 3D points cleared;
-4. the model, ``reconstruction.ply`` and a summary are written to the output folder.
+4. the model, ``reconstruction.ply`` and a summary are written to a staging folder next to the output, then
+   moved into place: a failure at any step leaves the output as it was.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import shutil
+import os
 import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -29,6 +30,7 @@ VERIFICATIONS = ("ransac", "known-pose", "none")
 RANSAC_MAX_ERROR = 4.0  # px, COLMAP's default
 MIN_NUM_INLIERS = 15  # COLMAP's default
 KNOWN_POSE_MAX_ERROR = 4.0  # px, as hloc's known-pose verification with unit keypoint noise
+STAGING_SUFFIX = ".xrefine-tmp"
 
 
 @dataclass
@@ -194,7 +196,7 @@ def prepare_database(model: pycolmap.Reconstruction, source_db: Path, database_p
         raise XRefineError(f"unknown verification {verification!r}; choose from {', '.join(VERIFICATIONS)}")
     create_database_from_model(model, database_path)
     num_pairs = import_features_and_matches(private_copy(source_db, work_dir), database_path, model)
-    logger.info("imported matches of %d image pairs; verification: %s", num_pairs, verification)
+    logger.info("triangulation 2/3: verifying the matches of %d image pairs (%s)", num_pairs, verification)
     if verification == "ransac":
         verify_ransac(database_path, work_dir)
     elif verification == "known-pose":
@@ -214,32 +216,94 @@ def triangulate_model(model: pycolmap.Reconstruction, database_path: Path, image
                                        options=options, refine_intrinsics=False)
 
 
+def check_output(output_dir: Path, overwrite: bool) -> None:
+    """Refuse, before any work, an output that is a file, lies in a missing folder, or is a non-empty folder
+    (a previous model) unless ``overwrite``."""
+    if output_dir.exists() and not output_dir.is_dir():
+        raise XRefineError(f"{output_dir}: --output exists and is not a folder")
+    if not output_dir.parent.is_dir():
+        raise XRefineError(f"{output_dir}: the folder {output_dir.parent} does not exist")
+    if output_dir.is_dir() and any(output_dir.iterdir()) and not overwrite:
+        raise XRefineError(f"{output_dir}: --output is not empty (a previous model?); pass --overwrite to "
+                           "replace the files triangulation writes, or choose another folder")
+
+
+def database_image_names(database: Path) -> set[str]:
+    """The image names of the user's database, read with ``sqlite3`` (pycolmap would write to the file)."""
+    conn = open_checked(database, writable=False)
+    try:
+        return {row[0] for row in conn.execute("SELECT name FROM images")}
+    finally:
+        conn.close()
+
+
+def check_names(model: pycolmap.Reconstruction, names: set[str], database: Path, model_dir: Path) -> None:
+    """Keypoints are imported by image name: none in common is an error (a 0-point model), some a warning."""
+    model_names = {im.name for im in model.images.values()}
+    common = model_names & names
+    if not common:
+        raise XRefineError(f"{database}: none of its {len(names)} image names is in the reference model "
+                           f"{model_dir} (database: {_examples(names)}; model: {_examples(model_names)})")
+    unposed, ignored = len(model_names - common), len(names - common)
+    if unposed or ignored:
+        logger.warning("%s: %d of its %d image names are in the reference model (%d model images get no "
+                       "keypoints, %d database images are ignored)", database, len(common), len(names), unposed,
+                       ignored)
+
+
+def _examples(names: set[str]) -> str:
+    """Two names, to show a naming mismatch (e.g. a missing folder prefix)."""
+    if not names:
+        return "no images"
+    return ", ".join(repr(n) for n in sorted(names)[:2]) + (", ..." if len(names) > 2 else "")
+
+
+def install(staging: Path, output_dir: Path) -> None:
+    """Move the finished files into ``output_dir``: one rename of the whole folder when it is new or empty,
+    else file by file (each ``os.replace`` atomic; files triangulation does not write are left alone)."""
+    if not output_dir.is_dir() or not any(output_dir.iterdir()):
+        os.replace(staging, output_dir)
+        return
+    for path in staging.iterdir():
+        os.replace(path, output_dir / path.name)
+
+
 def main(reference_model: Path, database: Path, image_dir: Path, output_dir: Path,
-         verification: str = "ransac", num_threads: int = -1) -> TriangulationSummary:
+         verification: str = "ransac", num_threads: int = -1, overwrite: bool = False) -> TriangulationSummary:
     """Triangulate ``database``'s matches with the poses of ``reference_model`` into ``output_dir``.
 
     Writes ``output_dir/{cameras,images,points3D,...}.bin``, ``reconstruction.ply``, ``database.db`` (the
-    verified database used) and ``summary.json``.
+    verified database used) and ``summary.json``. Every input and output is checked before any work.
     """
     database, image_dir, output_dir = Path(database), Path(image_dir), Path(output_dir)
+    check_output(output_dir, overwrite)
     if not database.is_file():
         raise XRefineError(f"{database}: database not found")
     if not image_dir.is_dir():
         raise XRefineError(f"{image_dir}: image folder not found")
     model = load_model(reference_model)
-    output_dir.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=output_dir) as tmp:
-        work = Path(tmp)
-        db_path = work / "database.db"
-        num_verified = prepare_database(model, database, db_path, verification, work)
+    check_names(model, database_image_names(database), database, Path(reference_model))
+    try:
+        work_dir = tempfile.TemporaryDirectory(dir=output_dir.parent, prefix=f".{output_dir.name}.",
+                                               suffix=STAGING_SUFFIX)
+    except OSError as err:
+        raise XRefineError(f"{output_dir}: cannot write in {output_dir.parent} ({err.strerror})") from None
+    with work_dir as tmp:
+        work, staging = Path(tmp), Path(tmp) / "model"
+        staging.mkdir()
+        logger.info("triangulation 1/3: importing matches from %s", database)
+        num_verified = prepare_database(model, database, staging / "database.db", verification, work)
         if num_verified == 0:
             logger.warning("no image pair passed verification: the reconstruction will have no points")
-        rec = triangulate_model(model, db_path, image_dir, output_dir, num_threads)
-        shutil.move(db_path, output_dir / "database.db")
-    rec.export_PLY(output_dir / "reconstruction.ply")
-    summary = TriangulationSummary.of(rec, num_verified)
-    (output_dir / "summary.json").write_text(json.dumps(asdict(summary), indent=2) + "\n")
-    logger.info("triangulated: %s", rec.summary().replace("\n", " "))
+        logger.info("triangulation 3/3: triangulating %d verified pairs with the poses of %d images",
+                    num_verified, model.num_reg_images())
+        rec = triangulate_model(model, staging / "database.db", image_dir, staging, num_threads)
+        rec.export_PLY(staging / "reconstruction.ply")
+        summary = TriangulationSummary.of(rec, num_verified)
+        (staging / "summary.json").write_text(json.dumps(asdict(summary), indent=2) + "\n")
+        install(staging, output_dir)
+    logger.info("triangulated %d points (mean track length %.2f, reprojection error %.3f px) into %s",
+                summary.num_points3D, summary.mean_track_length, summary.mean_reprojection_error, output_dir)
     return summary
 
 
@@ -257,11 +321,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="geometric verification: RANSAC essential matrix (4 px, >= 15 inliers, COLMAP's "
                              "defaults), an epipolar check with the known poses (4 px), or none")
     parser.add_argument("--threads", type=int, default=-1, help="triangulation threads (-1: all cores)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace the files of an earlier triangulation in a non-empty --output folder")
     parser.add_argument("--quiet", action="store_true", help="only warnings and the final summary")
 
 
 def run(args: argparse.Namespace) -> int:
     summary = main(args.reference_model, args.database, args.image_path, args.output, args.verification,
-                   args.threads)
+                   args.threads, args.overwrite)
     print(json.dumps(asdict(summary), indent=2))
     return 0

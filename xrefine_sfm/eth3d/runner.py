@@ -101,10 +101,14 @@ def method_database(scene: Scene, matches_db: Path, method: str, path: Path, con
     return report.to_dict() if hasattr(report, "to_dict") else asdict(report)
 
 
-def evaluate_ply(ply: Path, mlp: Path, tolerances: tuple[float, ...]) -> dict:
+def evaluate_ply(ply: Path, mlp: Path, tolerances: tuple[float, ...], quiet: bool = True) -> dict:
+    """ETH3D's scores of one reconstruction (progress bars unless ``quiet``)."""
     try:
         points = load_reconstruction(ply)
-        result = evaluate(points, load_scans(mlp), tolerances)
+        scans = load_scans(mlp)
+        logger.info("evaluating %d points against %d scans (%d points) at %s m", len(points), len(scans),
+                    sum(len(scan.points) for scan in scans), ", ".join(f"{t:g}" for t in tolerances))
+        result = evaluate(points, scans, tolerances, quiet=quiet)
     except EvalError as err:
         raise XRefineError(str(err)) from None
     return result.to_dict()
@@ -153,11 +157,13 @@ def run_scene(scene: Scene, output_root: Path, features: str, method: str, confi
         refinement = method_database(scene, matches_db, method, db, config)
         timings["refinement"] = time.perf_counter() - start
     start = time.perf_counter()
+    # The folder is this run's own: one left by an interrupted run is replaced.
     summary = tri.main(scene.calibration_dir, db, scene.image_dir, method_dir / "triangulation",
-                       config.verification)
+                       config.verification, overwrite=True)
     timings["triangulation"] = time.perf_counter() - start
     start = time.perf_counter()
-    scores = evaluate_ply(method_dir / "triangulation" / "reconstruction.ply", scene.mlp_path, config.tolerances)
+    scores = evaluate_ply(method_dir / "triangulation" / "reconstruction.ply", scene.mlp_path, config.tolerances,
+                          config.quiet)
     timings["evaluation"] = time.perf_counter() - start
     results = {"scene": scene.name, "category": scene.category, "features": features, "method": label,
                "refinement_method": method, "weights": weights, "refine_options": refine_options,
