@@ -26,6 +26,9 @@ EXPECTED_LINES = [
     "F1-scores: 0.583333 0.833333",
 ]
 GREEN, RED, BLUE = [0, 255, 0], [255, 0, 0], [0, 0, 255]
+PROG = "python -m eval_eth3d"
+OFFICIAL_FLAGS = ("--reconstruction_ply_path", "--ground_truth_mlp_path", "--voxel_size", "--beam_start_radius_meters",
+                  "--beam_divergence_halfangle_deg", "--completeness_cloud_output_path", "--accuracy_cloud_output_path")
 
 
 def write_scene(folder: Path, matrix_last_row: str = "0 0 0 1") -> tuple[Path, Path]:
@@ -79,6 +82,36 @@ def test_gflags_style_equals_and_default_beam_parameters(tmp_path, capsys):
     assert capsys.readouterr().out.splitlines()[-4:] == EXPECTED_LINES
 
 
+def test_dashed_spellings_of_the_official_flags(tmp_path, capsys):
+    reconstruction, mlp = write_scene(tmp_path)
+    args = ["--reconstruction-ply-path", str(reconstruction), f"--ground-truth-mlp-path={mlp}", "--tolerances=0.01,0.02",
+            "--voxel-size", "0.1", "--beam-start-radius-meters=0.001125", "--beam-divergence-halfangle-deg=0.011",
+            "--accuracy-cloud-output-path", str(tmp_path / "acc"), "--completeness-cloud-output-path",
+            str(tmp_path / "comp"), "--quiet"]
+    assert main(args) == 0
+    assert capsys.readouterr().out.splitlines()[-4:] == EXPECTED_LINES
+    assert (tmp_path / "acc.tolerance_0.01.ply").is_file() and (tmp_path / "comp.tolerance_0.02.ply").is_file()
+
+
+def test_help_lists_each_official_flag_once_and_names_its_alias(capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "250")  # argparse wraps at hyphens too
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = capsys.readouterr().out
+    for flag in OFFICIAL_FLAGS:
+        alias = flag.replace("_", "-")
+        assert text.count(f"{flag} ") >= 1 and (f"(also {alias})" in text or f"(also {alias};" in text)
+        assert text.count(alias) == 1  # only in the note, not as a second spelling in the option list
+
+
+def test_a_missing_required_flag_names_the_official_spelling(tmp_path, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["--ground-truth-mlp-path", str(tmp_path / "x.mlp")])
+    assert info.value.code == 2
+    # One spelling, not "--reconstruction_ply_path/--reconstruction-ply-path".
+    assert capsys.readouterr().err.strip().endswith("the following arguments are required: --reconstruction_ply_path")
+
+
 def test_coloured_clouds_per_tolerance(tmp_path, capsys):
     reconstruction, mlp = write_scene(tmp_path)
     accuracy, completeness = tmp_path / "out" / "acc", tmp_path / "out" / "comp"
@@ -116,7 +149,7 @@ def one_error_line(capsys) -> str:
 def test_missing_reconstruction_exits_2(tmp_path, capsys):
     _, mlp = write_scene(tmp_path)
     assert main(scene_args(tmp_path / "missing.ply", mlp)) == 2
-    assert one_error_line(capsys) == f"error: {tmp_path / 'missing.ply'}: no such file"
+    assert one_error_line(capsys) == f"{PROG}: error: {tmp_path / 'missing.ply'}: no such file"
 
 
 def test_reconstruction_without_xyz_exits_2(tmp_path, capsys):
@@ -124,23 +157,23 @@ def test_reconstruction_without_xyz_exits_2(tmp_path, capsys):
     bad = tmp_path / "uv.ply"
     bad.write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty float u\nproperty float v\nend_header\n1 2\n")
     assert main(scene_args(bad, mlp)) == 2
-    assert one_error_line(capsys) == f"error: {bad}: the PLY vertex element has no x/y/z property"
+    assert one_error_line(capsys) == f"{PROG}: error: {bad}: the PLY vertex element has no x/y/z property"
 
 
 def test_bad_last_matrix_row_exits_1(tmp_path, capsys):
     reconstruction, mlp = write_scene(tmp_path, matrix_last_row="0 0 0 2")
     assert main(scene_args(reconstruction, mlp)) == 1
     line = one_error_line(capsys)
-    assert line.startswith(f"error: {mlp}: ") and "last row '0 0 0 2', expected '0 0 0 1'" in line
+    assert line.startswith(f"{PROG}: error: {mlp}: ") and "last row '0 0 0 2', expected '0 0 0 1'" in line
 
 
 def test_missing_scan_and_missing_mlp_exit_1(tmp_path, capsys):
     reconstruction, mlp = write_scene(tmp_path)
     (tmp_path / "scans" / "scan1.ply").unlink()
     assert main(scene_args(reconstruction, mlp)) == 1
-    assert one_error_line(capsys) == f"error: {tmp_path / 'scans' / 'scan1.ply'}: no such file"
+    assert one_error_line(capsys) == f"{PROG}: error: {tmp_path / 'scans' / 'scan1.ply'}: no such file"
     assert main(scene_args(reconstruction, tmp_path / "none.mlp")) == 1
-    assert one_error_line(capsys) == f"error: {tmp_path / 'none.mlp'}: no such file"
+    assert one_error_line(capsys) == f"{PROG}: error: {tmp_path / 'none.mlp'}: no such file"
 
 
 def test_bad_tolerance_list_is_a_usage_error(tmp_path, capsys):
@@ -160,6 +193,17 @@ def test_xrefine_sfm_subcommand_runs_the_same_evaluation(tmp_path, capsys):
     assert capsys.readouterr().out.splitlines()[-4:] == EXPECTED_LINES
 
 
+def test_xrefine_sfm_subcommand_errors_are_its_own_one_line_exit_2(tmp_path):
+    """Through `xrefine-sfm`, in its own process: a failure the standalone program exits 1 for, and an
+    unreadable reconstruction (2), both read `xrefine-sfm eval-eth3d: error: ...` and exit 2."""
+    reconstruction, mlp = write_scene(tmp_path)
+    for ply, where, missing in ((reconstruction, tmp_path / "none.mlp", tmp_path / "none.mlp"),
+                                (tmp_path / "none.ply", mlp, tmp_path / "none.ply")):
+        done = subprocess.run([sys.executable, "-m", "xrefine_sfm", "eval-eth3d", *scene_args(ply, where)],
+                              capture_output=True, text=True, cwd=Path(__file__).parents[1], timeout=120)
+        assert (done.returncode, done.stderr) == (2, f"xrefine-sfm eval-eth3d: error: {missing}: no such file\n")
+
+
 def test_python_dash_m_without_xrefine_sfm(tmp_path):
     """`python -m eval_eth3d` works, and eval_eth3d never imports xrefine_sfm."""
     reconstruction, mlp = write_scene(tmp_path)
@@ -170,3 +214,6 @@ def test_python_dash_m_without_xrefine_sfm(tmp_path):
                           text=True, cwd=Path(__file__).parents[1], timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.splitlines()[-4:] == EXPECTED_LINES
+    done = subprocess.run([sys.executable, "-c", code, *scene_args(tmp_path / "none.ply", mlp)], capture_output=True,
+                          text=True, cwd=Path(__file__).parents[1], timeout=120)
+    assert (done.returncode, done.stderr) == (2, f"{PROG}: error: {tmp_path / 'none.ply'}: no such file\n")
