@@ -81,8 +81,8 @@ def test_no_images_or_no_keypoints(capsys, tmp_path, grid_scene, weights):
 
 
 @pytest.mark.parametrize("bad, expected", [((np.nan, 10.0), "not a finite number"),
-                                           ((400.5, 10.0), "outside the 400x300 image"),
-                                           ((10.0, -0.25), "outside the 400x300 image")])
+                                           ((460.0, 10.0), "far outside the 400x300 image"),
+                                           ((10.0, -30.0), "far outside the 400x300 image")])
 def test_keypoints_nan_or_outside(capsys, grid_db, weights, bad, expected):
     kps = grid_db.keypoints[2].copy()
     kps[7] = bad

@@ -28,6 +28,10 @@ MATCH_SOURCES = {
     "raw": "the raw matches table (before geometric verification)",
 }
 LOCK_TIMEOUT_S = 2.0  # how long to wait for another process's lock before reporting it
+# Keypoints farther outside their image than this fraction of its long edge mean a wrong camera size or
+# coordinate convention; nearer ones are detector rounding (hloc's SIFT: up to 0.5 px past the border once
+# imported), which refinement leaves unrefined (see refine._outside_keypoints).
+FAR_OUTSIDE = 0.02
 
 
 @dataclass
@@ -156,12 +160,15 @@ def validate(contents: DatabaseContents, label: Path) -> None:
             k = int(np.flatnonzero(bad)[0])
             raise XRefineError(f"{label}: keypoint {k} of image {im.name!r} is not a finite number "
                                f"({kps[k, 0]}, {kps[k, 1]})")
-        outside = (kps[:, 0] < 0) | (kps[:, 0] > im.width) | (kps[:, 1] < 0) | (kps[:, 1] > im.height)
+        margin = FAR_OUTSIDE * max(im.width, im.height)
+        outside = ((kps[:, 0] < -margin) | (kps[:, 0] > im.width + margin) | (kps[:, 1] < -margin)
+                   | (kps[:, 1] > im.height + margin))
         if outside.any():
             k = int(np.flatnonzero(outside)[0])
             raise XRefineError(f"{label}: keypoint {k} of image {im.name!r} at ({kps[k, 0]:.2f}, {kps[k, 1]:.2f}) "
-                               f"is outside the {im.width}x{im.height} image (COLMAP keypoints run from 0 to the "
-                               "width/height; hloc keypoints need +0.5 when imported)")
+                               f"is far outside the {im.width}x{im.height} image (COLMAP keypoints run from 0 to "
+                               "the width/height; is the camera's size that of the image the keypoints come "
+                               "from?)")
     counts = {im.image_id: len(contents.keypoints[im.image_id]) for im in contents.images}
     for i, j, m in contents.pairs:
         for image_id, column in ((i, 0), (j, 1)):

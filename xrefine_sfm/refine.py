@@ -203,7 +203,8 @@ def refine_database(database: str | Path, image_path: str | Path, output: str | 
         skipped = _check_images(contents, image_path, options.skip_missing, observations)
         report.images_skipped = [images[i].name for i in sorted(skipped)]
         with report.timed("tracks"):
-            tracks, scales = _build_tracks(contents, images, skipped, options, observations)
+            tracks, scales, report.keypoints_outside = _build_tracks(contents, images, skipped, options,
+                                                                     observations)
         report.num_tracks = tracks.num_tracks
         report.track_length_histogram = tracks.length_histogram()
         report.keypoints_in_tracks = len(tracks)
@@ -255,15 +256,26 @@ def _changed_nodes(tracks: Tracks, before: DatabaseContents, after: DatabaseCont
 
 def _build_tracks(contents: DatabaseContents, images: dict[int, ImageInfo], skipped: set[int],
                   options: RefineOptions, observations: ModelObservations | None = None
-                  ) -> tuple[Tracks, np.ndarray]:
+                  ) -> tuple[Tracks, np.ndarray, int]:
     """Tracks over the images that are not skipped (from the database's matches, or from a model's 3D points
-    when ``observations`` are given), references selected; and each node's working scale."""
+    when ``observations`` are given), references selected; each node's working scale; and how many matched
+    keypoints were left out of the tracks because their patch cannot be cut (``_outside_keypoints``)."""
+    outside = _outside_keypoints(contents, images, options.max_edge)
     if observations is None:
         pairs = [p for p in contents.pairs if p[0] not in skipped and p[1] not in skipped]
-        tracks = Tracks.from_edges(*edges_from_pairs(pairs), min_length=options.min_track_length)
+        image0, keypoint0, image1, keypoint1, weight = edges_from_pairs(pairs)
+        out0, out1 = outside(image0, keypoint0), outside(image1, keypoint1)
+        keep = ~(out0 | out1)
+        tracks = Tracks.from_edges(image0[keep], keypoint0[keep], image1[keep], keypoint1[keep], weight[keep],
+                                   min_length=options.min_track_length)
+        left_out = _log_outside(contents, images, np.r_[image0[out0], image1[out1]],
+                                np.r_[keypoint0[out0], keypoint1[out1]])
         node_observations, source = None, f"{len(pairs)} image pairs ({options.matches} matches)"
     else:
-        tracks, node_observations = observations.tracks(skipped, options.min_track_length)
+        out = outside(observations.image_id, observations.keypoint) & ~np.isin(observations.image_id,
+                                                                                list(skipped))
+        left_out = _log_outside(contents, images, observations.image_id[out], observations.keypoint[out])
+        tracks, node_observations = observations.subset(~out).tracks(skipped, options.min_track_length)
         source = f"the 3D points of {options.tracks_from}"
     scales = _working_scales(tracks, images, options.max_edge)
     detection_scales = _detection_scales(tracks, contents, scales)
@@ -279,7 +291,41 @@ def _build_tracks(contents: DatabaseContents, images: dict[int, ImageInfo], skip
     elif tracks.num_tracks == 0:
         logger.warning("no tracks: nothing to refine (no %s matches%s)", options.matches,
                        "; --matches raw uses the unverified ones" if options.matches == "verified" else "")
-    return tracks, scales
+    return tracks, scales, left_out
+
+
+def _outside_keypoints(contents: DatabaseContents, images: dict[int, ImageInfo], max_edge: int):
+    """``outside(image_id [E], keypoint [E]) -> bool [E]``: the keypoints whose patch cannot be cut as the
+    network was trained, because they lie outside [0, w) x [0, h) at the working resolution (as ``_refine``
+    computes it). There the patch's centre pixel is clamped into the image while the delta's base,
+    floor(x) + 0.5, is not: the refined position would be off by a pixel or more. Detectors put keypoints
+    there by rounding (hloc's SIFT up to 0.5 px past the border once imported); ``database.validate``
+    rejects keypoints far outside."""
+    ids = np.array(sorted(contents.keypoints), np.int64)
+    flags = []
+    for image_id in ids.tolist():
+        im = images[image_id]
+        work = np.array(working_size(im.width, im.height, max_edge), np.float64)
+        xy = contents.keypoints[image_id][:, :2].astype(np.float64) * (work / (im.width, im.height))
+        flags.append(((xy < 0) | (xy >= work)).any(axis=1))
+    starts = np.r_[0, np.cumsum([len(f) for f in flags])].astype(np.int64)
+    flat = np.concatenate(flags) if flags else np.zeros(0, bool)
+    return lambda image_id, keypoint: flat[starts[np.searchsorted(ids, image_id)] + keypoint]
+
+
+def _log_outside(contents: DatabaseContents, images: dict[int, ImageInfo], image_id: np.ndarray,
+                 keypoint: np.ndarray) -> int:
+    """Log once how many distinct matched keypoints were left unrefined as outside their image (one example
+    named); returns the count."""
+    nodes = np.unique(np.stack([image_id, keypoint], axis=1), axis=0) if len(image_id) else np.zeros((0, 2))
+    if len(nodes):
+        first, k = (int(v) for v in nodes[0])
+        x, y = contents.keypoints[first][k, :2]
+        im = images[first]
+        logger.info("%d matched keypoints lie outside their image (e.g. keypoint %d of %r at (%.2f, %.2f) in "
+                    "the %dx%d image): their patch cannot be cut, they are left unrefined", len(nodes), k,
+                    im.name, x, y, im.width, im.height)
+    return len(nodes)
 
 
 def _check_images(contents: DatabaseContents, image_path: Path, skip_missing: bool,

@@ -50,6 +50,7 @@ class RefinementReport:
     keypoints_unchanged: int = 0  # references, keypoints in no track, keypoints of skipped images
     keypoints_gated: int = 0  # members kept in place by --min-confidence / --max-shift (in every pass)
     references_moved: int = 0  # references snapped to their pixel centre (--reference-mode snap)
+    keypoints_outside: int = 0  # matched keypoints outside their image (no patch to cut): left unrefined
     shift_px_median: float | None = None
     shift_px_p95: float | None = None
     shift_px_max: float | None = None
@@ -98,6 +99,8 @@ class RefinementReport:
             lines.append(f"refined {self.keypoints_refined} keypoints{passes}, {self.keypoints_unchanged} unchanged "
                          f"(reference mode {self.reference_mode}; {self.keypoints_gated} kept by the confidence/"
                          f"shift gates; {self.references_moved} references moved)")
+            if self.keypoints_outside:
+                lines.append(f"{self.keypoints_outside} matched keypoints outside their image left unrefined")
             if self.shift_px_median is not None:
                 lines.append(f"shift median {self.shift_px_median:.3f} px, 95% {self.shift_px_p95:.3f} px, "
                              f"max {self.shift_px_max:.3f} px")
