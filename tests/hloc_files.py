@@ -26,9 +26,11 @@ def hloc_pair(name0: str, name1: str, separator: str = "/") -> str:
     return name0.replace("/", "-") + separator + name1.replace("/", "-")
 
 
-def write_hloc_files(scene: Path, out: Path, reverse_every: int = 0, legacy: bool = False) -> HlocFiles:
+def write_hloc_files(scene: Path, out: Path, reverse_every: int = 0, legacy: bool = False,
+                     as_half: bool = False) -> HlocFiles:
     """SIFT features (hloc convention: COLMAP - 0.5) of an ETH3D-layout scene, mutual-NN matches of every
-    pair; with ``reverse_every`` k, every k-th pair is stored as (name1, name0); ``legacy``: 'a_b' groups."""
+    pair; with ``reverse_every`` k, every k-th pair is stored as (name1, name0); ``legacy``: 'a_b' groups;
+    ``as_half``: keypoints, scores and descriptors as float16 (hloc's default ``as_half=True``)."""
     out.mkdir(parents=True, exist_ok=True)
     image_dir = scene / "images"
     names = sorted(str(p.relative_to(image_dir)) for p in image_dir.glob("**/*.JPG"))
@@ -37,10 +39,11 @@ def write_hloc_files(scene: Path, out: Path, reverse_every: int = 0, legacy: boo
     with h5py.File(features, "w") as f:
         for name in names:
             g = f.create_group(name)
-            kp = g.create_dataset("keypoints", data=(feats[name].keypoints[:, :2] - 0.5).astype(np.float32))
+            dtype = np.float16 if as_half else np.float32
+            kp = g.create_dataset("keypoints", data=(feats[name].keypoints[:, :2] - 0.5).astype(dtype))
             kp.attrs["uncertainty"] = 1.0
-            g.create_dataset("scores", data=feats[name].keypoints[:, 2].astype(np.float32))
-            g.create_dataset("descriptors", data=feats[name].descriptors.T.astype(np.float32))
+            g.create_dataset("scores", data=feats[name].keypoints[:, 2].astype(dtype))
+            g.create_dataset("descriptors", data=feats[name].descriptors.T.astype(dtype))
             height, width = cv2.imread(str(image_dir / name)).shape[:2]
             g.create_dataset("image_size", data=np.array([width, height]))
     pair_list = exhaustive_pairs(names)

@@ -89,8 +89,28 @@ def test_reversed_and_legacy_pairs_read_the_same(files, synthetic_scene_small, t
 def test_unchanged_keypoints_give_an_identical_file(files, tmp_path):
     with h5py.File(files.features) as f:
         colmap = {name: f[name]["keypoints"][()] + np.float32(0.5) for name in files.names}
-    assert write_refined_features(files.features, tmp_path / "out.h5", colmap, colmap) == 0
+    assert write_refined_features(files.features, tmp_path / "out.h5", colmap, colmap) == (0, 0)
     assert (tmp_path / "out.h5").read_bytes() == files.features.read_bytes()
+
+
+def test_float16_keypoints_are_widened_keeping_their_layout(tmp_path):
+    """as_half files: a refined keypoints dataset becomes float32 with the same attributes and compression."""
+    features = tmp_path / "features.h5"
+    keypoints = np.array([[300.25, 10.5], [1030.0, 700.0], [5.0, 6.0]], np.float16)
+    with h5py.File(features, "w") as f:
+        kp = f.create_group("sub/a.jpg").create_dataset("keypoints", data=keypoints, chunks=(2, 2),
+                                                         compression="gzip", compression_opts=4, shuffle=True)
+        kp.attrs["uncertainty"] = 0.5
+        f.create_group("b.jpg").create_dataset("keypoints", data=keypoints)
+    before = {name: keypoints.astype(np.float32) + np.float32(0.5) for name in ("sub/a.jpg", "b.jpg")}
+    after = {**before, "sub/a.jpg": before["sub/a.jpg"] + np.array([[0.1, 0.05], [0.3, 0.7], [0, 0]], np.float32)}
+    assert write_refined_features(features, tmp_path / "out.h5", before, after) == (2, 1)
+    with h5py.File(tmp_path / "out.h5") as f:
+        kp = f["sub/a.jpg/keypoints"]
+        assert kp.dtype == np.float32 and kp.chunks == (2, 2) and kp.shuffle
+        assert (kp.compression, kp.compression_opts) == ("gzip", 4) and dict(kp.attrs) == {"uncertainty": 0.5}
+        np.testing.assert_array_equal(kp[()], after["sub/a.jpg"] - np.float32(0.5))
+        assert f["b.jpg/keypoints"].dtype == np.float16  # nothing refined there: byte for byte the input
 
 
 def test_min_match_score_filters(files):

@@ -1,5 +1,6 @@
-"""refine-hloc: only tracked keypoints move, everything else in the file is kept, and the result equals
-refining the imported database directly."""
+"""refine-hloc: only tracked keypoints move, everything else in the file is kept, the result equals refining
+the imported database directly, float16 keypoints come back as float32, keypoints past the border are left
+alone, and errors name the user's files."""
 
 from __future__ import annotations
 
@@ -12,9 +13,11 @@ import pycolmap
 import pytest
 
 from hloc_files import write_hloc_files
+from xrefine_sfm import XRefineError, logger
 from xrefine_sfm.cli import main as cli_main
 from xrefine_sfm.refine import refine_database
 from xrefine_sfm.refine_hloc import build_database, refine_hloc_features
+from xrefine_sfm.tracks import MODEL_STRATEGIES
 
 
 @pytest.fixture(scope="module")
@@ -23,11 +26,11 @@ def files(synthetic_scene_small, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def refined(files, small_aos, tmp_path_factory):
+def refined(files, default_model, tmp_path_factory):
     digests = {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in (files.features, files.matches, files.pairs)}
     output = tmp_path_factory.mktemp("out") / "refined_features.h5"
     report = refine_hloc_features(files.features, files.matches, files.pairs, files.image_dir, output,
-                                  model=small_aos, quiet=True)
+                                  model=default_model, quiet=True)
     return output, report, digests
 
 
@@ -88,11 +91,11 @@ def test_only_tracked_keypoints_move(files, refined):
     assert moved == report.keypoints_refined > 100
 
 
-def test_same_as_refining_the_database(files, refined, small_aos, tmp_path):
+def test_same_as_refining_the_database(files, refined, default_model, tmp_path):
     output, _, _ = refined
     database = tmp_path / "hloc.db"
     id_by_name = build_database(files.features, files.matches, files.pairs, files.image_dir, database)
-    refine_database(database, files.image_dir, tmp_path / "refined.db", model=small_aos, matches="raw", quiet=True)
+    refine_database(database, files.image_dir, tmp_path / "refined.db", model=default_model, matches="raw", quiet=True)
     shutil.copyfile(tmp_path / "refined.db", tmp_path / "copy.db")
     with pycolmap.Database.open(tmp_path / "copy.db") as db:
         direct = {name: db.read_keypoints(i) for name, i in id_by_name.items()}
@@ -101,11 +104,11 @@ def test_same_as_refining_the_database(files, refined, small_aos, tmp_path):
             np.testing.assert_array_equal(f[name]["keypoints"][()] + np.float32(0.5), direct[name])
 
 
-def test_cli(files, official_weights, tmp_path, capsys):
+def test_cli(files, default_weights, tmp_path, capsys):
     output = tmp_path / "cli.h5"
     code = cli_main(["refine-hloc", "--features", str(files.features), "--matches", str(files.matches),
                      "--pairs", str(files.pairs), "--image-path", str(files.image_dir), "--output", str(output),
-                     "--weights", str(official_weights["small_aos"]), "--quiet", "--max-edge", "0"])
+                     "--weights", str(default_weights), "--quiet", "--max-edge", "0"])
     assert code == 0 and output.is_file()
     assert "refined" in capsys.readouterr().out
 
@@ -116,4 +119,106 @@ def test_cli_error_names_the_file(files, tmp_path, capsys):
                      "--output", str(tmp_path / "o.h5")])
     assert code == 2
     assert "missing.h5: features file not found" in capsys.readouterr().err
+    assert not (tmp_path / "o.h5").exists()
+
+
+def refine_directly(files, features, model, tmp_path) -> dict[str, np.ndarray]:
+    """name -> float32 COLMAP keypoints of the engine refining the imported database itself."""
+    database = tmp_path / "direct.db"
+    id_by_name = build_database(features, files.matches, files.pairs, files.image_dir, database)
+    refine_database(database, files.image_dir, tmp_path / "direct_refined.db", model=model, matches="raw",
+                    quiet=True)
+    shutil.copyfile(tmp_path / "direct_refined.db", tmp_path / "direct_copy.db")
+    with pycolmap.Database.open(tmp_path / "direct_copy.db") as db:
+        return {name: db.read_keypoints(i)[:, :2] for name, i in id_by_name.items()}
+
+
+def edited_features(files, tmp_path, edit) -> Path:
+    """A copy of the features file whose keypoints of each image are replaced by ``edit(name, keypoints)``."""
+    features = tmp_path / "features.h5"
+    shutil.copyfile(files.features, features)
+    with h5py.File(features, "r+") as f:
+        for name in files.names:
+            f[name]["keypoints"][...] = edit(name, f[name]["keypoints"][()])
+    return features
+
+
+def test_half_precision_keypoints_are_written_as_float32(synthetic_scene_small, default_model, tmp_path, caplog):
+    half = write_hloc_files(synthetic_scene_small, tmp_path / "half", as_half=True)
+    output = tmp_path / "refined.h5"
+    logger.setLevel("INFO")  # the package's default; an earlier --quiet CLI run in this process raised it
+    report = refine_hloc_features(half.features, half.matches, half.pairs, half.image_dir, output,
+                                  model=default_model, quiet=True)
+    direct = refine_directly(half, half.features, default_model, tmp_path)
+    before, after = h5_items(half.features), h5_items(output)
+    changed = 0
+    with h5py.File(half.features) as a, h5py.File(output) as b:
+        for name in half.names:
+            old, new = a[name]["keypoints"][()], b[name]["keypoints"][()]
+            assert old.dtype == np.float16 and new.dtype == np.float32
+            np.testing.assert_array_equal(new, direct[name] - np.float32(0.5))  # the engine's values, unrounded
+            changed += int((new != old).any(axis=1).sum())
+            assert after[f"{name}/keypoints"][3] == before[f"{name}/keypoints"][3]  # attributes kept
+            assert after[f"{name}/descriptors"] == before[f"{name}/descriptors"]  # other datasets stay float16
+    assert report.keypoints_refined == changed > 100
+    assert report.keypoints_refined + report.keypoints_unchanged == report.keypoints_total
+    assert f"{changed} refined keypoints written (as float32 in the 5 images whose keypoints were float16)" \
+        in caplog.text
+
+
+def test_keypoints_past_the_border_are_left_unrefined(files, default_model, tmp_path):
+    used = matched_keypoints(files)
+    name = files.names[0]
+    with h5py.File(files.features) as f:
+        width, height = f[name]["image_size"][()]
+    picked = np.flatnonzero(used[name])[:2]
+
+    def past_the_border(image, kps):  # as hloc's SIFT: once imported, 0.5 px below the image, 0.25 px left of it
+        if image == name:
+            kps[picked[0], 1] = height
+            kps[picked[1], 0] = -0.75
+        return kps
+
+    features = edited_features(files, tmp_path, past_the_border)
+    output = tmp_path / "refined.h5"
+    report = refine_hloc_features(features, files.matches, files.pairs, files.image_dir, output,
+                                  model=default_model, quiet=True)
+    assert report.keypoints_outside == 2 and report.keypoints_refined > 100
+    assert "2 matched keypoints outside their image left unrefined" in report.summary()
+    with h5py.File(features) as a, h5py.File(output) as b:
+        np.testing.assert_array_equal(b[name]["keypoints"][()][picked], a[name]["keypoints"][()][picked])
+    direct = refine_directly(files, features, default_model, tmp_path)  # the database engine agrees
+    with h5py.File(output) as b:
+        for image in files.names:
+            np.testing.assert_array_equal(b[image]["keypoints"][()] + np.float32(0.5), direct[image])
+
+
+def test_errors_name_the_features_file_not_a_temporary_one(files, default_model, tmp_path):
+    def not_a_number(image, kps):
+        if image == files.names[1]:
+            kps[3] = (np.nan, 10.0)
+        return kps
+
+    features = edited_features(files, tmp_path, not_a_number)
+    with pytest.raises(XRefineError) as err:
+        refine_hloc_features(features, files.matches, files.pairs, files.image_dir, tmp_path / "out.h5",
+                             model=default_model, quiet=True)
+    message = str(err.value)
+    assert message.startswith(f"{features}: keypoint 3 of image {files.names[1]!r} is not a finite number")
+    assert ".refine_hloc" not in message and "hloc.db" not in message
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["features.h5"]  # no output, no temporary folder
+
+
+def test_reference_choices_need_no_reconstruction(files, tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        cli_main(["refine-hloc", "--help"])
+    help_text = capsys.readouterr().out
+    assert "--tracks-from" not in help_text and "degree" in help_text
+    assert not any(strategy in help_text for strategy in MODEL_STRATEGIES)
+    with pytest.raises(SystemExit) as exit_code:
+        cli_main(["refine-hloc", "--features", str(files.features), "--matches", str(files.matches),
+                  "--pairs", str(files.pairs), "--image-path", str(files.image_dir),
+                  "--output", str(tmp_path / "o.h5"), "--reference", "lowest-error"])
+    assert exit_code.value.code == 2
+    assert "invalid choice: 'lowest-error'" in capsys.readouterr().err
     assert not (tmp_path / "o.h5").exists()

@@ -6,7 +6,9 @@
 The engine is the database one: the h5 files become a temporary COLMAP database (keypoints +0.5, all
 tentative matches of the pairs file, as PixSfM's keypoint adjustment uses), ``refine_database`` refines it,
 and the keypoints it moved come back (-0.5). The new file is a copy of ``features.h5`` in which only the
-values of moved keypoints differ: every other dataset, attribute, dtype and shape is kept.
+values of moved keypoints differ: every other dataset, attribute and shape is kept, and every dtype but that
+of float16 keypoints (hloc's ``as_half``), which are written as float32: float16 steps are 0.25 px above 256 px
+and 1 px above 1024, coarser than the refinement itself (hloc reads any float dtype).
 """
 
 from __future__ import annotations
@@ -26,8 +28,12 @@ from .database import create_database, read_database
 from .hloc_io import import_into_database, image_size, open_h5, read_hloc, to_hloc
 from .refine import refine_database
 from .report import RefinementReport
+from .tracks import MODEL_STRATEGIES, REFERENCE_STRATEGIES
 
-# refine's options that mean the same here (the others name a database or its match tables)
+# --reference choices that need no reconstruction (refine-hloc has no --tracks-from)
+REFERENCES = {k: v for k, v in REFERENCE_STRATEGIES.items() if k not in MODEL_STRATEGIES}
+MIN_DTYPE = np.dtype(np.float32)  # refined keypoints are stored with at least this precision
+
 
 def build_database(features: Path, matches: Path, pairs: Path, image_dir: Path, database: Path,
                    min_match_score: float | None = None) -> dict[str, int]:
@@ -48,13 +54,14 @@ def build_database(features: Path, matches: Path, pairs: Path, image_dir: Path, 
 
 
 def write_refined_features(features: Path, output: Path, before: dict[str, np.ndarray],
-                           after: dict[str, np.ndarray]) -> int:
+                           after: dict[str, np.ndarray]) -> tuple[int, int]:
     """Copy ``features`` to ``output`` (atomically) with the keypoints that moved between the COLMAP arrays
-    ``before`` and ``after`` replaced; returns how many changed."""
+    ``before`` and ``after`` replaced; returns how many stored values changed and in how many images the
+    keypoints were widened to float32."""
     output.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{output.name}.", suffix=".tmp", dir=output.parent)
     os.close(fd)
-    changed = 0
+    changed = widened = 0
     try:
         shutil.copyfile(features, tmp)
         with h5py.File(tmp, "r+") as out:
@@ -63,15 +70,30 @@ def write_refined_features(features: Path, output: Path, before: dict[str, np.nd
                 if len(moved) == 0:
                     continue
                 dataset = out[name]["keypoints"]
-                values = dataset[()]
+                old = dataset[()]
+                values = old.astype(np.promote_types(old.dtype, MIN_DTYPE))
                 values[moved] = to_hloc(new[moved, :2], values.dtype)
-                dataset[...] = values
-                changed += len(moved)
+                changed += int((values != old).any(axis=1).sum())
+                if values.dtype == old.dtype:
+                    dataset[...] = values
+                else:
+                    replace_dataset(out[name], "keypoints", values)
+                    widened += 1
         os.replace(tmp, output)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    return changed
+    return changed, widened
+
+
+def replace_dataset(group: h5py.Group, key: str, values: np.ndarray) -> None:
+    """``group[key]`` rewritten with ``values`` of another dtype: same attributes, chunks and compression."""
+    dataset = group[key]
+    attrs = dict(dataset.attrs)
+    layout = {"chunks": dataset.chunks, "compression": dataset.compression,
+              "compression_opts": dataset.compression_opts, "shuffle": dataset.shuffle}
+    del group[key]
+    group.create_dataset(key, data=values, **layout).attrs.update(attrs)
 
 
 def refine_hloc_features(features: str | Path, matches: str | Path, pairs: str | Path, image_dir: str | Path,
@@ -93,17 +115,20 @@ def refine_hloc_features(features: str | Path, matches: str | Path, pairs: str |
     with tempfile.TemporaryDirectory(prefix=".refine_hloc.", dir=output.parent) as tmp:
         source, refined = Path(tmp) / "hloc.db", Path(tmp) / "refined.db"
         id_by_name = build_database(features, matches, pairs, image_dir, source, min_match_score)
+        before = read_database(source, features, "raw").keypoints  # checked here, so errors name features.h5
         report = refine_database(source, image_dir, refined, **{**refine_options, "matches": "raw", "backup": False})
         report.database = str(features)
         report.output = str(output)
         if report.dry_run:
             return report
-        before = read_database(source, features, "raw").keypoints
         after = read_database(refined, features, "raw").keypoints
     name_by_id = {i: name for name, i in id_by_name.items()}
-    changed = write_refined_features(features, output, {name_by_id[i]: k for i, k in before.items()},
-                                     {name_by_id[i]: k for i, k in after.items()})
-    logger.info("%s: %d refined keypoints written", output, changed)
+    changed, widened = write_refined_features(features, output, {name_by_id[i]: k for i, k in before.items()},
+                                              {name_by_id[i]: k for i, k in after.items()})
+    report.keypoints_unchanged += report.keypoints_refined - changed
+    report.keypoints_refined = changed  # as stored: what the output file actually holds differently
+    logger.info("%s: %d refined keypoints written%s", output, changed,
+                f" (as float32 in the {widened} images whose keypoints were float16)" if widened else "")
     return report
 
 
@@ -114,10 +139,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="pairs file ('name0 name1' per line): whose matches form the tracks")
     parser.add_argument("--image-path", type=Path, required=True, help="folder of the images (hloc's image_dir)")
     parser.add_argument("--output", type=Path, required=True,
-                        help="new features file: a copy of --features with the refined keypoints")
+                        help="new features file: a copy of --features with the refined keypoints (float16 keypoints "
+                             "become float32, which the refinement needs)")
     parser.add_argument("--min-match-score", type=float, default=None,
                         help="ignore matches whose matching_scores0 is below this; unset: use all")
-    refine_cli.add_refinement_arguments(parser)
+    refine_cli.add_refinement_arguments(parser, REFERENCES)
 
 
 def run(args: argparse.Namespace) -> int:
