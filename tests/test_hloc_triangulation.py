@@ -1,18 +1,23 @@
-"""The hloc-style triangulation pipeline on the synthetic ETH3D-layout scene (known poses, exact geometry)."""
+"""hloc-style triangulation (``xrefine-sfm triangulate-hloc``) on the synthetic ETH3D-layout scene (known poses,
+exact geometry): the reference poses are kept, refinement can come first, outputs are checked before any work,
+and what hloc itself writes on pycolmap 4.2.1 (UNDEFINED two-view geometries) gives no points."""
 
 from __future__ import annotations
 
+import json
+
 import h5py
 import numpy as np
+import pycolmap
 import pytest
 
 from hloc_files import write_hloc_files
-from xrefine_sfm import XRefineError
+from xrefine_sfm import XRefineError, cli
+from xrefine_sfm import hloc_triangulation as pipeline
+from xrefine_sfm import triangulate as tri
+from xrefine_sfm.hloc_io import import_into_database, read_hloc
 
-
-@pytest.fixture(scope="module")
-def pipeline(load_pipeline):
-    return load_pipeline("hloc_triangulation")
+OUTPUTS = ["cameras.bin", "database.db", "frames.bin", "images.bin", "points3D.bin", "rigs.bin"]
 
 
 @pytest.fixture(scope="module")
@@ -20,34 +25,69 @@ def files(synthetic_scene_small, tmp_path_factory):
     return write_hloc_files(synthetic_scene_small, tmp_path_factory.mktemp("hloc"))
 
 
-def run(pipeline, scene, files, sfm_dir, **kwargs):
+@pytest.fixture
+def command(monkeypatch):
+    """``command(*args) -> exit code`` of `xrefine-sfm triangulate-hloc` (registered here until cli.py has it)."""
+    monkeypatch.setitem(cli.SUBCOMMANDS, "triangulate-hloc",
+                        ("xrefine_sfm.hloc_triangulation", "Triangulate hloc's features and matches"))
+    return lambda *args: cli.main(["triangulate-hloc", *map(str, args)])
+
+
+def run(scene, files, sfm_dir, **kwargs):
     return pipeline.main(sfm_dir, scene / "dslr_calibration_undistorted", files.image_dir, files.pairs,
                          files.features, files.matches, **kwargs)
 
 
-@pytest.mark.parametrize("variant", [{}, {"estimate_two_view_geometries": True}])
-def test_triangulates_with_known_poses(pipeline, synthetic_scene_small, files, tmp_path, variant):
-    rec = run(pipeline, synthetic_scene_small, files, tmp_path / "sfm", **variant)
+def cli_args(scene, files, sfm_dir):
+    return ["--sfm-dir", sfm_dir, "--reference-model", scene / "dslr_calibration_undistorted", "--image-dir",
+            files.image_dir, "--pairs", files.pairs, "--features", files.features, "--matches", files.matches]
+
+
+def fingerprint(folder):
+    return {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(folder.iterdir())}
+
+
+@pytest.mark.parametrize("variant", [{}, {"estimate_two_view_geometries": True},
+                                     {"skip_geometric_verification": True}])
+def test_triangulates_with_known_poses(synthetic_scene_small, files, tmp_path, variant):
+    rec = run(synthetic_scene_small, files, tmp_path / "sfm", **variant)
     assert rec.num_reg_images() == 5
     assert rec.num_points3D() > 50
     assert 0 < rec.compute_mean_reprojection_error() < 1.5
-    assert (tmp_path / "sfm" / "points3D.bin").is_file()
+    assert sorted(p.name for p in (tmp_path / "sfm").iterdir()) == OUTPUTS  # no staging folder left
 
 
-def test_poses_are_the_reference_ones(pipeline, synthetic_scene_small, files, tmp_path):
-    import pycolmap
+def test_poses_are_the_reference_ones(synthetic_scene_small, files, tmp_path):
     reference = pycolmap.Reconstruction(synthetic_scene_small / "dslr_calibration_undistorted")
-    rec = run(pipeline, synthetic_scene_small, files, tmp_path / "sfm")
+    rec = run(synthetic_scene_small, files, tmp_path / "sfm")
     by_name = {im.name: im for im in reference.images.values()}
     for image in rec.images.values():
         expected = by_name[image.name].cam_from_world().matrix()
         np.testing.assert_allclose(image.cam_from_world().matrix(), expected, atol=1e-9)
 
 
-def test_refine_then_triangulate(pipeline, synthetic_scene_small, files, small_aos, tmp_path):
-    raw = run(pipeline, synthetic_scene_small, files, tmp_path / "raw")
-    refined = run(pipeline, synthetic_scene_small, files, tmp_path / "refined", refine=True, model=small_aos)
-    assert (tmp_path / "refined" / "refined_features.h5").is_file()
+def test_undefined_two_view_geometries_give_no_points(synthetic_scene_small, files, tmp_path):
+    """Why hloc's own triangulation.main gives 0 points on pycolmap 4.2.1: it writes the verified matches as
+    two-view geometries without a configuration, which COLMAP 4.2 skips."""
+    model = tri.load_model(synthetic_scene_small / "dslr_calibration_undistorted")
+    database = tmp_path / "hloc.db"
+    tri.create_database_from_model(model, database)
+    id_by_name = {im.name: im.image_id for im in model.images.values()}
+    data = read_hloc(files.features, files.matches, files.pairs, sorted(id_by_name))
+    import_into_database(database, id_by_name, data)
+    with pycolmap.Database.open(database) as db:
+        for name0, name1, pair in data.pairs:
+            db.write_two_view_geometry(id_by_name[name0], id_by_name[name1],
+                                       pycolmap.TwoViewGeometry(inlier_matches=pair.astype(np.uint32)))
+    undefined = tri.triangulate_model(model, database, files.image_dir, tmp_path / "undefined")
+    assert undefined.num_points3D() == 0
+    assert run(synthetic_scene_small, files, tmp_path / "sfm", skip_geometric_verification=True).num_points3D() > 50
+
+
+def test_refine_then_triangulate(synthetic_scene_small, files, default_model, tmp_path):
+    raw = run(synthetic_scene_small, files, tmp_path / "raw")
+    refined = run(synthetic_scene_small, files, tmp_path / "refined", refine=True, model=default_model)
+    assert sorted(p.name for p in (tmp_path / "refined").iterdir()) == sorted(OUTPUTS + ["refined_features.h5"])
     assert refined.num_points3D() > 50
     assert 0 < refined.compute_mean_reprojection_error() < 1.5
     with h5py.File(files.features) as a, h5py.File(tmp_path / "refined" / "refined_features.h5") as b:
@@ -55,9 +95,64 @@ def test_refine_then_triangulate(pipeline, synthetic_scene_small, files, small_a
     assert raw.num_points3D() > 50
 
 
-def test_pair_outside_the_model(pipeline, synthetic_scene_small, files, tmp_path):
+def test_pair_outside_the_model_is_refused_before_any_work(synthetic_scene_small, files, tmp_path):
     pairs = tmp_path / "pairs.txt"
     pairs.write_text(files.pairs.read_text() + f"{files.names[0]} other/IMG.JPG\n")
     with pytest.raises(XRefineError, match=r"pairs\.txt: the pair .* other/IMG\.JPG names an image that is not"):
         pipeline.main(tmp_path / "sfm", synthetic_scene_small / "dslr_calibration_undistorted", files.image_dir,
-                      pairs, files.features, files.matches)
+                      pairs, files.features, files.matches, refine=True)
+    assert not (tmp_path / "sfm").exists()
+
+
+def test_cli_summary_and_existing_model(synthetic_scene_small, files, tmp_path, command, capsys):
+    sfm_dir = tmp_path / "sfm"
+    args = cli_args(synthetic_scene_small, files, sfm_dir)
+    assert command(*args, "--quiet") == 0
+    out = capsys.readouterr().out
+    summary = json.loads(out[: out.rindex("}") + 1])
+    assert summary["num_reg_images"] == 5 and summary["num_points3D"] > 50 and summary["num_verified_pairs"] > 0
+    assert out.rstrip().endswith(f"written to {sfm_dir}")
+    before = fingerprint(sfm_dir)
+    assert command(*args, "--quiet") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    previous = "database.db, cameras.bin, images.bin, points3D.bin, rigs.bin, frames.bin"
+    assert err == [f"xrefine-sfm triangulate-hloc: error: {sfm_dir}: holds a previous model ({previous}); "
+                   "pass --overwrite to replace it, or choose another --sfm-dir"]
+    assert fingerprint(sfm_dir) == before
+    assert command(*args, "--quiet", "--overwrite", "--skip-geometric-verification") == 0
+    assert fingerprint(sfm_dir).keys() == before.keys()
+    assert pycolmap.Reconstruction(sfm_dir).num_points3D() != summary["num_points3D"]  # replaced
+
+
+def test_cli_errors_are_one_line_and_write_nothing(synthetic_scene_small, files, tmp_path, command, capsys):
+    args = cli_args(synthetic_scene_small, files, tmp_path / "sfm")
+    missing = tmp_path / "missing.h5"
+    assert command(*args, "--matches", missing) == 2
+    assert capsys.readouterr().err.strip() == f"xrefine-sfm triangulate-hloc: error: {missing}: matches file not found"
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    assert command(*args, "--sfm-dir", a_file) == 2
+    assert f"{a_file}: --sfm-dir exists and is not a folder" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
+def test_cli_refuses_to_replace_its_features_input(synthetic_scene_small, files, tmp_path, command, capsys):
+    sfm_dir = tmp_path / "sfm"
+    sfm_dir.mkdir()
+    features = sfm_dir / "refined_features.h5"
+    features.write_bytes(files.features.read_bytes())
+    assert command(*cli_args(synthetic_scene_small, files, sfm_dir), "--features", features, "--refine",
+                   "--overwrite") == 2
+    assert f"{features}: is an input and an output of --sfm-dir" in capsys.readouterr().err
+    assert features.read_bytes() == files.features.read_bytes()
+
+
+def test_cli_help_explains_every_option(command, capsys):
+    with pytest.raises(SystemExit):
+        command("--help")
+    text = " ".join(capsys.readouterr().out.split())
+    for option, words in [("--sfm-dir", "output folder"), ("--reference-model", "known poses"),
+                          ("--overwrite", "replace a previous model"), ("--quiet", "final summary"),
+                          ("--refine", "XRefine"), ("--weights", "weights for --refine"),
+                          ("--estimate-two-view-geometries", "RANSAC"), ("--min-match-score", "matching_scores0")]:
+        assert option in text and words in text, option

@@ -139,6 +139,15 @@ def read_matches(matches: h5py.File, name0: str, name1: str, num0: int, num1: in
     return pair[:, ::-1].copy() if reverse else pair
 
 
+def check_pairs(path: Path, pairs: list[tuple[str, str]], names: list[str]) -> None:
+    """Every pair of the pairs file ``path`` must join two of ``names`` (the reconstruction's images)."""
+    known = set(names)
+    outside = [p for p in pairs if p[0] not in known or p[1] not in known]
+    if outside:
+        raise XRefineError(f"{path}: the pair {outside[0][0]} {outside[0][1]} names an image that is not in "
+                           "the reconstruction")
+
+
 @dataclass
 class HlocData:
     """What a database needs from hloc's files: keypoints by image name (hloc convention) and matches."""
@@ -153,11 +162,7 @@ def read_hloc(features: Path, matches: Path, pairs: Path, names: list[str] | Non
     pair_list = read_pairs(pairs)
     if names is None:
         names = sorted({n for pair in pair_list for n in pair})
-    known = set(names)
-    outside = [p for p in pair_list if p[0] not in known or p[1] not in known]
-    if outside:
-        raise XRefineError(f"{pairs}: the pair {outside[0][0]} {outside[0][1]} names an image that is not in "
-                           "the reconstruction")
+    check_pairs(pairs, pair_list, names)
     with open_h5(features, "features") as feats:
         keypoints = {name: read_keypoints(feats, name) for name in names}
     with open_h5(matches, "matches") as hmatches:

@@ -1,0 +1,169 @@
+"""Triangulate hloc's features.h5 / matches.h5 with the known poses of a reference model, as hloc does.
+
+    xrefine-sfm triangulate-hloc --sfm-dir out/ --reference-model sparse/ --image-dir images/ \
+        --pairs pairs.txt --features features.h5 --matches matches.h5 [--refine --weights W]
+
+``hloc.triangulation.main`` gives 0 points on pycolmap 4.2.1: it writes its two-view geometries without a
+configuration (UNDEFINED), which COLMAP 4.2 skips when triangulating. ``main`` takes the same arguments and
+runs the same steps with CALIBRATED geometries: a database from the model (its ids), keypoints +0.5, the
+pairs file's matches (optionally score-filtered), geometric verification (known poses with 4 px x the
+keypoints' ``uncertainty``, or RANSAC, or none), ``pycolmap.triangulate_points``. With ``refine`` the
+features are first refined along all tentative matches (``refine-hloc``, PixSfM's keypoint adjustment order)
+into ``sfm_dir/refined_features.h5``, which is then what gets triangulated. Everything is built in a staging
+folder inside ``sfm_dir`` and moved into place at the end: a failed run leaves ``sfm_dir`` as it was.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+from dataclasses import asdict
+from pathlib import Path
+
+import pycolmap
+
+from . import XRefineError, logger
+from . import triangulate as tri
+from .hloc_io import check_pairs, import_into_database, keypoint_noise, open_h5, read_hloc, read_pairs
+from .refine_hloc import refine_hloc_features
+
+DATABASE = "database.db"
+REFINED_FEATURES = "refined_features.h5"
+MODEL_FILES = ("cameras.bin", "images.bin", "points3D.bin", "rigs.bin", "frames.bin")
+
+
+def verification_noise(features: Path, names: list[str]) -> float:
+    """The largest ``uncertainty`` of the images' keypoints (hloc uses each image's; one threshold here)."""
+    with open_h5(features, "features") as feats:
+        return max((keypoint_noise(feats, name) for name in names), default=1.0)
+
+
+def check_sfm_dir(sfm_dir: Path, inputs: list[Path], refine: bool, overwrite: bool) -> None:
+    """Refuse, before any work, an --sfm-dir that is a file, holds a previous model (unless ``overwrite``),
+    or where an output would replace one of the ``inputs``."""
+    if sfm_dir.exists() and not sfm_dir.is_dir():
+        raise XRefineError(f"{sfm_dir}: --sfm-dir exists and is not a folder")
+    outputs = [sfm_dir / name for name in (DATABASE, *MODEL_FILES, *((REFINED_FEATURES,) if refine else ()))]
+    for path in inputs:
+        if path.exists() and any(out.exists() and out.samefile(path) for out in outputs):
+            raise XRefineError(f"{path}: is an input and an output of --sfm-dir; the inputs are never modified")
+    existing = [out.name for out in outputs if out.exists()]
+    if existing and not overwrite:
+        raise XRefineError(f"{sfm_dir}: holds a previous model ({', '.join(existing)}); pass --overwrite to "
+                           "replace it, or choose another --sfm-dir")
+
+
+def main(sfm_dir: Path, reference_model: Path, image_dir: Path, pairs: Path, features: Path, matches: Path,
+         skip_geometric_verification: bool = False, estimate_two_view_geometries: bool = False,
+         min_match_score: float | None = None, verbose: bool = False, refine: bool = False,
+         weights: str | Path | None = None, overwrite: bool = False, **refine_options) -> pycolmap.Reconstruction:
+    """Triangulate ``features``/``matches`` with the poses of ``reference_model`` into ``sfm_dir``.
+
+    Writes ``sfm_dir/database.db``, the model (.bin) and, with ``refine``, ``refined_features.h5``;
+    ``verbose`` shows the refinement's progress bars; ``refine_options`` go to ``refine_hloc_features``
+    (e.g. ``max_edge=``, ``model=``).
+    """
+    sfm_dir, image_dir, pairs = Path(sfm_dir), Path(image_dir), Path(pairs)
+    features, matches = Path(features), Path(matches)
+    check_sfm_dir(sfm_dir, [features, matches, pairs], refine, overwrite)
+    if not image_dir.is_dir():
+        raise XRefineError(f"{image_dir}: image folder not found")
+    model = tri.load_model(reference_model)
+    id_by_name = {im.name: im.image_id for im in model.images.values()}
+    check_pairs(pairs, read_pairs(pairs), sorted(id_by_name))
+    for path, what in ((features, "features"), (matches, "matches")):
+        open_h5(path, what).close()
+    try:
+        sfm_dir.mkdir(parents=True, exist_ok=True)
+        work_dir = tempfile.TemporaryDirectory(dir=sfm_dir, prefix=".triangulate-hloc.")
+    except OSError as err:
+        raise XRefineError(f"{sfm_dir}: cannot write there ({err.strerror or err})") from None
+    steps = 4 if refine else 3
+    with work_dir as tmp:
+        staging = Path(tmp)
+        if refine:
+            logger.info("1/%d: refining the keypoints of %s along the matches of %s", steps, features, pairs)
+            refined = staging / REFINED_FEATURES
+            refine_hloc_features(features, matches, pairs, image_dir, refined, min_match_score, weights=weights,
+                                 quiet=not verbose, **refine_options)
+            features = refined
+        database = staging / DATABASE
+        tri.create_database_from_model(model, database)
+        data = read_hloc(features, matches, pairs, sorted(id_by_name), min_match_score)
+        num_pairs = import_into_database(database, id_by_name, data)
+        logger.info("%d/%d: imported the keypoints of %d images and the matches of %d pairs; verifying them (%s)",
+                    steps - 1, steps, len(data.keypoints), num_pairs, verification_name(
+                        skip_geometric_verification, estimate_two_view_geometries))
+        verify(database, model, staging, features, sorted(id_by_name), skip_geometric_verification,
+               estimate_two_view_geometries)
+        num_verified = tri.count_verified_pairs(database)
+        if num_verified == 0:
+            logger.warning("no image pair passed verification: the reconstruction will have no points")
+        logger.info("%d/%d: triangulating %d verified pairs with the poses of %d images", steps, steps,
+                    num_verified, model.num_reg_images())
+        reconstruction = tri.triangulate_model(model, database, image_dir, staging)
+        for name in (DATABASE, *MODEL_FILES, *((REFINED_FEATURES,) if refine else ())):
+            if (staging / name).exists():
+                os.replace(staging / name, sfm_dir / name)
+    return reconstruction
+
+
+def verification_name(skip: bool, ransac: bool) -> str:
+    return "none" if skip else "RANSAC" if ransac else "known poses"
+
+
+def verify(database: Path, model: pycolmap.Reconstruction, work_dir: Path, features: Path, names: list[str],
+           skip: bool, ransac: bool) -> None:
+    """hloc's three verifications: none, RANSAC (``estimate_two_view_geometries``) or the known poses."""
+    if skip:
+        tri.verify_none(database)
+    elif ransac:
+        tri.verify_ransac(database, work_dir)
+    else:
+        tri.verify_known_pose(database, model, tri.KNOWN_POSE_MAX_ERROR * verification_noise(features, names))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--sfm-dir", type=Path, required=True,
+                        help="output folder: database.db, the model (.bin) and, with --refine, "
+                             "refined_features.h5; created if missing")
+    parser.add_argument("--reference-model", type=Path, required=True,
+                        help="COLMAP model (text or binary) with the known poses and intrinsics; its 3D points "
+                             "are ignored")
+    parser.add_argument("--image-dir", type=Path, required=True,
+                        help="image folder, names as in the model (for --refine and the points' colours)")
+    parser.add_argument("--pairs", type=Path, required=True,
+                        help="pairs file ('name0 name1' per line): the pairs whose matches are imported")
+    parser.add_argument("--features", type=Path, required=True, help="hloc features.h5 (only read)")
+    parser.add_argument("--matches", type=Path, required=True, help="hloc matches.h5 (only read)")
+    parser.add_argument("--skip-geometric-verification", action="store_true",
+                        help="triangulate the raw matches (no verification)")
+    parser.add_argument("--estimate-two-view-geometries", action="store_true",
+                        help="verify with RANSAC (essential matrix, 4 px) instead of the known poses (epipolar "
+                             "distance up to 4 px times the keypoints' uncertainty attribute)")
+    parser.add_argument("--min-match-score", type=float,
+                        help="ignore matches whose matching_scores0 is below this; unset: use all")
+    parser.add_argument("--refine", action="store_true",
+                        help="refine the keypoints with XRefine first (as refine-hloc; for its other options, "
+                             "run refine-hloc and pass its output as --features)")
+    parser.add_argument("--weights",
+                        help="weights for --refine: shipped name (default: xrefine_small_second), an official "
+                             "*_adjust_only_second_keypoint.pth checkpoint or our .pt format")
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"),
+                        help="where --refine's network runs (auto: cuda when available)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace a previous model in --sfm-dir (without it, one is refused)")
+    parser.add_argument("--quiet", action="store_true", help="only warnings and the final summary")
+
+
+def run(args: argparse.Namespace) -> int:
+    reconstruction = main(args.sfm_dir, args.reference_model, args.image_dir, args.pairs, args.features,
+                          args.matches, args.skip_geometric_verification, args.estimate_two_view_geometries,
+                          args.min_match_score, verbose=not args.quiet, refine=args.refine, weights=args.weights,
+                          overwrite=args.overwrite, device=args.device)
+    summary = tri.TriangulationSummary.of(reconstruction, tri.count_verified_pairs(args.sfm_dir / DATABASE))
+    print(json.dumps(asdict(summary), indent=2))
+    print(f"written to {args.sfm_dir}")
+    return 0
