@@ -51,8 +51,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_official(parser, "--ground_truth_mlp_path", required=True, metavar="MLP",
                  help="MeshLab project listing the ground-truth scan PLYs and their transforms")
     parser.add_argument("--tolerances", type=parse_tolerances, default=",".join(map(str, DEFAULT_TOLERANCES)),
-                        metavar="LIST", help="comma-separated evaluation tolerances in metres (sorted ascending "
-                                             "for output; default: %(default)s)")
+                        metavar="LIST", help="comma-separated evaluation tolerances in metres (sorted "
+                                             "ascending for output; default: %(default)s)")
     add_official(parser, "--voxel_size", type=float, default=DEFAULT_VOXEL_SIZE, metavar="METRES",
                  help="voxel size of the two grids that normalise point density")
     add_official(parser, "--beam_start_radius_meters", type=float, default=DEFAULT_BEAM_START_RADIUS_METERS,

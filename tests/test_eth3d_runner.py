@@ -15,8 +15,8 @@ from xrefine_sfm.eth3d.runner import RunConfig
 
 
 @pytest.mark.slow
-def test_runner_end_to_end_and_resumable(synthetic_scene_small, official_weights, tmp_path):
-    config = RunConfig(methods=("none", "xrefine"), weights=str(official_weights["small_aos"]), quiet=True)
+def test_runner_end_to_end_and_resumable(synthetic_scene_small, default_weights, tmp_path):
+    config = RunConfig(methods=("none", "xrefine"), weights=str(default_weights), quiet=True)
     out = tmp_path / "out"
     rows, table = run_benchmark(synthetic_scene_small.parent, out, [synthetic_scene_small.name], config)
     for name in ("results.json", "results.md", "results.csv", "results.png"):
@@ -28,9 +28,8 @@ def test_runner_end_to_end_and_resumable(synthetic_scene_small, official_weights
     for r in results:
         assert r["evaluation"]["tolerances"] == [0.01, 0.02, 0.05]
         assert all(0 <= a <= 1 for a in r["evaluation"]["accuracies"])
-    # Percent with two decimals, indoor and all rows per method, in the markdown table.
-    assert {(r["method"], r["category"]) for r in rows} == {(m, c) for m in ("none", "xrefine")
-                                                           for c in ("indoor", "all")}
+    # Percent with two decimals, one row per method (the one scene is indoor: no "all" row repeating it).
+    assert [(r["method"], r["category"]) for r in rows] == [("none", "indoor"), ("xrefine", "indoor")]
     first = rows[0]
     assert f"{first['accuracy'][0]:.2f}" in table
     assert first["accuracy"][0] == pytest.approx(100 * results[0]["evaluation"]["accuracies"][0])

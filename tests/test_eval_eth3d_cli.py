@@ -27,8 +27,9 @@ EXPECTED_LINES = [
 ]
 GREEN, RED, BLUE = [0, 255, 0], [255, 0, 0], [0, 0, 255]
 PROG = "python -m eval_eth3d"
-OFFICIAL_FLAGS = ("--reconstruction_ply_path", "--ground_truth_mlp_path", "--voxel_size", "--beam_start_radius_meters",
-                  "--beam_divergence_halfangle_deg", "--completeness_cloud_output_path", "--accuracy_cloud_output_path")
+OFFICIAL_FLAGS = ("--reconstruction_ply_path", "--ground_truth_mlp_path", "--voxel_size",
+                  "--beam_start_radius_meters", "--beam_divergence_halfangle_deg",
+                  "--completeness_cloud_output_path", "--accuracy_cloud_output_path")
 
 
 def write_scene(folder: Path, matrix_last_row: str = "0 0 0 1") -> tuple[Path, Path]:
@@ -84,13 +85,15 @@ def test_gflags_style_equals_and_default_beam_parameters(tmp_path, capsys):
 
 def test_dashed_spellings_of_the_official_flags(tmp_path, capsys):
     reconstruction, mlp = write_scene(tmp_path)
-    args = ["--reconstruction-ply-path", str(reconstruction), f"--ground-truth-mlp-path={mlp}", "--tolerances=0.01,0.02",
-            "--voxel-size", "0.1", "--beam-start-radius-meters=0.001125", "--beam-divergence-halfangle-deg=0.011",
+    args = ["--reconstruction-ply-path", str(reconstruction), f"--ground-truth-mlp-path={mlp}",
+            "--tolerances=0.01,0.02", "--voxel-size", "0.1", "--beam-start-radius-meters=0.001125",
+            "--beam-divergence-halfangle-deg=0.011",
             "--accuracy-cloud-output-path", str(tmp_path / "acc"), "--completeness-cloud-output-path",
             str(tmp_path / "comp"), "--quiet"]
     assert main(args) == 0
     assert capsys.readouterr().out.splitlines()[-4:] == EXPECTED_LINES
-    assert (tmp_path / "acc.tolerance_0.01.ply").is_file() and (tmp_path / "comp.tolerance_0.02.ply").is_file()
+    assert (tmp_path / "acc.tolerance_0.01.ply").is_file()
+    assert (tmp_path / "comp.tolerance_0.02.ply").is_file()
 
 
 def test_help_lists_each_official_flag_once_and_names_its_alias(capsys, monkeypatch):
@@ -109,7 +112,8 @@ def test_a_missing_required_flag_names_the_official_spelling(tmp_path, capsys):
         main(["--ground-truth-mlp-path", str(tmp_path / "x.mlp")])
     assert info.value.code == 2
     # One spelling, not "--reconstruction_ply_path/--reconstruction-ply-path".
-    assert capsys.readouterr().err.strip().endswith("the following arguments are required: --reconstruction_ply_path")
+    last = capsys.readouterr().err.strip()
+    assert last.endswith("the following arguments are required: --reconstruction_ply_path")
 
 
 def test_coloured_clouds_per_tolerance(tmp_path, capsys):
@@ -201,7 +205,8 @@ def test_xrefine_sfm_subcommand_errors_are_its_own_one_line_exit_2(tmp_path):
                                 (tmp_path / "none.ply", mlp, tmp_path / "none.ply")):
         done = subprocess.run([sys.executable, "-m", "xrefine_sfm", "eval-eth3d", *scene_args(ply, where)],
                               capture_output=True, text=True, cwd=Path(__file__).parents[1], timeout=120)
-        assert (done.returncode, done.stderr) == (2, f"xrefine-sfm eval-eth3d: error: {missing}: no such file\n")
+        expected = f"xrefine-sfm eval-eth3d: error: {missing}: no such file\n"
+        assert (done.returncode, done.stderr) == (2, expected)
 
 
 def test_python_dash_m_without_xrefine_sfm(tmp_path):
@@ -214,6 +219,6 @@ def test_python_dash_m_without_xrefine_sfm(tmp_path):
                           text=True, cwd=Path(__file__).parents[1], timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.splitlines()[-4:] == EXPECTED_LINES
-    done = subprocess.run([sys.executable, "-c", code, *scene_args(tmp_path / "none.ply", mlp)], capture_output=True,
-                          text=True, cwd=Path(__file__).parents[1], timeout=120)
+    done = subprocess.run([sys.executable, "-c", code, *scene_args(tmp_path / "none.ply", mlp)],
+                          capture_output=True, text=True, cwd=Path(__file__).parents[1], timeout=120)
     assert (done.returncode, done.stderr) == (2, f"{PROG}: error: {tmp_path / 'none.ply'}: no such file\n")

@@ -97,23 +97,26 @@ def test_bad_inputs_are_named(tmp_path):
 # --- inputs and outputs checked before any work (a tiny two-view scene of exact projections) ----------------
 
 WIDTH, HEIGHT, FOCAL = 640, 480, 500.0
+NAMES = ("a.png", "b.png", "c.png")
 
 
-def three_view_scene(folder, database_names=("a.png", "b.png", "c.png"), model_names=("a.png", "b.png", "c.png")):
+def three_view_scene(folder, database_names=NAMES, model_names=NAMES):
     """A text model of three posed cameras in a row 0.5 m apart and a database whose keypoints are the exact
     projections of 200 points 4-6 m in front, matched one to one in every pair (three views, because COLMAP
     ignores two-view tracks); triangulates without verification in well under a second."""
     model_dir, image_dir = folder / "model", folder / "images"
     model_dir.mkdir(parents=True)
     image_dir.mkdir()
-    (model_dir / "cameras.txt").write_text(f"1 PINHOLE {WIDTH} {HEIGHT} {FOCAL} {FOCAL} {WIDTH / 2} {HEIGHT / 2}\n")
+    principal = np.array([WIDTH / 2, HEIGHT / 2])
+    camera_line = f"1 PINHOLE {WIDTH} {HEIGHT} {FOCAL} {FOCAL} {principal[0]} {principal[1]}\n"
+    (model_dir / "cameras.txt").write_text(camera_line)
     centres = [np.array([0.5 * k, 0, 0]) for k in range(len(model_names))]
     (model_dir / "images.txt").write_text("".join(f"{k + 1} 1 0 0 0 {-c[0]} 0 0 1 {name}\n\n"
                                                   for k, (c, name) in enumerate(zip(centres, model_names))))
     (model_dir / "points3D.txt").write_text("")
     rng = np.random.default_rng(0)
     points = np.c_[rng.uniform(-1, 2, 200), rng.uniform(-1, 1, 200), rng.uniform(4, 6, 200)]
-    keypoints = {k + 1: (FOCAL * (points - c)[:, :2] / points[:, 2:] + [WIDTH / 2, HEIGHT / 2]).astype(np.float32)
+    keypoints = {k + 1: (FOCAL * (points - c)[:, :2] / points[:, 2:] + principal).astype(np.float32)
                  for k, c in enumerate(centres)}
     keypoints.update({k + 1: keypoints[1] for k in range(len(centres), len(database_names))})
     from xrefine_sfm.database import create_database
@@ -148,15 +151,17 @@ def test_output_that_is_a_file_is_refused_untouched(tmp_path):
     output = tmp_path / "model.bin"
     output.write_bytes(b"not yours")
     done = run_cli(model_dir, database, image_dir, output)
-    assert error_line(done) == f"xrefine-sfm triangulate: error: {output}: --output exists and is not a folder"
+    expected = f"xrefine-sfm triangulate: error: {output}: --output exists and is not a folder"
+    assert error_line(done) == expected
     assert output.read_bytes() == b"not yours"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["database.db", "images", "model", "model.bin"]
 
 
 def test_no_image_name_in_common_is_an_error_and_writes_nothing(tmp_path):
-    model_dir, database, image_dir = three_view_scene(tmp_path, database_names=("x/a.png", "x/b.png", "x/c.png"))
+    model_dir, database, image_dir = three_view_scene(tmp_path, database_names=[f"x/{n}" for n in NAMES])
     done = run_cli(model_dir, database, image_dir, tmp_path / "out")
-    assert error_line(done) == (f"xrefine-sfm triangulate: error: {database}: none of its 3 image names is in the "
+    assert error_line(done) == (f"xrefine-sfm triangulate: error: {database}: none of its 3 image names is "
+                                "in the "
                                 f"reference model {model_dir} (database: 'x/a.png', 'x/b.png', ...; model: "
                                 "'a.png', 'b.png', ...)")
     assert not (tmp_path / "out").exists()
@@ -164,11 +169,11 @@ def test_no_image_name_in_common_is_an_error_and_writes_nothing(tmp_path):
 
 
 def test_some_names_in_common_warns_with_the_counts(tmp_path):
-    model_dir, database, image_dir = three_view_scene(tmp_path, database_names=("a.png", "b.png", "c.png", "d.png"))
+    model_dir, database, image_dir = three_view_scene(tmp_path, database_names=(*NAMES, "d.png"))
     done = run_cli(model_dir, database, image_dir, tmp_path / "out")
     assert done.returncode == 0, done.stderr
-    assert (f"{database}: 3 of its 4 image names are in the reference model (0 model images get no keypoints, "
-            "1 database images are ignored)") in done.stderr
+    assert (f"{database}: 3 of its 4 image names are in the reference model (0 model images get no "
+            "keypoints, 1 database images are ignored)") in done.stderr
     assert pycolmap.Reconstruction(tmp_path / "out").num_points3D() == 200
 
 
@@ -181,7 +186,7 @@ def test_missing_parent_and_previous_model_are_refused_before_any_work(tmp_path)
     assert first.num_points3D == 200
     (output / "notes.txt").write_text("mine")
     stamps = {p.name: p.stat().st_mtime_ns for p in output.iterdir()}
-    with pytest.raises(XRefineError, match=r"out: --output is not empty \(a previous model\?\); pass --overwrite"):
+    with pytest.raises(XRefineError, match=r"out: --output is not empty \(a previous model\?\); pass "):
         tri.main(model_dir, database, image_dir, output, verification="none")
     assert {p.name: p.stat().st_mtime_ns for p in output.iterdir()} == stamps
     again = tri.main(model_dir, database, image_dir, output, verification="none", overwrite=True)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from . import logger
 from .eth3d.cli import main as run_benchmark
+from .eth3d.report import explanation
 from .eth3d.runner import RunConfig
 from .synthetic import generate_scene
 from .refine import DEFAULT_WEIGHTS
@@ -58,9 +59,10 @@ def main(cache_dir: Path | None = None, output_dir: Path = Path("outputs/demo"),
     if not weights:
         logger.warning("no XRefine weights available: showing raw keypoints only (pass --weights PATH)")
     config = RunConfig(methods=methods, weights=weights, overwrite=overwrite, quiet=quiet)
-    _, table = run_benchmark(scene_dir.parent, output_dir, [scene_dir.name], config)
+    rows, table = run_benchmark(scene_dir.parent, output_dir, [scene_dir.name], config)
     print("\nETH3D-protocol triangulation of the demo scene (percent; weights: %s)\n" % (weights or "none"))
     print(table)
+    print(explanation(rows))
     print(f"plot: {Path(output_dir) / 'results.png'}")
     return table
 

@@ -247,8 +247,8 @@ def check_names(model: pycolmap.Reconstruction, names: set[str], database: Path,
     unposed, ignored = len(model_names - common), len(names - common)
     if unposed or ignored:
         logger.warning("%s: %d of its %d image names are in the reference model (%d model images get no "
-                       "keypoints, %d database images are ignored)", database, len(common), len(names), unposed,
-                       ignored)
+                       "keypoints, %d database images are ignored)", database, len(common), len(names),
+                       unposed, ignored)
 
 
 def _examples(names: set[str]) -> str:
@@ -269,7 +269,8 @@ def install(staging: Path, output_dir: Path) -> None:
 
 
 def main(reference_model: Path, database: Path, image_dir: Path, output_dir: Path,
-         verification: str = "ransac", num_threads: int = -1, overwrite: bool = False) -> TriangulationSummary:
+         verification: str = "ransac", num_threads: int = -1,
+         overwrite: bool = False) -> TriangulationSummary:
     """Triangulate ``database``'s matches with the poses of ``reference_model`` into ``output_dir``.
 
     Writes ``output_dir/{cameras,images,points3D,...}.bin``, ``reconstruction.ply``, ``database.db`` (the

@@ -9,7 +9,7 @@ from pathlib import Path
 from .. import XRefineError, logger
 from ..features import DETECTORS
 from .dataset import TRAINING_SCENES, find_scenes
-from .report import write_reports
+from .report import explanation, write_reports
 from .runner import REFINE_METHODS, RunConfig, check_method, run_scene
 
 
@@ -67,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
                        methods=tuple(m for m in args.refine.split(",") if m), weights=args.weights,
                        max_edge=args.max_edge, verification=args.verification, overwrite=args.overwrite,
                        quiet=args.quiet)
-    _, table = main(args.dataset_root, args.output, args.scenes, config)
+    rows, table = main(args.dataset_root, args.output, args.scenes, config)
     print(table)
+    print(explanation(rows))
     return 0
