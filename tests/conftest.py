@@ -244,10 +244,19 @@ def grid_db(grid_scene, tmp_path) -> PlanarScene:
 
 
 @pytest.fixture(scope="session")
-def small_aos(official_weights):
-    """The official second-only small network (what n-view refinement is meant to use)."""
+def default_weights() -> Path:
+    """The shipped second-only network's file, what ``refine`` uses without ``--weights``: it is in every
+    clone, so tests of the engine, hloc, runner and CLI need no reference dir (only parity tests do)."""
+    from xrefine_sfm.refine import DEFAULT_WEIGHTS
+    from xrefine_sfm.weights import shipped_weights
+    return shipped_weights()[DEFAULT_WEIGHTS]
+
+
+@pytest.fixture(scope="session")
+def default_model(default_weights: Path):
+    """The shipped default network, loaded once for the session."""
     from xrefine_sfm.weights import load_weights
-    return load_weights(official_weights["small_aos"])
+    return load_weights(default_weights)
 
 
 @dataclass

@@ -38,10 +38,12 @@ def member_errors(scene, tracks: Tracks, keypoints: dict[int, np.ndarray]) -> np
     return np.array(errors)
 
 
-def test_pixel_quantised_keypoints_get_close_to_the_truth(grid_scene, small_aos, tmp_path, read_db):
-    """Corner detections with 1 px noise, quantised to pixel centres: measured 1.82 -> 0.33 px mean."""
+def test_pixel_quantised_keypoints_get_close_to_the_truth(grid_scene, default_model, tmp_path, read_db):
+    """Corner detections with 1 px noise, quantised to pixel centres: measured 1.82 -> 0.34 px mean with the
+    shipped network (the official one: 0.33), 99% of members closer."""
     out = tmp_path / "refined.db"
-    report = refine_database(grid_scene.database, grid_scene.image_dir, out, RefineOptions(quiet=True), small_aos)
+    report = refine_database(grid_scene.database, grid_scene.image_dir, out,
+                             RefineOptions(quiet=True), default_model)
     tracks = reference_tracks(grid_scene, tmp_path)
     before = member_errors(grid_scene, tracks, grid_scene.keypoints)
     after = member_errors(grid_scene, tracks, read_db(out).keypoints)
@@ -56,12 +58,13 @@ def noisy_sift_scene(make_planar_scene):
     return make_planar_scene("sift", noise=0.5, seed=2)
 
 
-def test_sift_keypoints_get_closer_to_the_truth(noisy_sift_scene, small_aos, tmp_path, read_db):
-    """SIFT keypoints moved by 0.5 px noise: measured 0.91 -> 0.45 px mean. (Unperturbed SIFT on these clean
-    renders is within 0.15 px, where the published rule, which aligns to the reference's pixel centre,
-    ends at ~0.42 px: see the refine section of the README.)"""
+def test_sift_keypoints_get_closer_to_the_truth(noisy_sift_scene, default_model, tmp_path, read_db):
+    """SIFT keypoints moved by 0.5 px noise: measured 0.91 -> 0.23 px mean (official network: 0.27).
+    (Unperturbed SIFT on these clean renders is within 0.15 px, where the published rule, which aligns to the
+    reference's pixel centre, ends at ~0.42 px: see the refine section of the README.)"""
     out = tmp_path / "refined.db"
-    refine_database(noisy_sift_scene.database, noisy_sift_scene.image_dir, out, RefineOptions(quiet=True), small_aos)
+    refine_database(noisy_sift_scene.database, noisy_sift_scene.image_dir, out,
+                    RefineOptions(quiet=True), default_model)
     tracks = reference_tracks(noisy_sift_scene, tmp_path)
     before = member_errors(noisy_sift_scene, tracks, noisy_sift_scene.keypoints)
     after = member_errors(noisy_sift_scene, tracks, read_db(out).keypoints)
@@ -69,10 +72,10 @@ def test_sift_keypoints_get_closer_to_the_truth(noisy_sift_scene, small_aos, tmp
     assert after.mean() < 0.6 * before.mean()
 
 
-def test_only_member_positions_change(sift_scene, small_aos, tmp_path, read_db):
+def test_only_member_positions_change(sift_scene, default_model, tmp_path, read_db):
     """References, untracked keypoints, the affine columns, descriptors and matches stay bit-identical."""
     out = tmp_path / "refined.db"
-    refine_database(sift_scene.database, sift_scene.image_dir, out, RefineOptions(quiet=True), small_aos)
+    refine_database(sift_scene.database, sift_scene.image_dir, out, RefineOptions(quiet=True), default_model)
     old, new = read_db(sift_scene.database), read_db(out)
     tracks = reference_tracks(sift_scene, tmp_path)
     assert old.images == new.images
@@ -92,25 +95,25 @@ def test_only_member_positions_change(sift_scene, small_aos, tmp_path, read_db):
     assert len(old.descriptors) == 5
 
 
-def test_working_resolution_scales_keypoints_in_and_out(grid_scene, small_aos, tmp_path, read_db):
+def test_working_resolution_scales_keypoints_in_and_out(grid_scene, default_model, tmp_path, read_db):
     """At half resolution (max edge 200 for 400x300 views) the refinement still works in full-res pixels;
     max edge 0 and 1600 both mean full resolution here and give identical results."""
     half = refine_database(grid_scene.database, grid_scene.image_dir, tmp_path / "half.db",
-                           RefineOptions(max_edge=200, quiet=True), small_aos)
+                           RefineOptions(max_edge=200, quiet=True), default_model)
     tracks = reference_tracks(grid_scene, tmp_path)
     before = member_errors(grid_scene, tracks, grid_scene.keypoints)
     after = member_errors(grid_scene, tracks, read_db(tmp_path / "half.db").keypoints)
     assert after.mean() < 0.6 * before.mean()
     assert half.shift_px_max < 2 * 3.5  # the network's range (~3.4 working px) doubled
     full = refine_database(grid_scene.database, grid_scene.image_dir, tmp_path / "full.db",
-                           RefineOptions(max_edge=0, quiet=True), small_aos)
+                           RefineOptions(max_edge=0, quiet=True), default_model)
     default = refine_database(grid_scene.database, grid_scene.image_dir, tmp_path / "default.db",
-                              RefineOptions(quiet=True), small_aos)
+                              RefineOptions(quiet=True), default_model)
     a, b = read_db(tmp_path / "full.db").keypoints, read_db(tmp_path / "default.db").keypoints
     assert all(np.array_equal(a[i], b[i]) for i in a) and full.shift_px_median == default.shift_px_median
 
 
-def test_raw_matches_build_the_tracks_of_the_raw_table(grid_scene, small_aos, tmp_path):
+def test_raw_matches_build_the_tracks_of_the_raw_table(grid_scene, default_model, tmp_path):
     raw = refine_database(grid_scene.database, grid_scene.image_dir, None,
                           RefineOptions(matches="raw", dry_run=True, quiet=True))
     verified = refine_database(grid_scene.database, grid_scene.image_dir, None, RefineOptions(dry_run=True, quiet=True))
@@ -119,11 +122,12 @@ def test_raw_matches_build_the_tracks_of_the_raw_table(grid_scene, small_aos, tm
     assert raw.keypoints_in_tracks > verified.keypoints_in_tracks  # the wrong matches join extra keypoints
 
 
-def test_report_statistics(grid_scene, small_aos, tmp_path, read_db):
+def test_report_statistics(grid_scene, default_model, tmp_path, read_db):
     import json
 
     out = tmp_path / "refined.db"
-    report = refine_database(grid_scene.database, grid_scene.image_dir, out, RefineOptions(quiet=True), small_aos)
+    report = refine_database(grid_scene.database, grid_scene.image_dir, out,
+                             RefineOptions(quiet=True), default_model)
     report.to_json(tmp_path / "report.json")
     data = json.loads((tmp_path / "report.json").read_text())
     tracks = reference_tracks(grid_scene, tmp_path)

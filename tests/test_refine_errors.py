@@ -40,8 +40,8 @@ def refine_error(capsys, database: Path, image_dir: Path, *extra: str, weights: 
 
 
 @pytest.fixture
-def weights(official_weights) -> Path:
-    return official_weights["small_aos"]
+def weights(default_weights) -> Path:
+    return default_weights
 
 
 def empty_database(path: Path, with_images: bool) -> Path:
@@ -104,7 +104,7 @@ def test_missing_images_named(capsys, grid_db, tmp_path, weights):
                                                                        weights=weights)
 
 
-def test_skip_missing_refines_the_others(grid_db, tmp_path, small_aos, read_db):
+def test_skip_missing_refines_the_others(grid_db, tmp_path, default_model, read_db):
     from xrefine_sfm.refine import RefineOptions, refine_database
 
     images = tmp_path / "some_images"
@@ -112,7 +112,7 @@ def test_skip_missing_refines_the_others(grid_db, tmp_path, small_aos, read_db):
     for name in list(grid_db.names.values())[1:]:
         (images / name).symlink_to(grid_db.image_dir / name)
     report = refine_database(grid_db.database, images, tmp_path / "out.db",
-                             RefineOptions(skip_missing=True, quiet=True), small_aos)
+                             RefineOptions(skip_missing=True, quiet=True), default_model)
     assert report.images_skipped == ["view_01.png"]
     old, new = grid_db.keypoints, read_db(tmp_path / "out.db").keypoints
     assert np.array_equal(old[1], new[1])

@@ -61,13 +61,13 @@ def keypoints_of(database: Path, tmp: Path) -> dict[int, np.ndarray]:
 
 
 @pytest.fixture(scope="module")
-def refined(scene_model: dict, official_weights: dict, tmp_path_factory) -> dict:
+def refined(scene_model: dict, default_weights: Path, tmp_path_factory) -> dict:
     """One refinement along the model's tracks into a new database and a new, re-triangulated model."""
     root = tmp_path_factory.mktemp("refined")
     before = folder_digest(scene_model["model"])
     report, update = refine_model(scene_model["database"], scene_model["images"], scene_model["model"],
                                   root / "refined_model", output=root / "refined.db", reference="lowest-error",
-                                  retriangulate=True, bundle_adjust=True, weights=official_weights["small_aos"],
+                                  retriangulate=True, bundle_adjust=True, weights=default_weights,
                                   quiet=True, threads=1)
     return {"report": report, "update": update, "database": root / "refined.db", "model": root / "refined_model",
             "digest_before": before, "root": root}
@@ -165,7 +165,7 @@ def mismatching_database(source: Path, target: Path, change) -> str:
     return name
 
 
-def test_shifted_keypoints_are_refused(scene_model, official_weights, tmp_path):
+def test_shifted_keypoints_are_refused(scene_model, default_weights, tmp_path):
     def shift(kps: np.ndarray) -> np.ndarray:
         kps[:, 0] += 0.01
         return kps
@@ -175,7 +175,7 @@ def test_shifted_keypoints_are_refused(scene_model, official_weights, tmp_path):
     before = database.read_bytes()
     with pytest.raises(XRefineError) as err:
         refine_model(database, scene_model["images"], scene_model["model"], tmp_path / "out",
-                     weights=official_weights["small_aos"], quiet=True)
+                     weights=default_weights, quiet=True)
     message = str(err.value)
     assert message.startswith(f"{scene_model['model']}: image {name}: 2D point 0 is 0.01 px") and "\n" not in message
     assert "not made from this database" in message
@@ -183,7 +183,7 @@ def test_shifted_keypoints_are_refused(scene_model, official_weights, tmp_path):
     assert not database.with_name("other.db.bak").exists()
 
 
-def test_model_of_other_images_is_refused(scene_model, official_weights, tmp_path):
+def test_model_of_other_images_is_refused(scene_model, default_weights, tmp_path):
     rec = pycolmap.Reconstruction(scene_model["model"])
     first = min(i for i in rec.reg_image_ids() if rec.images[i].num_points3D)
     rec.images[first].name = "elsewhere.jpg"
@@ -192,13 +192,13 @@ def test_model_of_other_images_is_refused(scene_model, official_weights, tmp_pat
     rec.write(model)
     with pytest.raises(XRefineError, match=f"^{model}: image elsewhere.jpg of the model is not in the database$"):
         refine_model(scene_model["database"], scene_model["images"], model, tmp_path / "out",
-                     output=tmp_path / "out.db", weights=official_weights["small_aos"], quiet=True)
+                     output=tmp_path / "out.db", weights=default_weights, quiet=True)
     assert not (tmp_path / "out.db").exists()
 
 
-def test_cli_free_poses_and_refusals(scene_model, official_weights, tmp_path, capsys):
+def test_cli_free_poses_and_refusals(scene_model, default_weights, tmp_path, capsys):
     common = ["refine", "--database", str(scene_model["database"]), "--image-path", str(scene_model["images"]),
-              "--output", str(tmp_path / "out.db"), "--weights", str(official_weights["small_aos"]), "--quiet"]
+              "--output", str(tmp_path / "out.db"), "--weights", str(default_weights), "--quiet"]
     for strategy in MODEL_STRATEGIES:
         assert cli_main(common + ["--reference", strategy]) == 2
         assert f"--reference {strategy}: needs a reconstruction (--tracks-from)" in capsys.readouterr().err

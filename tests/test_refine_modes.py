@@ -45,7 +45,7 @@ def clean_sift_scene(make_planar_scene):
     return make_planar_scene("sift", noise=0.0, seed=5)
 
 
-def test_modes_on_accurate_subpixel_keypoints(clean_sift_scene, small_aos, tmp_path, read_db):
+def test_modes_on_accurate_subpixel_keypoints(clean_sift_scene, default_model, tmp_path, read_db):
     """The published recipe makes accurate sub-pixel keypoints worse (it aligns members to the reference's
     pixel centre); resample and offset keep the median at least as good as before."""
     tracks = scene_tracks(clean_sift_scene, tmp_path)
@@ -54,25 +54,30 @@ def test_modes_on_accurate_subpixel_keypoints(clean_sift_scene, small_aos, tmp_p
     for mode in REFERENCE_MODES:
         out = tmp_path / f"{mode}.db"
         refine_database(clean_sift_scene.database, clean_sift_scene.image_dir, out,
-                        RefineOptions(reference_mode=mode, quiet=True), small_aos)
+                        RefineOptions(reference_mode=mode, quiet=True), default_model)
         medians[mode] = np.median(track_errors(clean_sift_scene, tracks, read_db(out).keypoints))
-    # Measured (official small second-only): before 0.08, official 0.40, resample 0.20, offset 0.21, snap 0.21.
-    # The network's own floor (~0.2 px here) is above these very accurate keypoints, so no mode improves them.
+    # Measured (shipped small second-only): before 0.08, official 0.37, resample 0.15, offset 0.17, snap 0.17
+    # (the official network: 0.40, 0.20, 0.21, 0.21). The network's own floor (~0.15 px here) is above these
+    # very accurate keypoints, so no mode improves them.
     assert before < 0.25
     assert medians["official"] > before + 0.1
     for mode in ("resample", "offset", "snap"):
         assert medians[mode] < medians["official"] - 0.1, mode
 
 
-def test_resample_beats_official_on_pixel_quantised_keypoints(grid_scene, small_aos, tmp_path, read_db):
-    tracks = scene_tracks(grid_scene, tmp_path)
-    errors = {}
+def test_resample_equals_official_on_pixel_quantised_keypoints(grid_scene, default_model, tmp_path, read_db):
+    """References on pixel centres: the resampled reference patch is the integer one, so both modes place
+    every member alike, up to the float16 rounding of resampled patches (measured <= 0.005 px, both networks).
+    (This test used to assert that resample's median error is lower: true by 0.0004 px of that rounding.)"""
+    refined = {}
     for mode in ("official", "resample"):
         out = tmp_path / f"{mode}.db"
-        refine_database(grid_scene.database, grid_scene.image_dir, out,
-                        RefineOptions(reference_mode=mode, quiet=True), small_aos)
-        errors[mode] = np.median(track_errors(grid_scene, tracks, read_db(out).keypoints))
-    assert errors["resample"] < errors["official"]
+        report = refine_database(grid_scene.database, grid_scene.image_dir, out,
+                                 RefineOptions(reference_mode=mode, quiet=True), default_model)
+        refined[mode] = read_db(out).keypoints
+    assert report.keypoints_refined > 400
+    official, resample = refined["official"], refined["resample"]
+    assert max(np.abs(resample[i] - official[i]).max() for i in official) < 0.02
 
 
 @pytest.fixture(scope="module")
@@ -95,14 +100,16 @@ def identical_pair(tmp_path_factory, sift_scene):
 
 
 @pytest.mark.parametrize("mode", list(REFERENCE_MODES))
-def test_identical_images_keep_every_keypoint(identical_pair, small_aos, tmp_path, read_db, mode):
+def test_identical_images_keep_every_keypoint(identical_pair, default_model, tmp_path, read_db, mode):
     """Refining an image against itself: resample/offset leave keypoints where they are; snap moves references
     to pixel centres (<= 0.5 px per axis) and the members with them; the published recipe instead moves
-    members to pixel centres. The official network's answer to two identical patches is not exactly zero:
-    measured median 0.08 px per axis, so that is the floor these checks allow for (not 0.02 px)."""
+    members to pixel centres. The network's answer to two identical patches is not exactly zero: measured
+    median 0.07-0.09 px per axis (the official network: 0.08-0.10), so that is the floor these checks allow
+    for (not 0.02 px)."""
     root, xy = identical_pair
     out = tmp_path / "out.db"
-    refine_database(root / "db.db", root / "images", out, RefineOptions(reference_mode=mode, quiet=True), small_aos)
+    refine_database(root / "db.db", root / "images", out,
+                    RefineOptions(reference_mode=mode, quiet=True), default_model)
     new = read_db(out).keypoints
     ref, member = new[1][:, :2].astype(np.float64), new[2][:, :2].astype(np.float64)  # degree tie: image 1
     centres = np.floor(xy.astype(np.float64)) + 0.5
@@ -118,14 +125,14 @@ def test_identical_images_keep_every_keypoint(identical_pair, small_aos, tmp_pat
         assert np.median(np.abs(member - xy)) < floor < np.median(np.abs(member - centres))
 
 
-def test_confidence_gating_keeps_exactly_the_unsure_members(sift_scene, small_aos, tmp_path, read_db):
+def test_confidence_gating_keeps_exactly_the_unsure_members(sift_scene, default_model, tmp_path, read_db):
     tracks = scene_tracks(sift_scene, tmp_path)
     free = refine_database(sift_scene.database, sift_scene.image_dir, tmp_path / "free.db",
-                           RefineOptions(quiet=True), small_aos)
+                           RefineOptions(quiet=True), default_model)
     counts, edges = np.array(free.confidence_histogram["counts"]), np.array(free.confidence_histogram["edges"])
     threshold = float(edges[np.searchsorted(np.cumsum(counts), counts.sum() / 2) + 1])  # half or more below
     gated = refine_database(sift_scene.database, sift_scene.image_dir, tmp_path / "gated.db",
-                            RefineOptions(min_confidence=threshold, quiet=True), small_aos)
+                            RefineOptions(min_confidence=threshold, quiet=True), default_model)
     old, moved, kept = sift_scene.keypoints, read_db(tmp_path / "free.db").keypoints, read_db(tmp_path / "gated.db").keypoints
     members = np.flatnonzero(~tracks.is_reference)
     unchanged = np.array([np.array_equal(kept[tracks.image_id[n]][tracks.keypoint[n]],
@@ -137,18 +144,18 @@ def test_confidence_gating_keeps_exactly_the_unsure_members(sift_scene, small_ao
     assert gated.keypoints_refined == free.keypoints_refined - gated.keypoints_gated
 
 
-def test_max_shift_bounds_every_move(sift_scene, small_aos, tmp_path, read_db):
+def test_max_shift_bounds_every_move(sift_scene, default_model, tmp_path, read_db):
     report = refine_database(sift_scene.database, sift_scene.image_dir, tmp_path / "bounded.db",
-                             RefineOptions(max_shift=0.5, quiet=True), small_aos)
+                             RefineOptions(max_shift=0.5, quiet=True), default_model)
     assert report.keypoints_gated > 0 and report.shift_px_max <= 0.5 + 1e-5
 
 
-def test_gates_count_over_all_passes(sift_scene, small_aos, tmp_path, read_db):
+def test_gates_count_over_all_passes(sift_scene, default_model, tmp_path, read_db):
     """With two passes a member kept in place by a gate in one pass may have moved in the other: gated are
     the members kept in every pass, exactly those still where the database had them."""
     tracks = scene_tracks(sift_scene, tmp_path)
     report = refine_database(sift_scene.database, sift_scene.image_dir, tmp_path / "twice.db",
-                             RefineOptions(passes=2, max_shift=0.3, quiet=True), small_aos)
+                             RefineOptions(passes=2, max_shift=0.3, quiet=True), default_model)
     old, new = sift_scene.keypoints, read_db(tmp_path / "twice.db").keypoints
     members = np.flatnonzero(~tracks.is_reference)
     unchanged = np.array([np.array_equal(new[tracks.image_id[n]][tracks.keypoint[n]],
@@ -158,15 +165,15 @@ def test_gates_count_over_all_passes(sift_scene, small_aos, tmp_path, read_db):
     assert report.keypoints_refined == (~unchanged).sum()
 
 
-def test_two_passes_equal_refining_the_refined_database_again(grid_scene, small_aos, tmp_path, read_db):
+def test_two_passes_equal_refining_the_refined_database_again(grid_scene, default_model, tmp_path, read_db):
     """``passes=2`` is the engine run twice: the same tracks, member patches re-cut at the refined positions."""
     once = tmp_path / "once.db"
-    refine_database(grid_scene.database, grid_scene.image_dir, once, RefineOptions(quiet=True), small_aos)
+    refine_database(grid_scene.database, grid_scene.image_dir, once, RefineOptions(quiet=True), default_model)
     again = tmp_path / "again.db"
-    refine_database(once, grid_scene.image_dir, again, RefineOptions(quiet=True), small_aos)
+    refine_database(once, grid_scene.image_dir, again, RefineOptions(quiet=True, refine_again=True), default_model)
     twice = tmp_path / "twice.db"
     report = refine_database(grid_scene.database, grid_scene.image_dir, twice,
-                             RefineOptions(passes=2, quiet=True), small_aos)
+                             RefineOptions(passes=2, quiet=True), default_model)
     a, b = read_db(again).keypoints, read_db(twice).keypoints
     assert all(np.array_equal(a[i], b[i]) for i in a)
     old = grid_scene.keypoints

@@ -28,11 +28,11 @@ def leftovers(folder: Path) -> list[str]:
     return sorted(p.name for p in folder.iterdir() if "xrefine-tmp" in p.name)
 
 
-def test_in_place_keeps_a_backup_and_the_permissions(grid_db, small_aos, read_db):
+def test_in_place_keeps_a_backup_and_the_permissions(grid_db, default_model, read_db):
     db = grid_db.database
     os.chmod(db, 0o640)
     original = db.read_bytes()
-    report = refine_database(db, grid_db.image_dir, options=RefineOptions(quiet=True), model=small_aos)
+    report = refine_database(db, grid_db.image_dir, options=RefineOptions(quiet=True), model=default_model)
     backup = Path(f"{db}.bak")
     assert report.backup == str(backup) and backup.read_bytes() == original
     assert not same_keypoints(read_db(db).keypoints, read_db(backup).keypoints)
@@ -42,25 +42,26 @@ def test_in_place_keeps_a_backup_and_the_permissions(grid_db, small_aos, read_db
         assert conn.execute("PRAGMA integrity_check").fetchone() == ("ok",)
 
 
-def test_no_backup(grid_db, official_weights):
+def test_no_backup(grid_db, default_weights):
     report = refine_database(grid_db.database, grid_db.image_dir, backup=False, quiet=True,
-                             weights=official_weights["small_aos"], batch_size=100)
+                             weights=default_weights, batch_size=100)
     assert report.keypoints_refined > 0 and report.backup is None
     assert files(grid_db.database.parent) == ["database.db"]
 
 
-def test_output_leaves_the_input_untouched(grid_db, small_aos, tmp_path, read_db):
+def test_output_leaves_the_input_untouched(grid_db, default_model, tmp_path, read_db):
     db = grid_db.database
     before = (db.read_bytes(), db.stat().st_mtime_ns)
     out = tmp_path / "refined.db"
-    refine_database(db, grid_db.image_dir, out, RefineOptions(quiet=True), small_aos)
+    refine_database(db, grid_db.image_dir, out, RefineOptions(quiet=True), default_model)
     assert (db.read_bytes(), db.stat().st_mtime_ns) == before
     assert not Path(f"{db}.bak").exists() and leftovers(tmp_path) == [] and leftovers(db.parent) == []
     assert not same_keypoints(read_db(out).keypoints, grid_db.keypoints)
     with pytest.raises(XRefineError, match="--output is the input database"):
-        refine_database(db, grid_db.image_dir, db, RefineOptions(quiet=True), small_aos)
+        refine_database(db, grid_db.image_dir, db, RefineOptions(quiet=True), default_model)
     with pytest.raises(XRefineError, match="does not exist"):
-        refine_database(db, grid_db.image_dir, tmp_path / "no" / "out.db", RefineOptions(quiet=True), small_aos)
+        refine_database(db, grid_db.image_dir, tmp_path / "no" / "out.db", RefineOptions(quiet=True),
+                        default_model)
 
 
 def test_dry_run_writes_nothing(grid_db, capsys):
@@ -80,7 +81,7 @@ def files(folder: Path) -> list[str]:
         p.name.endswith("-wal") and p.stat().st_size == 0)))
 
 
-def test_an_open_reader_blocks_the_replacement_but_keeps_the_result(grid_db, small_aos, read_db):
+def test_an_open_reader_blocks_the_replacement_but_keeps_the_result(grid_db, default_model, read_db):
     """Another process with the database open would later apply its WAL to the replaced file."""
     db = grid_db.database
     original = db.read_bytes()
@@ -90,7 +91,7 @@ def test_an_open_reader_blocks_the_replacement_but_keeps_the_result(grid_db, sma
     try:
         assert reader.stdout.readline().strip() == "open"
         with pytest.raises(XRefineError, match="another process has the database open") as error:
-            refine_database(db, grid_db.image_dir, options=RefineOptions(quiet=True), model=small_aos)
+            refine_database(db, grid_db.image_dir, options=RefineOptions(quiet=True), model=default_model)
     finally:
         reader.kill()
         reader.wait()
@@ -100,13 +101,13 @@ def test_an_open_reader_blocks_the_replacement_but_keeps_the_result(grid_db, sma
 
 
 @pytest.mark.slow
-def test_a_killed_run_leaves_the_old_or_the_new_database(grid_scene, official_weights, tmp_path, read_db):
+def test_a_killed_run_leaves_the_old_or_the_new_database(grid_scene, default_weights, tmp_path, read_db):
     """SIGKILL at random moments of a run and right after the log says writing started: the database always
     opens and holds either the original or the completely refined keypoints (those of an uninterrupted run)."""
     def start(k: int):
         run = grid_scene.copy_to(tmp_path / f"run{k}")
         command = [sys.executable, "-m", "xrefine_sfm", "refine", "--database", str(run.database),
-                   "--image-path", str(run.image_dir), "--weights", str(official_weights["small_aos"])]
+                   "--image-path", str(run.image_dir), "--weights", str(default_weights)]
         return run, subprocess.Popen(command, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
 
     began = time.perf_counter()
@@ -138,10 +139,11 @@ def test_a_killed_run_leaves_the_old_or_the_new_database(grid_scene, official_we
     assert "old" in states, states  # the kills did interrupt runs
 
 
-def test_a_database_without_matches_is_copied_unchanged(grid_scene, small_aos, tmp_path, read_db):
+def test_a_database_without_matches_is_copied_unchanged(grid_scene, default_model, tmp_path, read_db):
     camera = pycolmap.Camera.create_from_model_id(1, pycolmap.CameraModelId.PINHOLE, 500.0, 400, 300)
     db = tmp_path / "unmatched.db"
     create_database(db, [camera], [(i, n, 1) for i, n in grid_scene.names.items()], grid_scene.keypoints)
-    report = refine_database(db, grid_scene.image_dir, tmp_path / "out.db", RefineOptions(quiet=True), small_aos)
+    report = refine_database(db, grid_scene.image_dir, tmp_path / "out.db", RefineOptions(quiet=True),
+                             default_model)
     assert report.num_tracks == 0 and report.keypoints_refined == 0 and report.shift_px_median is None
     assert same_keypoints(read_db(tmp_path / "out.db").keypoints, grid_scene.keypoints)
