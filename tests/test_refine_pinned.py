@@ -1,0 +1,59 @@
+"""A pin for refactors: ``refine`` with the shipped default network turns the grid scene (tests/conftest.py)
+into the very same float32 keypoints, bit for bit.
+
+Pinned with one CPU thread, fp32 and the whole scene in one forward pass. Two threads or small batches change
+the last bit of some keypoints (measured: at most 1.5e-5 px with ``--threads 2``, 3e-5 px with
+``--batch-size 7``): float rounding, not a change of behaviour, but a different hash. Three runs with one
+thread gave the same hash. Another CPU family (other SIMD kernels) or torch version may round differently
+too; the coordinate sums below, which hold to 0.01 px, tell such rounding from a real change before
+anyone re-pins.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+# What the refinement reads: if one of these fails, the scene or the weights changed, not the refinement.
+SCENE_KEYPOINTS_SHA256 = "43df5126aef48a716c782ac343bdc72ca557f1ba856bc5fc2f6936a84f242433"
+SCENE_PIXELS_SHA256 = "959f33e739be96be5b857ac6d3575ae9d5f8b9445116123dc39e5f3cbdb4dc70"
+WEIGHTS_SHA256 = "96ca58203a7363f8be2807d608bfc46052e22c888986b32a5d32a3ffba1a3a11"  # xrefine_small_second.pt
+# What it writes.
+REFINED_SHA256 = "18ea5e9655d7f30384679cd931f5326ea06ff32604ee8550599cb5ee7167a9ef"
+REFINED_XY_SUMS = (185016.8665, 140869.1529)
+
+
+def keypoints_sha256(keypoints: dict[int, np.ndarray]) -> str:
+    """sha256 of every image's keypoint array (all columns), in image-id order, as float32 C-order bytes."""
+    digest = hashlib.sha256()
+    for image_id in sorted(keypoints):
+        digest.update(np.ascontiguousarray(keypoints[image_id], np.float32).tobytes())
+    return digest.hexdigest()
+
+
+def pixels_sha256(scene) -> str:
+    """sha256 of the decoded images, in image-id order (PNG bytes could differ for the same pixels)."""
+    digest = hashlib.sha256()
+    for image_id in sorted(scene.names):
+        digest.update(cv2.imread(str(scene.image_dir / scene.names[image_id]), cv2.IMREAD_UNCHANGED).tobytes())
+    return digest.hexdigest()
+
+
+def test_refined_keypoints_match_the_pinned_hash(grid_scene, default_weights: Path, read_db, tmp_path):
+    assert keypoints_sha256(read_db(grid_scene.database).keypoints) == SCENE_KEYPOINTS_SHA256, "scene changed"
+    assert pixels_sha256(grid_scene) == SCENE_PIXELS_SHA256, "scene images changed"
+    assert hashlib.sha256(default_weights.read_bytes()).hexdigest() == WEIGHTS_SHA256, "shipped weights changed"
+    out = tmp_path / "refined.db"
+    subprocess.run([sys.executable, "-m", "xrefine_sfm", "refine", "--database", str(grid_scene.database),
+                    "--image-path", str(grid_scene.image_dir), "--output", str(out), "--threads", "1",
+                    "--precision", "fp32", "--batch-size", "4096", "--quiet"],
+                   check=True, capture_output=True)
+    refined = read_db(out).keypoints
+    sums = np.concatenate([refined[i] for i in sorted(refined)]).astype(np.float64).sum(axis=0)
+    np.testing.assert_allclose(sums, REFINED_XY_SUMS, rtol=0, atol=0.01)  # fails on behaviour, not rounding
+    assert keypoints_sha256(refined) == REFINED_SHA256
