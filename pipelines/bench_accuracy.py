@@ -171,7 +171,7 @@ def main(weights: Path, output: Path, num_images: int, width: int, presets: tupl
                 for p in range(passes):
                     out = output / f"{preset}_{start}_{mode}_{max_edge}_{precision}_pass{p + 1}.db"
                     out.unlink(missing_ok=True)
-                    options = RefineOptions(reference_mode=mode, max_edge=max_edge, quiet=True,
+                    options = RefineOptions(reference_mode=mode, max_edge=max_edge, quiet=True, refine_again=p > 0,
                                             inference=InferenceOptions(precision=precision))
                     refine_database(source, scene_dir / "images", out, options, model)
                     source = out

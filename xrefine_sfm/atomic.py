@@ -1,67 +1,91 @@
 """Changing a database file so that a process killed at any moment leaves the old file or the complete new one.
 
 All work happens on a private copy in the target's folder (same filesystem, so ``os.replace`` is atomic):
-1. check the user's database and lock it: in place, the SQLite write lock (no other process can commit a
-   change that the replacement would lose); with ``--output``, only a read-only snapshot;
-2. copy it with SQLite's backup API into ``.NAME.XXXX.xrefine-tmp`` next to the target;
-3. the caller reads and writes that copy (through pycolmap, which modifies whatever it opens);
-4. ``commit``: flush the copy to disk, hard-link the original to ``NAME.bak`` (unless no backup is wanted),
-   then ``os.replace`` the copy onto the target.
-On any error before ``commit`` the copy is deleted and the user's file was never written. A killed process
-can leave a stale ``.xrefine-tmp`` file behind; it is never read again and may be deleted.
+1. before any work, refuse targets that cannot be written or must not be (``DatabaseUpdate()``: an existing
+   ``--output`` without ``overwrite``, a folder, SQLite's side-file names, the input itself, a read-only file);
+2. check the user's database and lock it: in place, the SQLite write lock (no other process can commit a
+   change that the replacement would lose); with ``--output``, only a read-only snapshot; remove working
+   copies that runs which ended (killed) left in the target's folder;
+3. copy it with SQLite's backup API into ``.NAME.PID.XXXX.xrefine-tmp`` next to the target;
+4. the caller reads and writes that copy (through pycolmap, which modifies whatever it opens);
+5. ``commit``: record the run in the copy, give it the input's journal mode, flush it to disk, check that
+   nobody else has the database open or replaced it meanwhile, hard-link the original to ``NAME.bak`` (or
+   ``NAME.bak.1``, ... : an existing backup is never replaced), then ``os.replace`` the copy onto the file
+   (the file a symlink points to, so the link stays a link).
+On any error before ``commit`` the copy is deleted and the user's file was never written.
 """
 
 from __future__ import annotations
 
+import glob
+import itertools
 import os
+import re
 import shutil
+import sqlite3
 import tempfile
 from pathlib import Path
 
 from . import XRefineError, logger
-from .database import open_checked, snapshot
+from .database import finish_copy, is_wal, open_checked, read_runs, snapshot
 
 TMP_SUFFIX = ".xrefine-tmp"
 BACKUP_SUFFIX = ".bak"
+SIDE_SUFFIXES = ("-wal", "-shm", "-journal")  # SQLite's files beside a database, deleted or replayed on open
+# The end of a working copy's name after ".NAME": the process that made it, mkstemp's letters (no dots).
+_WORK_NAME = re.compile(r"\.(\d+)\.[a-z0-9_]+" + re.escape(TMP_SUFFIX) + r"(-wal|-shm|-journal)?$")
 
 
 class DatabaseUpdate:
-    """``with DatabaseUpdate(db, output) as update:`` work on ``update.work_path``, then ``update.commit()``.
+    """``update = DatabaseUpdate(db, output)`` refuses impossible targets at once (before the caller's heavy
+    work); ``with update:`` work on ``update.work_path``, then ``update.commit(run)``.
 
     ``scratch`` (a dry run): the copy goes to the system's temporary folder and cannot be committed.
+    ``overwrite``: an existing ``output`` may be replaced. ``update.runs`` are the refinements recorded in the
+    database (read under the lock, before the copy).
     """
 
-    def __init__(self, database: Path, output: Path | None = None, backup: bool = True, scratch: bool = False):
+    def __init__(self, database: Path, output: Path | None = None, backup: bool = True, scratch: bool = False,
+                 overwrite: bool = False):
         self.database = Path(database)
         self.output = Path(output) if output is not None else None
-        self.target = self.output or self.database
         self.backup = backup and self.output is None
         self.scratch = scratch
+        self.in_place = self.output is None and not scratch
         self.work_path: Path | None = None
         self.backup_path: Path | None = None
-        self._lock = None
+        self.kept_path: Path | None = None  # where the refined copy stayed when the database could not be replaced
+        self.runs: list[dict] = []
+        self._lock: sqlite3.Connection | None = None
+        self._wal = False
+        self._identity: tuple[int, int] | None = None
         self._done = False
+        self.overwrite = overwrite
+        if self.output is not None:
+            check_output(self.output, self.database, overwrite)
+        elif self.in_place and self.database.is_file():
+            check_in_place(self.database)
+
+    @property
+    def target(self) -> Path:
+        """The file that ``commit`` replaces: ``output``, or the database itself (not a symlink to it)."""
+        return self.output if self.output is not None else Path(os.path.realpath(self.database))
 
     def __enter__(self) -> "DatabaseUpdate":
-        if self.output is not None:
-            if self.output.exists() and self.database.exists() and os.path.samefile(self.output, self.database):
-                raise XRefineError(f"{self.output}: --output is the input database; leave --output out to refine "
-                                   "it in place (a backup is kept)")
-            if not self.output.parent.is_dir():
-                raise XRefineError(f"{self.output}: the output folder {self.output.parent} does not exist")
-        in_place = self.output is None and not self.scratch
-        connection = open_checked(self.database, writable=in_place)
+        if not self.scratch:
+            remove_stale_copies(self.target)
+        before = _identity(self.database)
+        connection = open_checked(self.database, writable=self.in_place)
         try:
-            folder = None if self.scratch else self.target.parent
-            try:
-                fd, name = tempfile.mkstemp(prefix=f".{self.target.name}.", suffix=TMP_SUFFIX, dir=folder)
-            except OSError as err:
-                raise XRefineError(f"{self.target}: cannot create a working copy in {folder or 'the temp folder'} "
-                                   f"({err.strerror}); pass --output to write elsewhere") from None
-            os.close(fd)
-            self.work_path = Path(name)
-            _set_mode(self.work_path, self.database if in_place else None)
-            if in_place:
+            self.runs = read_runs(connection)
+            self._wal = is_wal(self.database)
+            self._identity = _identity(self.database)
+            if self._identity != before:
+                raise XRefineError(f"{self.database}: was replaced while being opened (by another refinement "
+                                   "finishing?); run again")
+            self.work_path = _new_work_path(None if self.scratch else self.target.parent, self.target.name)
+            _set_new_file_mode(self.work_path)
+            if self.in_place:
                 # Keep the write lock; copy through a second (reading) connection of the same library:
                 # SQLite's backup cannot read from a connection that holds a write transaction.
                 self._lock = connection
@@ -80,28 +104,64 @@ class DatabaseUpdate:
             raise
         return self
 
-    def commit(self) -> None:
-        """Make the refined copy the target (atomically), keeping ``NAME.bak`` of an in-place original."""
+    def commit(self, run: dict) -> None:
+        """Record ``run`` in the copy and make it the target (atomically), keeping a backup of an in-place
+        original. Refuses (keeping the refined copy) when another process has the database open."""
         if self.scratch or self.work_path is None:
             raise RuntimeError("a scratch update cannot be committed")
+        finish_copy(self.work_path, run, wal=self._wal)
         for suffix in ("-wal", "-journal"):
             if Path(f"{self.work_path}{suffix}").exists():  # the copy's writer did not close cleanly
                 raise RuntimeError(f"{self.work_path}{suffix} is left over; refusing to commit")
         _fsync(self.work_path)
         if self.output is None:
-            self._release()  # lets SQLite fold any WAL of the original back in before we replace it
-            if _in_use(self.database):
-                self._done = True  # keep the copy: the user's work is not lost
-                raise XRefineError(f"{self.database}: another process has the database open, so it is not "
-                                   f"replaced; the refined database is at {self.work_path}")
-            if self.backup:
-                self.backup_path = Path(f"{self.database}{BACKUP_SUFFIX}")
-                if self.backup_path.exists():
-                    logger.info("replacing the older backup %s", self.backup_path)
-                _link_or_copy(self.database, self.backup_path)
-        os.replace(self.work_path, self.target)
+            self._replace_database()
+        else:
+            _place(self.work_path, self.output, replace=self.overwrite)
         _fsync(self.target.parent)
         self._done = True
+
+    def _replace_database(self) -> None:
+        """Replace the user's database with the copy, unless another process has it open or replaced it."""
+        target = self.target
+        self._check_not_replaced()
+        if self._wal:
+            self._release()  # lets SQLite fold the WAL back in; a WAL left behind is another process's
+            busy = _has_side_files(self.database)
+        else:
+            busy = not self._lock_exclusively()  # a rollback-journal reader holds a shared lock
+        if busy:
+            self._keep("another process has the database open, so it is not replaced")
+        self._check_not_replaced()  # (again: in WAL mode our lock is gone now)
+        if self.backup:
+            self.backup_path = _backup(target)
+        shutil.copymode(target, self.work_path)
+        os.replace(self.work_path, target)
+        self._release()
+
+    def _check_not_replaced(self) -> None:
+        """Under our lock nobody changes the file, but another run finishing can rename a new one onto it."""
+        if _identity(self.database) != self._identity:
+            self._keep("was replaced by another process during this run (another refinement?), so it is not "
+                       "replaced again")
+
+    def _lock_exclusively(self) -> bool:
+        """Trade the write lock for an exclusive one (no reader either); False when a reader holds the file."""
+        version = self._lock.execute("PRAGMA data_version").fetchone()[0]
+        self._lock.rollback()
+        try:
+            self._lock.execute("BEGIN EXCLUSIVE")
+        except sqlite3.OperationalError:
+            self._release()
+            return False
+        return self._lock.execute("PRAGMA data_version").fetchone()[0] == version
+
+    def _keep(self, why: str) -> None:
+        """Stop the commit, keeping the refined copy under a visible name (stale copies are deleted)."""
+        self._release()
+        self.kept_path = _place(self.work_path, Path(f"{self.target}.refined"), replace=False, number=True)
+        self._done = True
+        raise XRefineError(f"{self.database}: {why}; the refined database is at {self.kept_path}")
 
     def __exit__(self, *exc) -> None:
         self._release()
@@ -117,37 +177,145 @@ class DatabaseUpdate:
     def _remove_work(self) -> None:
         if self.work_path is None:
             return
-        for suffix in ("", "-wal", "-shm", "-journal"):
+        for suffix in ("", *SIDE_SUFFIXES):
             Path(f"{self.work_path}{suffix}").unlink(missing_ok=True)
 
 
-def _in_use(path: Path) -> bool:
+def check_output(output: Path, database: Path, overwrite: bool) -> None:
+    """Refuse an ``--output`` that would lose data or that SQLite would delete, before any work."""
+    if output.name.endswith(SIDE_SUFFIXES):
+        raise XRefineError(f"{output}: SQLite treats names ending in {', '.join(SIDE_SUFFIXES)} as a database's "
+                           "side file (and deletes or replays it); choose another name for the output")
+    if output.is_dir():
+        raise XRefineError(f"{output}: is a folder; --output names the refined database file "
+                           f"(e.g. {output / database.name})")
+    if output.exists() and database.exists() and os.path.samefile(output, database):
+        raise XRefineError(f"{output}: --output is the input database; leave --output out to refine it in place "
+                           "(a backup is kept)")
+    if (output.exists() or output.is_symlink()) and not overwrite:
+        raise XRefineError(f"{output}: already exists; pass --overwrite to replace it, or choose another name")
+    if not output.parent.is_dir():
+        raise XRefineError(f"{output}: the output folder {output.parent} does not exist")
+    _check_writable_folder(output.parent, output)
+
+
+def check_in_place(database: Path) -> None:
+    """Refuse to refine a database in place that cannot be replaced: a read-only file or folder."""
+    real = Path(os.path.realpath(database))
+    if not os.access(real, os.W_OK):
+        raise XRefineError(f"{database}: the database file is read-only; pass --output to write a refined copy "
+                           "elsewhere (or make it writable)")
+    _check_writable_folder(real.parent, database)
+
+
+def _check_writable_folder(folder: Path, label: Path) -> None:
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise XRefineError(f"{label}: cannot write in the folder {folder} (no permission); pass --output to write "
+                           "elsewhere")
+
+
+def remove_stale_copies(target: Path) -> None:
+    """Delete the working copies of ``target`` that processes which have ended left behind (a killed run);
+    those of a running process stay, and so do those of older versions (no process id in the name)."""
+    prefix = f".{target.name}"
+    for path in sorted(target.parent.glob(f"{glob.escape(prefix)}.*{TMP_SUFFIX}*")):
+        match = _WORK_NAME.search(path.name, len(prefix))
+        if match is None:
+            logger.warning("%s: a working copy left by an older version; delete it unless a refinement of %s is "
+                           "running", path, target)
+        elif not _process_alive(int(match.group(1))):
+            path.unlink(missing_ok=True)
+            logger.warning("removed %s, left by a run that ended (process %s)", path, match.group(1))
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def _identity(path: Path) -> tuple[int, int] | None:
+    """Which file ``path`` is now (following symlinks): a replaced file has another identity."""
+    try:
+        info = os.stat(path)
+    except FileNotFoundError:
+        return None
+    return info.st_dev, info.st_ino
+
+
+def _new_work_path(folder: Path | None, name: str) -> Path:
+    """An empty new ``.NAME.PID.XXXX.xrefine-tmp`` (the process id tells a stale copy from a live one)."""
+    try:
+        fd, path = tempfile.mkstemp(prefix=f".{name}.{os.getpid()}.", suffix=TMP_SUFFIX, dir=folder)
+    except OSError as err:
+        raise XRefineError(f"{folder / name if folder else name}: cannot create a working copy in "
+                           f"{folder or 'the temp folder'} ({err.strerror}); pass --output to write "
+                           "elsewhere") from None
+    os.close(fd)
+    return Path(path)
+
+
+def _set_new_file_mode(path: Path) -> None:
+    """The permissions of a new file (mkstemp makes 0600); in place, ``commit`` copies the original's."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)
+
+
+def _backup(source: Path) -> Path:
+    """A new hard link (or, without hard links, a copy) of ``source`` at ``NAME.bak`` or the first free
+    ``NAME.bak.N``: a backup made by an earlier run, maybe of the only unrefined original, is never replaced."""
+    try:
+        return _place(source, Path(f"{source}{BACKUP_SUFFIX}"), replace=False, number=True, keep_source=True)
+    except OSError:  # file systems without hard links
+        staging = _new_work_path(source.parent, f"{source.name}{BACKUP_SUFFIX}")
+        shutil.copy2(source, staging)
+        _fsync(staging)
+        return _place(staging, Path(f"{source}{BACKUP_SUFFIX}"), replace=False, number=True)
+
+
+def _place(source: Path, destination: Path, replace: bool, number: bool = False, keep_source: bool = False
+           ) -> Path:
+    """Give ``source`` the name ``destination`` atomically; without ``replace`` never over an existing file
+    (``number``: then the first free ``destination.1``, ``.2``...). ``keep_source``: add the name (a hard link)."""
+    if replace:
+        os.replace(source, destination)
+        return destination
+    for n in itertools.count():
+        candidate = Path(f"{destination}.{n}") if n else destination
+        if _claim(source, candidate, keep_source):
+            return candidate
+        if not number:
+            raise XRefineError(f"{candidate}: appeared during this run; pass --overwrite to replace it")
+    raise AssertionError("unreachable")
+
+
+def _claim(source: Path, name: Path, keep_source: bool) -> bool:
+    """Give ``source`` the new name ``name``; False when the name is taken (even by another process just now)."""
+    try:
+        os.link(source, name)
+    except FileExistsError:
+        return False
+    except OSError:  # no hard links here
+        if keep_source:
+            raise
+        if name.exists() or name.is_symlink():
+            return False
+        os.replace(source, name)  # (a small race that only file systems without hard links have)
+        return True
+    if not keep_source:
+        source.unlink()
+    return True
+
+
+def _has_side_files(path: Path) -> bool:
     """Once our last connection is closed, SQLite removes the WAL; if one is left (or a rollback journal),
     another process has the file open, and its WAL would later be applied to the file that replaced it."""
     return any(Path(f"{path}{suffix}").exists() for suffix in ("-wal", "-journal"))
-
-
-def _set_mode(path: Path, like: Path | None) -> None:
-    """The permissions of ``like`` (the database being replaced), or of a new file (mkstemp makes 0600)."""
-    if like is not None:
-        shutil.copymode(like, path)
-    else:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(path, 0o666 & ~umask)
-
-
-def _link_or_copy(source: Path, destination: Path) -> None:
-    """``destination`` becomes the current ``source`` (a hard link when possible: instant, no extra space),
-    swapped in atomically so a crash never leaves a half-written backup."""
-    staging = destination.with_name(f".{destination.name}.{os.getpid()}{TMP_SUFFIX}")
-    staging.unlink(missing_ok=True)
-    try:
-        os.link(source, staging)
-    except OSError:  # file systems without hard links
-        shutil.copy2(source, staging)
-        _fsync(staging)
-    os.replace(staging, destination)
 
 
 def _fsync(path: Path) -> None:

@@ -3,9 +3,10 @@
 Two layers, because ``pycolmap.Database.open`` writes to every file it opens (it bumps the SQLite header and
 creates COLMAP's tables in any SQLite file, and switches it to WAL mode):
 - ``open_checked`` looks at the user's file with Python's ``sqlite3`` only (read-only unless we are going to
-  replace it): is it a COLMAP database, is another process writing to it. ``snapshot`` copies it with
-  SQLite's backup API (consistent even with a WAL file next to it).
-- ``read_database`` / ``write_keypoints`` use pycolmap on that private copy, never on the user's file.
+  replace it): is it a COLMAP database, is another process writing to it, which runs refined it
+  (``read_runs``). ``snapshot`` copies it with SQLite's backup API (consistent even with a WAL file next to it).
+- ``read_database`` / ``write_keypoints`` use pycolmap on that private copy, never on the user's file;
+  ``finish_copy`` then records the run in the copy (the ``xrefine_runs`` table) and restores its journal mode.
 
 Never open the same file through ``sqlite3`` and pycolmap in one process at the same time: they link
 different SQLite libraries whose POSIX locks do not see each other.
@@ -28,6 +29,13 @@ MATCH_SOURCES = {
     "raw": "the raw matches table (before geometric verification)",
 }
 LOCK_TIMEOUT_S = 2.0  # how long to wait for another process's lock before reporting it
+# Each refinement that wrote a database, recorded in it: a refined database is recognised (see refine.py).
+RUNS_TABLE = "xrefine_runs"
+RUNS_SCHEMA = ("run_id INTEGER PRIMARY KEY, time TEXT NOT NULL, version TEXT NOT NULL, options TEXT NOT NULL, "
+               "weights TEXT, weights_sha256 TEXT, images INTEGER, tracks INTEGER, keypoints_total INTEGER, "
+               "keypoints_refined INTEGER NOT NULL")
+# The table whose blobs each match source reads (rows x 2 uint32; keypoints are rows x cols float32).
+MATCH_TABLES = {"verified": "two_view_geometries", "raw": "matches"}
 # Keypoints farther outside their image than this fraction of its long edge mean a wrong camera size or
 # coordinate convention; nearer ones are detector rounding (hloc's SIFT: up to 0.5 px past the border once
 # imported), which refinement leaves unrefined (see refine._outside_keypoints).
@@ -63,32 +71,81 @@ def open_checked(path: Path, writable: bool) -> sqlite3.Connection:
         raise XRefineError(f"{path}: database not found")
     if not path.is_file():
         raise XRefineError(f"{path}: not a file (expected a COLMAP database)")
-    mode = "rw" if writable else "ro"
     try:
-        conn = sqlite3.connect(f"{path.resolve().as_uri()}?mode={mode}", uri=True, timeout=LOCK_TIMEOUT_S,
-                               isolation_level=None)
-    except sqlite3.Error as err:
-        raise XRefineError(f"{path}: cannot open the database: {err}") from None
-    try:
-        conn.execute("BEGIN IMMEDIATE" if writable else "BEGIN")
-        tables = {row[0] for row in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        conn = _connect(path, "rw" if writable else "ro")
     except sqlite3.OperationalError as err:
-        conn.close()
-        if "locked" in str(err) or "busy" in str(err):
-            raise XRefineError(f"{path}: the database is locked by another process that is writing to it; "
-                               "wait for it to finish (or close COLMAP) and retry") from None
-        if "readonly" in str(err):
-            raise XRefineError(f"{path}: the database is read-only; pass --output to write a refined copy") from None
-        raise XRefineError(f"{path}: cannot read the database: {err}") from None
-    except sqlite3.DatabaseError as err:
-        conn.close()
-        raise XRefineError(f"{path}: not a COLMAP database (SQLite: {err})") from None
+        if writable or "readonly" not in str(err) or Path(f"{path}-wal").exists():
+            raise _open_error(path, err) from None
+        # A WAL database in a folder we cannot write: SQLite cannot create its -shm file to read it. Without a
+        # -wal file nobody can be writing to it (a writer needs one), so it can be read as an immutable file.
+        try:
+            conn = _connect(path, "ro&immutable=1")
+        except sqlite3.Error as again:
+            raise _open_error(path, again) from None
+    except sqlite3.Error as err:
+        raise _open_error(path, err) from None
+    tables = {row[0] for row in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
     missing = [t for t in REQUIRED_TABLES if t not in tables]
     if missing:
         conn.close()
         raise XRefineError(f"{path}: not a COLMAP database (no table{'s' if len(missing) > 1 else ''} "
                            f"{', '.join(missing)})")
     return conn
+
+
+def _connect(path: Path, mode: str) -> sqlite3.Connection:
+    """A connection to ``path`` inside a started transaction (the write lock for ``mode=rw``)."""
+    conn = sqlite3.connect(f"{path.resolve().as_uri()}?mode={mode}", uri=True, timeout=LOCK_TIMEOUT_S,
+                           isolation_level=None)
+    try:
+        conn.execute("BEGIN IMMEDIATE" if mode == "rw" else "BEGIN")
+        conn.execute("SELECT count(*) FROM sqlite_master").fetchone()  # takes the read lock now
+    except sqlite3.Error:
+        conn.close()
+        raise
+    return conn
+
+
+def _open_error(path: Path, err: sqlite3.Error) -> XRefineError:
+    if isinstance(err, sqlite3.OperationalError):
+        if "locked" in str(err) or "busy" in str(err):
+            return XRefineError(f"{path}: the database is locked by another process that is writing to it; "
+                                "wait for it to finish (or close COLMAP) and retry")
+        if "readonly" in str(err):
+            return XRefineError(f"{path}: the database is read-only; pass --output to write a refined copy")
+        return XRefineError(f"{path}: cannot read the database: {err}")
+    if isinstance(err, sqlite3.DatabaseError):
+        return XRefineError(f"{path}: not a COLMAP database (SQLite: {err})")
+    return XRefineError(f"{path}: cannot open the database: {err}")
+
+
+def is_wal(path: Path) -> bool:
+    """Whether ``path`` is in WAL mode (the one journal mode stored in the file: header bytes 18-19 are 2)."""
+    with open(path, "rb") as f:
+        return f.read(20)[18:20] == b"\x02\x02"
+
+
+def read_runs(conn: sqlite3.Connection) -> list[dict]:
+    """The refinements recorded in the database behind ``conn`` (oldest first); none for a fresh database."""
+    if conn.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?", (RUNS_TABLE,)).fetchone() is None:
+        return []
+    cursor = conn.execute(f"SELECT * FROM {RUNS_TABLE} ORDER BY run_id")
+    names = [d[0] for d in cursor.description]
+    return [dict(zip(names, row)) for row in cursor]
+
+
+def finish_copy(path: Path, run: dict, wal: bool) -> None:
+    """Record ``run`` (the columns of ``RUNS_SCHEMA``) in the private copy ``path`` and give it the input's
+    journal mode (pycolmap switches every file it opens to WAL). COLMAP ignores tables it does not know."""
+    conn = sqlite3.connect(path, isolation_level=None)
+    try:
+        conn.execute(f"CREATE TABLE IF NOT EXISTS {RUNS_TABLE} ({RUNS_SCHEMA})")
+        columns = ", ".join(run)
+        conn.execute(f"INSERT INTO {RUNS_TABLE} ({columns}) VALUES ({', '.join('?' * len(run))})",
+                     tuple(run.values()))
+        conn.execute(f"PRAGMA journal_mode={'WAL' if wal else 'DELETE'}")
+    finally:
+        conn.close()
 
 
 def snapshot(conn: sqlite3.Connection, target: Path) -> None:
@@ -104,6 +161,7 @@ def read_database(path: Path, label: Path, matches: str = "verified") -> Databas
     """Images, keypoints and the chosen matches of a private copy ``path``; errors name ``label``."""
     if matches not in MATCH_SOURCES:
         raise XRefineError(f"unknown match source {matches!r}; choose from {', '.join(MATCH_SOURCES)}")
+    check_blobs(path, label, MATCH_TABLES[matches])
     try:
         contents = _read(path, label, matches)
     except XRefineError:
@@ -113,6 +171,29 @@ def read_database(path: Path, label: Path, matches: str = "verified") -> Databas
         raise XRefineError(f"{label}: cannot read the database: {first[:200]}") from None
     validate(contents, label)
     return contents
+
+
+def check_blobs(path: Path, label: Path, match_table: str) -> None:
+    """One clear error for a keypoint or match blob shorter or longer than its rows x cols (pycolmap stops
+    with a C++ check on it); read with ``sqlite3`` before pycolmap opens the copy ``path``."""
+    conn = sqlite3.connect(f"{Path(path).resolve().as_uri()}?mode=ro", uri=True)
+    try:
+        bad = conn.execute("SELECT k.image_id, i.name, k.rows, k.cols, length(k.data) FROM keypoints k "
+                           "LEFT JOIN images i ON i.image_id = k.image_id WHERE k.rows > 0 AND "
+                           "(k.data IS NULL OR length(k.data) != k.rows * k.cols * 4) LIMIT 1").fetchone()
+        if bad is not None:
+            image_id, name, rows, cols, size = bad
+            raise XRefineError(f"{label}: the keypoints of image {name or image_id!r} are damaged: {rows} x {cols} "
+                               f"floats need {rows * cols * 4} bytes, the stored blob has {size or 0}")
+        bad = conn.execute(f"SELECT pair_id, rows, cols, length(data) FROM {match_table} WHERE rows > 0 AND "
+                           "(data IS NULL OR length(data) != rows * cols * 4) LIMIT 1").fetchone()
+    finally:
+        conn.close()
+    if bad is not None:
+        pair_id, rows, cols, size = bad
+        i, j = pycolmap.pair_id_to_image_pair(pair_id)
+        raise XRefineError(f"{label}: the {match_table} of images {i} and {j} are damaged: {rows} x {cols} "
+                           f"indices need {rows * cols * 4} bytes, the stored blob has {size or 0}")
 
 
 def _read(path: Path, label: Path, matches: str) -> DatabaseContents:

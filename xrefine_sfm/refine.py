@@ -8,24 +8,29 @@
    while later images keep decoding only if that leaves the network its cores (GPU, or spare CPU cores);
 4. one ``refine_tracks`` call per chunk of whole tracks (``inference``);
 5. write x, y of the refined members back; references, keypoints in no track, all other columns, descriptors
-   and matches stay bit-identical; commit the copy atomically.
+   and matches stay bit-identical; record the run in the copy (``xrefine_runs``) and commit it atomically.
+   A database that an earlier run refined is refused unless ``refine_again``; a run in place that refines
+   nothing writes nothing.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from . import XRefineError, logger
+from . import XRefineError, __version__, logger
 from .atomic import DatabaseUpdate
-from .database import MATCH_SOURCES, DatabaseContents, ImageInfo, read_database, write_keypoints
+from .database import MATCH_SOURCES, RUNS_TABLE, DatabaseContents, ImageInfo, read_database, write_keypoints
 from .images import load_image, missing_images, working_size
 from .inference import InferenceOptions, refine_tracks
 from .model import RGB_TO_GRAY, XRefineNet
@@ -71,7 +76,9 @@ class RefineOptions:
     skip_missing: bool = False  # refine the other images when some are missing on disk
     tracks_from: str | Path | None = None  # a COLMAP model of this database: its 3D points are the tracks
     dry_run: bool = False  # build tracks and report, write nothing
-    backup: bool = True  # keep NAME.bak when refining in place
+    backup: bool = True  # keep NAME.bak (or NAME.bak.N when that exists) when refining in place
+    overwrite: bool = False  # replace an existing output file
+    refine_again: bool = False  # refine a database that an earlier run of this package refined
     quiet: bool = False  # no progress bars
     inference: InferenceOptions = field(default_factory=InferenceOptions)
 
@@ -98,6 +105,9 @@ class RefineOptions:
             raise XRefineError(f"unknown match source {self.matches!r}; choose from {', '.join(MATCH_SOURCES)}")
         if self.inference.batch_size is not None and self.inference.batch_size < 1:
             raise XRefineError(f"--batch-size {self.inference.batch_size}: must be positive")
+        if self.inference.threads is not None and self.inference.threads < 1:
+            raise XRefineError(f"--threads {self.inference.threads}: must be at least 1 (leave it out for "
+                               "torch's choice)")
 
 
 def place_members(reference_xy: np.ndarray, member_xy: np.ndarray, delta: np.ndarray, confidence: np.ndarray,
@@ -173,6 +183,7 @@ def refine_database(database: str | Path, image_path: str | Path, output: str | 
     output = Path(output) if output is not None else None
     if not image_path.is_dir():
         raise XRefineError(f"{image_path}: image folder not found")
+    update = DatabaseUpdate(database, output, options.backup, options.dry_run, options.overwrite)  # checks targets
     if model is None and not options.dry_run:
         model = load_model(options)  # before any heavy work: a wrong path should fail at once
     try:
@@ -189,7 +200,10 @@ def refine_database(database: str | Path, image_path: str | Path, output: str | 
         max_edge=options.max_edge, min_track_length=options.min_track_length, passes=options.passes,
         device=device, precision=precision,
         tracks_from=str(options.tracks_from) if options.tracks_from is not None else None)
-    with DatabaseUpdate(database, output, options.backup, scratch=options.dry_run) as update:
+    with update:
+        report.previous_runs = len(update.runs)
+        if not options.dry_run and not options.refine_again:
+            _refuse_refined(database, update.runs)
         with report.timed("read"):
             contents = read_database(update.work_path, database, options.matches)
         images = {im.image_id: im for im in contents.images}
@@ -228,14 +242,45 @@ def refine_database(database: str | Path, image_path: str | Path, output: str | 
         report.references_moved = int(tracks.is_reference[moved].sum())
         report.keypoints_unchanged = report.keypoints_total - len(moved)
         report.set_confidence(confidence)
+        if len(moved) == 0 and output is None:
+            return report  # nothing to write: the database and its backups stay as they are
         with report.timed("write"):
             refined, shifts = _updated_keypoints(tracks, contents, moved, new_xy)
             report.set_shifts(shifts)
             logger.info("writing %d refined keypoints of %d images", len(moved), len(refined))
             write_keypoints(update.work_path, refined)
-            update.commit()
+            update.commit(_run_record(report, options))
+        report.written = True
         report.backup = str(update.backup_path) if update.backup_path else None
     return report
+
+
+def _refuse_refined(database: Path, runs: list[dict]) -> None:
+    """Refining refined keypoints again moves them once more (and a backup would hold refined ones)."""
+    refined = [run for run in runs if run["keypoints_refined"]]
+    if refined:
+        last = refined[-1]
+        raise XRefineError(f"{database}: already refined by xrefine-sfm {last['version']} at {last['time']} "
+                           f"({last['keypoints_refined']} keypoints; {len(refined)} run(s) recorded in its "
+                           f"{RUNS_TABLE} table); pass --refine-again to refine the refined keypoints once more")
+
+
+def _run_record(report: RefinementReport, options: RefineOptions) -> dict:
+    """The row of the ``xrefine_runs`` table that records this run in the database it writes."""
+    weights = Path(report.weights) if report.weights else None
+    return {"time": datetime.now(timezone.utc).isoformat(timespec="seconds"), "version": __version__,
+            "options": json.dumps(asdict(options), default=str, sort_keys=True), "weights": report.weights,
+            "weights_sha256": _sha256(weights) if weights is not None and weights.is_file() else None,
+            "images": report.num_images, "tracks": report.num_tracks, "keypoints_total": report.keypoints_total,
+            "keypoints_refined": report.keypoints_refined}
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def _node_xy(tracks: Tracks, contents: DatabaseContents, nodes: np.ndarray) -> np.ndarray:

@@ -17,6 +17,7 @@ from .model import HEADS
 from .refine import (DEFAULT_MAX_EDGE, DEFAULT_REFERENCE_MODE, REFERENCE_MODES, RefineOptions,
                      refine_database)
 from .refine_model import check_model_options
+from .report import check_report_path
 from .refine_model import main as refine_model
 from .tracks import REFERENCE_STRATEGIES
 
@@ -54,12 +55,13 @@ def add_refinement_arguments(parser: argparse.ArgumentParser, references: dict[s
                              f"{CPU_TOKENS_PER_BATCH // 25} (large) on CPU, {DEFAULT_BATCH_SIZE_CUDA} on CUDA")
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"),
                         help="where the network runs (auto: cuda when available)")
-    parser.add_argument("--threads", type=int, help="torch CPU threads; unset: torch's choice")
+    parser.add_argument("--threads", type=int, help="torch CPU threads (at least 1); unset: torch's choice")
     parser.add_argument("--precision", default="auto", choices=PRECISIONS,
                         help="precision of the network's convolutions (attention always fp32). auto: bf16 on "
                              "CPUs with AMX (about 4x faster convolutions, deltas change by ~0.01 px), else fp32; "
                              "fp32 reproduces the official model exactly; fp16 is for CUDA")
-    parser.add_argument("--report", type=Path, help="write the run's statistics to this JSON file")
+    parser.add_argument("--report", type=Path,
+                        help="write the run's statistics to this JSON file (its folder must exist)")
     parser.add_argument("--quiet", action="store_true", help="only warnings and the final summary")
     parser.add_argument("--skip-missing", action="store_true",
                         help="refine the other images when some are missing under --image-path (their keypoints "
@@ -79,16 +81,26 @@ def options_from_args(args: argparse.Namespace, **fields) -> RefineOptions:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--database", type=Path, required=True,
-                        help="COLMAP database (refined in place, with a NAME.bak backup, unless --output is given)")
+                        help="COLMAP database, refined in place unless --output is given: the file is replaced "
+                             "atomically (through a symlink, the file it points to), the original kept as NAME.bak "
+                             "(NAME.bak.1, .2 ... when that exists: a backup is never replaced). Refused while "
+                             "another process has it open. A run that refines nothing writes nothing")
     parser.add_argument("--image-path", type=Path, required=True, help="folder of the database's images")
     parser.add_argument("--output", type=Path,
-                        help="write the refined database here; the input is then only read")
+                        help="write the refined database to this new file (its folder must exist; not a name "
+                             "ending in -wal, -shm or -journal); the input is then only read, and may be read-only")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="let --output, --report and --output-model replace what already exists there")
+    parser.add_argument("--refine-again", action="store_true",
+                        help="refine a database that xrefine-sfm already refined (each run is recorded in its "
+                             "xrefine_runs table, which COLMAP ignores): its refined keypoints move once more")
     parser.add_argument("--matches", choices=MATCH_SOURCES, default="verified",
                         help="which correspondences form tracks: " + "; ".join(
                             f"{k}: {v}" for k, v in MATCH_SOURCES.items()))
     parser.add_argument("--dry-run", action="store_true",
                         help="build the tracks and print their statistics; refine and write nothing")
-    parser.add_argument("--no-backup", action="store_true", help="do not keep NAME.bak when refining in place")
+    parser.add_argument("--no-backup", action="store_true",
+                        help="do not keep a backup (NAME.bak) of the database when refining in place")
     add_refinement_arguments(parser)
     model = parser.add_argument_group("tracks from a reconstruction")
     model.add_argument("--tracks-from", type=Path,
@@ -108,9 +120,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     options = options_from_args(args, matches=args.matches, tracks_from=args.tracks_from, dry_run=args.dry_run,
-                                backup=not args.no_backup)
+                                backup=not args.no_backup, overwrite=args.overwrite, refine_again=args.refine_again)
+    options.check()
     check_model_options(args.tracks_from, args.output_model, args.retriangulate, args.bundle_adjust,
-                        args.refine_poses)
+                        args.refine_poses, args.overwrite)
+    check_report_path(args.report, args.overwrite, [p for p in (args.database, args.output) if p is not None])
     update = None
     if args.tracks_from is None:
         report = refine_database(args.database, args.image_path, args.output, options)

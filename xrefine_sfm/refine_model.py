@@ -11,6 +11,7 @@ then refines the points, and the poses only with ``refine_poses`` (intrinsics al
 
 from __future__ import annotations
 
+import os
 import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -49,9 +50,13 @@ class ModelUpdate:
                 f"{self.mean_reprojection_error_input:.3f} -> {self.mean_reprojection_error_output:.3f} px")
 
 
+MODEL_FILES = ("cameras", "images", "points3D", "rigs", "frames")  # .bin or .txt: a model is there
+
+
 def check_model_options(tracks_from: Path | None, output_model: Path | None, retriangulate: bool,
-                        bundle_adjust: bool, refine_poses: bool) -> None:
-    """Refuse combinations that could not do what was asked, before any work."""
+                        bundle_adjust: bool, refine_poses: bool, overwrite: bool = False) -> None:
+    """Refuse combinations that could not do what was asked, and an ``output_model`` that cannot be written
+    or holds a model (unless ``overwrite``), before any work."""
     if tracks_from is None:
         given = [f for f, v in (("--output-model", output_model), ("--retriangulate", retriangulate),
                                 ("--bundle-adjust", bundle_adjust), ("--refine-poses", refine_poses)) if v]
@@ -63,8 +68,22 @@ def check_model_options(tracks_from: Path | None, output_model: Path | None, ret
                            "is never overwritten)")
     if refine_poses and not bundle_adjust:
         raise XRefineError("--refine-poses: only with --bundle-adjust")
-    if output_model is not None and Path(output_model).resolve() == Path(tracks_from).resolve():
+    if output_model is not None:
+        check_output_model(Path(output_model), Path(tracks_from), overwrite)
+
+
+def check_output_model(output_model: Path, tracks_from: Path, overwrite: bool) -> None:
+    if output_model.resolve() == tracks_from.resolve():
         raise XRefineError(f"{output_model}: is the input model; write the refined model to another folder")
+    existing = next((p for p in (output_model, *output_model.parents) if p.exists()), None)
+    if existing is not None and not existing.is_dir():
+        raise XRefineError(f"{output_model}: --output-model must be a folder, and {existing} is a file")
+    if existing == output_model and not overwrite and any(
+            (output_model / f"{name}{ext}").exists() for name in MODEL_FILES for ext in (".bin", ".txt")):
+        raise XRefineError(f"{output_model}: already holds a model; pass --overwrite to replace it, or choose "
+                           "another folder")
+    if existing is not None and not os.access(existing, os.W_OK | os.X_OK):
+        raise XRefineError(f"{output_model}: cannot write in {existing} (no permission)")
 
 
 def main(database: str | Path, image_path: str | Path, tracks_from: str | Path, output_model: str | Path | None = None,
@@ -77,7 +96,8 @@ def main(database: str | Path, image_path: str | Path, tracks_from: str | Path, 
     """
     tracks_from = Path(tracks_from)
     output_model = Path(output_model) if output_model is not None else None
-    check_model_options(tracks_from, output_model, retriangulate, bundle_adjust, refine_poses)
+    overwrite = option_changes.get("overwrite", options.overwrite if options else False)
+    check_model_options(tracks_from, output_model, retriangulate, bundle_adjust, refine_poses, overwrite)
     report = refine_database(database, image_path, output, options, model, tracks_from=tracks_from,
                              **option_changes)
     if output_model is None or report.dry_run:

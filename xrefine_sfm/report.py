@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from . import XRefineError
 
 CONFIDENCE_BINS = 10  # equal bins over [0, 1]
 PHASES = ("read", "tracks", "decode_patches", "inference", "write")
@@ -56,7 +59,9 @@ class RefinementReport:
     shift_px_max: float | None = None
     confidence_histogram: dict[str, list] = field(default_factory=dict)  # of the last pass: {"edges", "counts"}
     seconds: dict[str, float] = field(default_factory=lambda: {p: 0.0 for p in PHASES})
-    backup: str | None = None
+    backup: str | None = None  # where the database before this run was kept (in place)
+    written: bool = False  # False: a dry run, or a run in place that refined nothing (nothing was written)
+    previous_runs: int = 0  # refinements recorded in the input database (its xrefine_runs table)
 
     def set_shifts(self, shifts: np.ndarray) -> None:
         if len(shifts):
@@ -104,8 +109,29 @@ class RefinementReport:
             if self.shift_px_median is not None:
                 lines.append(f"shift median {self.shift_px_median:.3f} px, 95% {self.shift_px_p95:.3f} px, "
                              f"max {self.shift_px_max:.3f} px")
-            lines.append(f"written to {self.output or self.database}"
-                         + (f" (original kept as {self.backup})" if self.backup else ""))
+            if self.written:
+                lines.append(f"written to {self.output or self.database}"
+                             + (f" (the database before this run kept as {self.backup})" if self.backup else ""))
+            else:
+                lines.append(f"nothing refined: {self.database} was not written")
         total = sum(self.seconds.values())
         lines.append("time " + ", ".join(f"{k} {v:.1f}s" for k, v in self.seconds.items()) + f" (total {total:.1f}s)")
         return "\n".join(lines)
+
+
+def check_report_path(path: Path | None, overwrite: bool, databases: list[Path]) -> None:
+    """Refuse a ``--report`` path that cannot be written or would replace a file unasked, before any work
+    (a failure after the database was replaced would invite a rerun)."""
+    if path is None:
+        return
+    if path.is_dir():
+        raise XRefineError(f"{path}: --report is a folder; name the JSON file, e.g. {path / 'report.json'}")
+    if not path.parent.is_dir():
+        raise XRefineError(f"{path}: the --report folder {path.parent} does not exist")
+    if any(os.path.realpath(path) == os.path.realpath(d) or (path.exists() and d.exists() and os.path.samefile(path, d))
+           for d in databases):
+        raise XRefineError(f"{path}: --report names a database of this run")
+    if path.exists() and not overwrite:
+        raise XRefineError(f"{path}: already exists; pass --overwrite to replace it, or choose another name")
+    if not os.access(path.parent, os.W_OK | os.X_OK):
+        raise XRefineError(f"{path}: cannot write in the folder {path.parent} (no permission)")

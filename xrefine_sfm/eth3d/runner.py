@@ -97,7 +97,7 @@ def method_database(scene: Scene, matches_db: Path, method: str, path: Path, con
     from ..refine import refine_database
     options = {"reference_mode": mode, **config.refine_options}
     report = refine_database(matches_db, scene.image_dir, output=path, weights=config.weights,
-                             quiet=config.quiet, **options)
+                             quiet=config.quiet, overwrite=True, **options)  # (the caller decides to redo)
     return report.to_dict() if hasattr(report, "to_dict") else asdict(report)
 
 
