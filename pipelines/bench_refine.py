@@ -3,9 +3,12 @@
 1. Time per refined keypoint for track lengths 2..64 at a fixed number of track keypoints: flat = linear.
 2. Peak RSS of whole runs from a small to a large job (each in its own process), images on disk.
 3. Throughput without image decoding, next to the network alone (``refine_tracks`` on random patches).
+4. Thread settings on an idle machine and under load (busy processes this benchmark starts, one per core):
+   OpenMP's own wait policy against the passive one the package sets, with torch's thread count and with one
+   thread; each run in its own process, times as ratios to one thread under the same load.
 
     python pipelines/bench_refine.py --weights xrefine_small_general_adjust_only_second_keypoint.pth \
-        [--work /tmp/bench_refine] [--sizes 100000,2000000] [--json bench_refine.json]
+        [--work /tmp/bench_refine] [--sizes 100000,2000000] [--sections 1,2,4] [--json bench_refine.json]
 
 The databases hold random keypoints on random-texture JPEGs: the refined positions mean nothing, the work
 done (decoding, patches, tracks, network, writing) is that of a real job.
@@ -119,12 +122,41 @@ def options(threads: int | None) -> RefineOptions:
     return RefineOptions(quiet=True, inference=InferenceOptions(threads=threads))
 
 
-def run_child(database: Path, images: Path, weights: str, threads: int | None) -> dict:
+def run_child(database: Path, images: Path, weights: str, threads: int | None, env: dict | None = None) -> dict:
     output = database.with_name(database.stem + "_refined.db")
     output.unlink(missing_ok=True)
     result = subprocess.run([sys.executable, __file__, "--child", str(database), str(images), weights, str(output),
-                             str(threads or 0)], capture_output=True, text=True, check=True)
+                             str(threads or 0)], capture_output=True, text=True, check=True,
+                            env={**os.environ, **(env or {})})
     return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+# (label, OMP_WAIT_POLICY, --threads). An empty OMP_WAIT_POLICY is ignored by libgomp: its own default, which
+# spins for a while before sleeping (what every run had before the package set PASSIVE).
+THREAD_SETTINGS = (("OpenMP default, torch's threads", "", None), ("passive, torch's threads (default)", "PASSIVE", None),
+                   ("passive, --threads 1", "PASSIVE", 1))
+
+
+def thread_settings(database: Path, images: Path, weights: str, repeats: int = 2) -> list[dict]:
+    """Section 4: total time of each THREAD_SETTINGS run, idle and with one busy process per core."""
+    rows = []
+    for load in (0, os.cpu_count() or 1):
+        busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(load)]
+        try:
+            for label, policy, threads in THREAD_SETTINGS:
+                runs = [run_child(database, images, weights, threads, {"OMP_WAIT_POLICY": policy})
+                        for _ in range(repeats)]
+                seconds = min(sum(r["report"]["seconds"].values()) for r in runs)
+                rows.append({"busy_processes": load, "setting": label, "omp_wait_policy": policy,
+                             "threads": threads, "total_s": seconds})
+        finally:
+            for process in busy:
+                process.kill()
+                process.wait()
+        one_thread = rows[-1]["total_s"]
+        for row in rows[-len(THREAD_SETTINGS):]:
+            row["ratio_to_one_thread"] = row["total_s"] / one_thread
+    return rows
 
 
 def per_keypoint(report: dict) -> dict:
@@ -137,14 +169,38 @@ def per_keypoint(report: dict) -> dict:
 
 
 def main(weights: str, work: Path, sizes: list[int], lengths: list[int], threads: int | None,
-         json_path: Path | None) -> dict:
+         json_path: Path | None, sections: set[int] = frozenset({1, 2, 4})) -> dict:
     work.mkdir(parents=True, exist_ok=True)
     model = load_weights(weights)
     network = InferenceOptions(threads=threads)
     results: dict = {"load_average_start": os.getloadavg(), "cpu_count": os.cpu_count(), "threads": threads,
-                     "scaling": [], "memory": []}
+                     "scaling": [], "memory": [], "threads_sweep": []}
     names = make_images(work / "images", 400)
+    if 1 in sections:
+        track_length_sweep(results, model, work, names, lengths, threads, network)
+    if 2 in sections:
+        job_size_sweep(results, model, weights, work, names, sizes, threads, network)
+    if 4 in sections:
+        print(f"\n4. thread settings, {sizes[0]} track keypoints, tracks of {MEMORY_TRACK_LENGTH}, "
+              f"{os.cpu_count()} cores (each run in a subprocess, best of 2)")
+        db = work / "threads.db"
+        make_database(db, names, sizes[0] // len(names), MEMORY_TRACK_LENGTH)
+        results["threads_sweep"] = thread_settings(db, work / "images", weights)
+        print(f"{'busy':>4} {'setting':<36} {'total s':>8} {'x 1 thread':>10}")
+        for row in results["threads_sweep"]:
+            print(f"{row['busy_processes']:>4} {row['setting']:<36} {row['total_s']:>8.2f} "
+                  f"{row['ratio_to_one_thread']:>10.2f}")
+    results["load_average_end"] = os.getloadavg()
+    print(f"   load average (1, 5, 15 min) at the start {results['load_average_start']}, "
+          f"at the end {results['load_average_end']}")
+    if json_path:
+        json_path.write_text(json.dumps(results, indent=2) + "\n")
+    return results
 
+
+def track_length_sweep(results: dict, model, work: Path, names: list[str], lengths: list[int],
+                       threads: int | None, network: InferenceOptions) -> None:
+    """Section 1: time per refined keypoint for each track length at a fixed number of track keypoints."""
     print(f"1. track-length sweep, {SCALING_KEYPOINTS} track keypoints per run (best of {SCALING_REPEATS}), "
           f"{max(lengths)} images")
     print(f"{'length':>6} {'refined':>8} {'total s':>8} {'us/kp':>7} {'us/track kp':>11} {'infer us/kp':>11} "
@@ -169,6 +225,10 @@ def main(weights: str, work: Path, sizes: list[int], lengths: list[int], threads
         print(f"   spread of {key}: {100 * results[f'spread_{key}']:.0f}% (flat within 25% = linear)")
     print("   (a track of length 2 costs two encoded patches per refined keypoint, longer tracks share the reference)")
 
+
+def job_size_sweep(results: dict, model, weights: str, work: Path, names: list[str], sizes: list[int],
+                   threads: int | None, network: InferenceOptions) -> None:
+    """Sections 2 and 3: peak memory and throughput from a small to a large job."""
     print(f"\n2./3. job size sweep, tracks of {MEMORY_TRACK_LENGTH}, 400 images of {WIDTH}x{HEIGHT} "
           "(each run in a subprocess)")
     print(f"{'track kps':>9} {'refined':>8} {'total s':>8} {'peak RSS MB':>11} {'kp/s w/o decode':>15} {'net kp/s':>9}")
@@ -187,12 +247,6 @@ def main(weights: str, work: Path, sizes: list[int], lengths: list[int], threads
     if len(results["memory"]) > 1:
         results["rss_rise_mb"] = results["memory"][-1]["peak_rss_mb"] - results["memory"][0]["peak_rss_mb"]
         print(f"   peak RSS rise: {results['rss_rise_mb']:.0f} MB (target < 1024)")
-    results["load_average_end"] = os.getloadavg()
-    print(f"   load average (1, 5, 15 min) at the start {results['load_average_start']}, "
-          f"at the end {results['load_average_end']}")
-    if json_path:
-        json_path.write_text(json.dumps(results, indent=2) + "\n")
-    return results
 
 
 if __name__ == "__main__":
@@ -205,7 +259,9 @@ if __name__ == "__main__":
     parser.add_argument("--sizes", default="100000,2000000", help="track keypoints of the job-size sweep")
     parser.add_argument("--lengths", default=",".join(map(str, LENGTHS)), help="track lengths of the sweep")
     parser.add_argument("--threads", type=int, help="torch CPU threads (unset: torch's default)")
+    parser.add_argument("--sections", default="1,2,4",
+                        help="which sections to run: 1 track lengths, 2 job sizes (with 3), 4 thread settings")
     parser.add_argument("--json", type=Path, default=Path("bench_refine.json"), help="where to write the results")
     args = parser.parse_args()
     main(args.weights, args.work, [int(s) for s in args.sizes.split(",")], [int(s) for s in args.lengths.split(",")],
-         args.threads, args.json)
+         args.threads, args.json, {int(s) for s in args.sections.split(",")})
