@@ -56,12 +56,15 @@ def test_nview_equals_pairwise_official(official_weights, key):
     assert np.abs(deltas).max() > 0.1  # the model really moved keypoints
 
 
-@pytest.mark.parity
-@pytest.mark.parametrize("key", ["small_aos", "large_aos"])
-def test_bf16_encoder_stays_within_hundredths_of_a_pixel(official_weights, key):
+@pytest.mark.parametrize("key", ["shipped", pytest.param("small_aos", marks=pytest.mark.parity),
+                                 pytest.param("large_aos", marks=pytest.mark.parity)])
+def test_bf16_encoder_stays_within_hundredths_of_a_pixel(request, key):
     """The low-precision path changes deltas by rounding only: median under 0.02 px, 99% under 0.1 px
-    (measured on real image patches: 0.007 / 0.045 px small, 0.003 / 0.015 px large)."""
-    model = load_weights(official_weights[key])
+    (measured on real image patches: 0.007 / 0.045 px small, 0.003 / 0.015 px large; on these random
+    patches 0.005 / 0.021 px shipped, 0.007 / 0.037 px official small). The shipped default network is what
+    ``--precision auto`` runs in bf16 on AMX CPUs; the official ones need the reference dir."""
+    model = load_weights(request.getfixturevalue("default_weights") if key == "shipped"
+                         else request.getfixturevalue("official_weights")[key])
     refs, members, member_track = random_tracks(3, num_tracks=64, max_len=17)
     exact, _ = refine_tracks(model, refs, members, member_track, InferenceOptions(precision="fp32"))
     low, _ = refine_tracks(model, refs, members, member_track, InferenceOptions(precision="bf16"))
