@@ -172,8 +172,8 @@ def test_some_names_in_common_warns_with_the_counts(tmp_path):
     model_dir, database, image_dir = three_view_scene(tmp_path, database_names=(*NAMES, "d.png"))
     done = run_cli(model_dir, database, image_dir, tmp_path / "out")
     assert done.returncode == 0, done.stderr
-    assert (f"{database}: 3 of its 4 image names are in the reference model (0 model images get no "
-            "keypoints, 1 database images are ignored)") in done.stderr
+    assert (f"{database}: 3 of its 4 image names are in the reference model (model images without "
+            "keypoints: 0; database images ignored: 1)") in done.stderr
     assert pycolmap.Reconstruction(tmp_path / "out").num_points3D() == 200
 
 

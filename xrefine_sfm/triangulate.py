@@ -246,8 +246,8 @@ def check_names(model: pycolmap.Reconstruction, names: set[str], database: Path,
                            f"{model_dir} (database: {_examples(names)}; model: {_examples(model_names)})")
     unposed, ignored = len(model_names - common), len(names - common)
     if unposed or ignored:
-        logger.warning("%s: %d of its %d image names are in the reference model (%d model images get no "
-                       "keypoints, %d database images are ignored)", database, len(common), len(names),
+        logger.warning("%s: %d of its %d image names are in the reference model (model images without "
+                       "keypoints: %d; database images ignored: %d)", database, len(common), len(names),
                        unposed, ignored)
 
 
