@@ -1,6 +1,6 @@
-"""hloc-style triangulation (``xrefine-sfm triangulate-hloc``) on the synthetic ETH3D-layout scene (known poses,
-exact geometry): the reference poses are kept, refinement can come first, outputs are checked before any work,
-and what hloc itself writes on pycolmap 4.2.1 (UNDEFINED two-view geometries) gives no points."""
+"""hloc-style triangulation (``xrefine-sfm triangulate-hloc``) on the synthetic ETH3D-layout scene (known
+poses, exact geometry): the reference poses are kept, refinement can come first, outputs are checked before
+any work, and what hloc itself writes on pycolmap 4.2.1 (UNDEFINED two-view geometries) gives no points."""
 
 from __future__ import annotations
 
@@ -27,7 +27,8 @@ def files(synthetic_scene_small, tmp_path_factory):
 
 @pytest.fixture
 def command(monkeypatch):
-    """``command(*args) -> exit code`` of `xrefine-sfm triangulate-hloc` (registered here until cli.py has it)."""
+    """``command(*args) -> exit code`` of `xrefine-sfm triangulate-hloc` (registered here until cli.py has
+    it)."""
     monkeypatch.setitem(cli.SUBCOMMANDS, "triangulate-hloc",
                         ("xrefine_sfm.hloc_triangulation", "Triangulate hloc's features and matches"))
     return lambda *args: cli.main(["triangulate-hloc", *map(str, args)])
@@ -81,13 +82,15 @@ def test_undefined_two_view_geometries_give_no_points(synthetic_scene_small, fil
                                        pycolmap.TwoViewGeometry(inlier_matches=pair.astype(np.uint32)))
     undefined = tri.triangulate_model(model, database, files.image_dir, tmp_path / "undefined")
     assert undefined.num_points3D() == 0
-    assert run(synthetic_scene_small, files, tmp_path / "sfm", skip_geometric_verification=True).num_points3D() > 50
+    calibrated = run(synthetic_scene_small, files, tmp_path / "sfm", skip_geometric_verification=True)
+    assert calibrated.num_points3D() > 50
 
 
 def test_refine_then_triangulate(synthetic_scene_small, files, default_model, tmp_path):
     raw = run(synthetic_scene_small, files, tmp_path / "raw")
     refined = run(synthetic_scene_small, files, tmp_path / "refined", refine=True, model=default_model)
-    assert sorted(p.name for p in (tmp_path / "refined").iterdir()) == sorted(OUTPUTS + ["refined_features.h5"])
+    written = sorted(p.name for p in (tmp_path / "refined").iterdir())
+    assert written == sorted(OUTPUTS + ["refined_features.h5"])
     assert refined.num_points3D() > 50
     assert 0 < refined.compute_mean_reprojection_error() < 1.5
     with h5py.File(files.features) as a, h5py.File(tmp_path / "refined" / "refined_features.h5") as b:
@@ -98,9 +101,9 @@ def test_refine_then_triangulate(synthetic_scene_small, files, default_model, tm
 def test_pair_outside_the_model_is_refused_before_any_work(synthetic_scene_small, files, tmp_path):
     pairs = tmp_path / "pairs.txt"
     pairs.write_text(files.pairs.read_text() + f"{files.names[0]} other/IMG.JPG\n")
-    with pytest.raises(XRefineError, match=r"pairs\.txt: the pair .* other/IMG\.JPG names an image that is not"):
-        pipeline.main(tmp_path / "sfm", synthetic_scene_small / "dslr_calibration_undistorted", files.image_dir,
-                      pairs, files.features, files.matches, refine=True)
+    with pytest.raises(XRefineError, match=r"pairs\.txt: the pair .* other/IMG\.JPG names an image that is"):
+        pipeline.main(tmp_path / "sfm", synthetic_scene_small / "dslr_calibration_undistorted",
+                      files.image_dir, pairs, files.features, files.matches, refine=True)
     assert not (tmp_path / "sfm").exists()
 
 
@@ -110,7 +113,8 @@ def test_cli_summary_and_existing_model(synthetic_scene_small, files, tmp_path, 
     assert command(*args, "--quiet") == 0
     out = capsys.readouterr().out
     summary = json.loads(out[: out.rindex("}") + 1])
-    assert summary["num_reg_images"] == 5 and summary["num_points3D"] > 50 and summary["num_verified_pairs"] > 0
+    assert summary["num_reg_images"] == 5 and summary["num_points3D"] > 50
+    assert summary["num_verified_pairs"] > 0
     assert out.rstrip().endswith(f"written to {sfm_dir}")
     before = fingerprint(sfm_dir)
     assert command(*args, "--quiet") == 2
@@ -128,7 +132,8 @@ def test_cli_errors_are_one_line_and_write_nothing(synthetic_scene_small, files,
     args = cli_args(synthetic_scene_small, files, tmp_path / "sfm")
     missing = tmp_path / "missing.h5"
     assert command(*args, "--matches", missing) == 2
-    assert capsys.readouterr().err.strip() == f"xrefine-sfm triangulate-hloc: error: {missing}: matches file not found"
+    expected = f"xrefine-sfm triangulate-hloc: error: {missing}: matches file not found"
+    assert capsys.readouterr().err.strip() == expected
     a_file = tmp_path / "file"
     a_file.write_text("x")
     assert command(*args, "--sfm-dir", a_file) == 2
@@ -154,5 +159,6 @@ def test_cli_help_explains_every_option(command, capsys):
     for option, words in [("--sfm-dir", "output folder"), ("--reference-model", "known poses"),
                           ("--overwrite", "replace a previous model"), ("--quiet", "final summary"),
                           ("--refine", "XRefine"), ("--weights", "weights for --refine"),
-                          ("--estimate-two-view-geometries", "RANSAC"), ("--min-match-score", "matching_scores0")]:
+                          ("--estimate-two-view-geometries", "RANSAC"),
+                          ("--min-match-score", "matching_scores0")]:
         assert option in text and words in text, option

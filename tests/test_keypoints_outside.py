@@ -1,6 +1,6 @@
-"""Keypoints just outside their image (detector rounding, e.g. hloc's SIFT once imported): their patch cannot be
-cut as the network was trained, so they are left unrefined, counted in the report and the run goes on; keypoints
-far outside (a wrong camera size) stay an error (tests/test_refine_errors.py)."""
+"""Keypoints just outside their image (detector rounding, e.g. hloc's SIFT once imported): their patch
+cannot be cut as the network was trained, so they are left unrefined, counted in the report and the run goes
+on; keypoints far outside (a wrong camera size) stay an error (tests/test_refine_errors.py)."""
 
 from __future__ import annotations
 
@@ -61,7 +61,8 @@ def test_tracks_from_a_model_leave_them_out():
     """The --tracks-from path: an observation outside its image takes no part in its point's track."""
     images = {1: ImageInfo(1, "a.png", 1, 100, 80), 2: ImageInfo(2, "b.png", 1, 100, 80),
               3: ImageInfo(3, "c.png", 1, 100, 80)}
-    keypoints = {1: np.array([[10, 10], [20, 20]], np.float32), 2: np.array([[11, 10], [100.5, 20]], np.float32),
+    keypoints = {1: np.array([[10, 10], [20, 20]], np.float32),
+                 2: np.array([[11, 10], [100.5, 20]], np.float32),
                  3: np.array([[12, 10], [21, 80.0]], np.float32)}
     contents = DatabaseContents(list(images.values()), keypoints)
     n = 6

@@ -6,9 +6,9 @@
 The engine is the database one: the h5 files become a temporary COLMAP database (keypoints +0.5, all
 tentative matches of the pairs file, as PixSfM's keypoint adjustment uses), ``refine_database`` refines it,
 and the keypoints it moved come back (-0.5). The new file is a copy of ``features.h5`` in which only the
-values of moved keypoints differ: every other dataset, attribute and shape is kept, and every dtype but that
-of float16 keypoints (hloc's ``as_half``), which are written as float32: float16 steps are 0.25 px above 256 px
-and 1 px above 1024, coarser than the refinement itself (hloc reads any float dtype).
+values of moved keypoints differ: every other dataset, attribute and shape is kept, and every dtype but
+that of float16 keypoints (hloc's ``as_half``), which are written as float32: float16 steps are 0.25 px
+above 256 px and 1 px above 1024, coarser than the refinement itself (hloc reads any float dtype).
 """
 
 from __future__ import annotations
@@ -139,8 +139,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="pairs file ('name0 name1' per line): whose matches form the tracks")
     parser.add_argument("--image-path", type=Path, required=True, help="folder of the images (hloc's image_dir)")
     parser.add_argument("--output", type=Path, required=True,
-                        help="new features file: a copy of --features with the refined keypoints (float16 keypoints "
-                             "become float32, which the refinement needs)")
+                        help="new features file: a copy of --features with the refined keypoints (float16 "
+                             "keypoints become float32, which the refinement needs)")
     parser.add_argument("--min-match-score", type=float, default=None,
                         help="ignore matches whose matching_scores0 is below this; unset: use all")
     refine_cli.add_refinement_arguments(parser, REFERENCES)
