@@ -222,3 +222,28 @@ def test_reference_choices_need_no_reconstruction(files, tmp_path, capsys):
     assert exit_code.value.code == 2
     assert "invalid choice: 'lowest-error'" in capsys.readouterr().err
     assert not (tmp_path / "o.h5").exists()
+
+
+@pytest.mark.parametrize("case", ["existing output", "output folder", "report folder missing", "existing report"])
+def test_outputs_are_refused_before_any_work(files, tmp_path, capsys, monkeypatch, case):
+    """Like refine's: nothing is overwritten unasked, and a bad --report fails before the run, not after it."""
+    output, report = tmp_path / "refined.h5", tmp_path / "report.json"
+    if case == "existing output":
+        output.write_text("keep me")
+    elif case == "output folder":
+        output.mkdir()
+    elif case == "report folder missing":
+        report = tmp_path / "no" / "report.json"
+    else:
+        report.write_text("keep me")
+    monkeypatch.setattr("xrefine_sfm.refine_hloc.build_database", lambda *a, **k: pytest.fail("work started"))
+    code = cli_main(["refine-hloc", "--features", str(files.features), "--matches", str(files.matches),
+                     "--pairs", str(files.pairs), "--image-path", str(files.image_dir), "--output", str(output),
+                     "--report", str(report), "--quiet"])
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("xrefine-sfm refine-hloc: error: ")
+    if case == "existing output":
+        assert output.read_text() == "keep me" and "--overwrite" in err[0]
+    if case == "existing report":
+        assert report.read_text() == "keep me" and "--overwrite" in err[0]

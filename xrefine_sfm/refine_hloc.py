@@ -27,7 +27,7 @@ from . import XRefineError, logger, refine_cli
 from .database import create_database, read_database
 from .hloc_io import import_into_database, image_size, open_h5, read_hloc, to_hloc
 from .refine import refine_database
-from .report import RefinementReport
+from .report import RefinementReport, check_report_path
 from .tracks import MODEL_STRATEGIES, REFERENCE_STRATEGIES
 
 # --reference choices that need no reconstruction (refine-hloc has no --tracks-from)
@@ -97,18 +97,17 @@ def replace_dataset(group: h5py.Group, key: str, values: np.ndarray) -> None:
 
 
 def refine_hloc_features(features: str | Path, matches: str | Path, pairs: str | Path, image_dir: str | Path,
-                         output: str | Path, min_match_score: float | None = None,
+                         output: str | Path, min_match_score: float | None = None, *, overwrite: bool = False,
                          **refine_options) -> RefinementReport:
     """Refine ``features`` (hloc) along the tracks of ``matches`` for the pairs of ``pairs`` into ``output``.
 
     ``refine_options`` are ``refine_database``'s (``weights=``, ``max_edge=``, ``options=``, ``model=``...);
     tracks are always built from all tentative matches (there is no verification step in hloc's files).
+    An existing ``output`` is replaced only with ``overwrite``.
     """
     features, matches, pairs = Path(features), Path(matches), Path(pairs)
     image_dir, output = Path(image_dir), Path(output)
-    for path in (features, matches):
-        if output.exists() and path.exists() and output.samefile(path):
-            raise XRefineError(f"{output}: is an input file; the inputs are never modified")
+    check_features_output(output, [features, matches], overwrite)
     if not image_dir.is_dir():
         raise XRefineError(f"{image_dir}: image folder not found")
     output.parent.mkdir(parents=True, exist_ok=True)
@@ -132,6 +131,19 @@ def refine_hloc_features(features: str | Path, matches: str | Path, pairs: str |
     return report
 
 
+def check_features_output(output: Path, inputs: list[Path], overwrite: bool) -> None:
+    """Refuse an ``--output`` that is an input, a folder, or (without ``overwrite``) an existing file, before
+    any work."""
+    for path in inputs:
+        if output.exists() and path.exists() and output.samefile(path):
+            raise XRefineError(f"{output}: is an input file; the inputs are never modified")
+    if output.is_dir():
+        raise XRefineError(f"{output}: is a folder; --output names the new features file "
+                           f"(e.g. {output / 'features-refined.h5'})")
+    if output.exists() and not overwrite:
+        raise XRefineError(f"{output}: already exists; pass --overwrite to replace it, or choose another name")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--features", type=Path, required=True, help="hloc features.h5 (only read)")
     parser.add_argument("--matches", type=Path, required=True, help="hloc matches.h5 (only read)")
@@ -143,13 +155,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "keypoints become float32, which the refinement needs)")
     parser.add_argument("--min-match-score", type=float, default=None,
                         help="ignore matches whose matching_scores0 is below this; unset: use all")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --output or --report file")
     refine_cli.add_refinement_arguments(parser, REFERENCES)
 
 
 def run(args: argparse.Namespace) -> int:
     options = refine_cli.options_from_args(args)
+    check_report_path(args.report, args.overwrite, [args.features, args.matches, args.output])
     report = refine_hloc_features(args.features, args.matches, args.pairs, args.image_path, args.output,
-                                  args.min_match_score, options=options)
+                                  args.min_match_score, overwrite=args.overwrite, options=options)
     if args.report:
         report.to_json(args.report)
     print(report.summary())
