@@ -10,5 +10,18 @@ from .inputs import Scan, load_reconstruction, load_scans
 from .mlp import MeshEntry, read_mlp
 from .ply import PlyPoints, read_ply, write_ply
 
-__all__ = ["EvalError", "EvaluationResult", "MeshEntry", "PlyPoints", "PointLabel", "Scan", "evaluate", "f1_scores",
-           "load_reconstruction", "load_scans", "read_mlp", "read_ply", "write_ply"]
+__all__ = [
+    "EvalError",
+    "EvaluationResult",
+    "MeshEntry",
+    "PlyPoints",
+    "PointLabel",
+    "Scan",
+    "evaluate",
+    "f1_scores",
+    "load_reconstruction",
+    "load_scans",
+    "read_mlp",
+    "read_ply",
+    "write_ply",
+]

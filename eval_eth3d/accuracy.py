@@ -54,8 +54,9 @@ class AccuracyResult:
         num_tol = len(self.accuracy)
         accurate = np.arange(num_tol)[None, :] >= self.first_tolerance[:, None]
         inaccurate = ~accurate & self.in_front[:, None]
-        return np.where(accurate, PointLabel.ACCURATE,
-                        np.where(inaccurate, PointLabel.INACCURATE, PointLabel.UNOBSERVED)).astype(np.uint8)
+        return np.where(
+            accurate, PointLabel.ACCURATE, np.where(inaccurate, PointLabel.INACCURATE, PointLabel.UNOBSERVED)
+        ).astype(np.uint8)
 
 
 class _Rays:
@@ -72,9 +73,18 @@ class _Rays:
         self.tree = cKDTree(self.directions, balanced_tree=False, compact_nodes=False)
 
 
-def compute_accuracy(reconstruction: np.ndarray, scans: Sequence[Scan], tolerances: np.ndarray,
-                     voxel_size_inv: np.float32, beam_start: np.float32, tan_divergence: np.float32, *,
-                     chunk_size: int = 1 << 16, workers: int = -1, quiet: bool = True) -> AccuracyResult:
+def compute_accuracy(
+    reconstruction: np.ndarray,
+    scans: Sequence[Scan],
+    tolerances: np.ndarray,
+    voxel_size_inv: np.float32,
+    beam_start: np.float32,
+    tan_divergence: np.float32,
+    *,
+    chunk_size: int = 1 << 16,
+    workers: int = -1,
+    quiet: bool = True,
+) -> AccuracyResult:
     """Accuracy of (N, 3) float32 global `reconstruction` points for sorted float32 `tolerances`."""
     num_tol = len(tolerances)
     squared_tolerances = tolerances * tolerances
@@ -87,10 +97,11 @@ def compute_accuracy(reconstruction: np.ndarray, scans: Sequence[Scan], toleranc
         rays = _Rays(scan)
         rotation, translation = inverse_rigid(scan.global_T_scan)
         for start in range(0, len(active), chunk_size):
-            chunk = active[start:start + chunk_size]
+            chunk = active[start : start + chunk_size]
             points = transform_points(reconstruction[chunk], rotation, translation)
-            chunk_first, chunk_in_front = _test_rays(rays, points, squared_tolerances, beam_start, tan_divergence,
-                                                     workers)
+            chunk_first, chunk_in_front = _test_rays(
+                rays, points, squared_tolerances, beam_start, tan_divergence, workers
+            )
             first[chunk] = np.minimum(first[chunk], chunk_first)
             in_front[chunk] |= chunk_in_front
     accuracy, num_valid_cells = _voxel_average(reconstruction, first, in_front, num_tol, voxel_size_inv)
@@ -106,8 +117,14 @@ def compute_accuracy(reconstruction: np.ndarray, scans: Sequence[Scan], toleranc
     )
 
 
-def _test_rays(rays: _Rays, points: np.ndarray, squared_tolerances: np.ndarray, beam_start: np.float32,
-               tan_divergence: np.float32, workers: int) -> tuple[np.ndarray, np.ndarray]:
+def _test_rays(
+    rays: _Rays,
+    points: np.ndarray,
+    squared_tolerances: np.ndarray,
+    beam_start: np.float32,
+    tan_divergence: np.float32,
+    workers: int,
+) -> tuple[np.ndarray, np.ndarray]:
     """For (M, 3) float32 points in the scanner frame: the first tolerance index met by a scan point whose
     beam contains the point, and whether the point lies in front of such a scan point."""
     num_tol = len(squared_tolerances)
@@ -120,10 +137,12 @@ def _test_rays(rays: _Rays, points: np.ndarray, squared_tolerances: np.ndarray, 
     ranges64 = ranges.astype(np.float64)
     ratio = np.divide(beam.astype(np.float64), ranges64, out=np.full(len(points), np.inf), where=ranges64 > 0)
     half_angle = np.arcsin(np.minimum(ratio, 1.0)) * (1 + 1e-5) + 1e-6
-    directions = np.divide(points, ranges64[:, None], out=np.tile([1.0, 0.0, 0.0], (len(points), 1)),
-                           where=ranges64[:, None] > 0)
-    neighbours = rays.tree.query_ball_point(directions, 2 * np.sin(half_angle / 2), return_sorted=False,
-                                            workers=workers)
+    directions = np.divide(
+        points, ranges64[:, None], out=np.tile([1.0, 0.0, 0.0], (len(points), 1)), where=ranges64[:, None] > 0
+    )
+    neighbours = rays.tree.query_ball_point(
+        directions, 2 * np.sin(half_angle / 2), return_sorted=False, workers=workers
+    )
     counts = np.fromiter(map(len, neighbours), np.intp, len(neighbours))
     query = np.repeat(np.arange(len(points)), counts)
     ray = np.fromiter(itertools.chain.from_iterable(neighbours), np.intp, int(counts.sum()))
@@ -142,8 +161,13 @@ def _test_rays(rays: _Rays, points: np.ndarray, squared_tolerances: np.ndarray, 
     return first, in_front
 
 
-def _voxel_average(reconstruction: np.ndarray, first: np.ndarray, in_front: np.ndarray, num_tol: int,
-                   voxel_size_inv: np.float32) -> tuple[np.ndarray, np.ndarray]:
+def _voxel_average(
+    reconstruction: np.ndarray,
+    first: np.ndarray,
+    in_front: np.ndarray,
+    num_tol: int,
+    voxel_size_inv: np.float32,
+) -> tuple[np.ndarray, np.ndarray]:
     """Mean over cells of both grids with any accurate or inaccurate point of accurate/(accurate+inaccurate)."""
     if not len(reconstruction):
         return np.zeros(num_tol, np.float32), np.zeros(num_tol, np.int64)
@@ -152,7 +176,9 @@ def _voxel_average(reconstruction: np.ndarray, first: np.ndarray, in_front: np.n
     total_ratio = np.zeros(num_tol, np.float64)
     num_valid = np.zeros(num_tol, np.int64)
     for shift in GRID_SHIFTS:
-        grid = CellKeys(reconstruction.min(axis=0), reconstruction.max(axis=0), voxel_size_inv, shift, num_bins)
+        grid = CellKeys(
+            reconstruction.min(axis=0), reconstruction.max(axis=0), voxel_size_inv, shift, num_bins
+        )
         counts = cell_histograms(grid(reconstruction, bins), num_bins)
         by_first = counts.reshape(len(counts), num_tol + 1, 2)  # [cell, first tolerance, in front]
         accurate = np.cumsum(by_first.sum(axis=2), axis=1)[:, :num_tol]

@@ -19,8 +19,14 @@ import numpy as np
 
 from .clouds import write_accuracy_clouds, write_completeness_clouds
 from .errors import EvalError
-from .evaluate import (DEFAULT_BEAM_DIVERGENCE_HALFANGLE_DEG, DEFAULT_BEAM_START_RADIUS_METERS, DEFAULT_TOLERANCES,
-                       DEFAULT_VOXEL_SIZE, EvaluationResult, evaluate)
+from .evaluate import (
+    DEFAULT_BEAM_DIVERGENCE_HALFANGLE_DEG,
+    DEFAULT_BEAM_START_RADIUS_METERS,
+    DEFAULT_TOLERANCES,
+    DEFAULT_VOXEL_SIZE,
+    EvaluationResult,
+    evaluate,
+)
 from .inputs import load_reconstruction, load_scans
 
 logger = logging.getLogger("eval_eth3d")
@@ -46,38 +52,88 @@ def add_official(parser: argparse.ArgumentParser, flag: str, help: str, **kwargs
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The official program's flags (same names and defaults) plus --json and --quiet."""
-    add_official(parser, "--reconstruction_ply_path", required=True, metavar="PLY",
-                 help="reconstruction point cloud (PLY, global frame) to score")
-    add_official(parser, "--ground_truth_mlp_path", required=True, metavar="MLP",
-                 help="MeshLab project listing the ground-truth scan PLYs and their transforms")
-    parser.add_argument("--tolerances", type=parse_tolerances, default=",".join(map(str, DEFAULT_TOLERANCES)),
-                        metavar="LIST", help="comma-separated evaluation tolerances in metres (sorted "
-                                             "ascending for output; default: %(default)s)")
-    add_official(parser, "--voxel_size", type=float, default=DEFAULT_VOXEL_SIZE, metavar="METRES",
-                 help="voxel size of the two grids that normalise point density")
-    add_official(parser, "--beam_start_radius_meters", type=float, default=DEFAULT_BEAM_START_RADIUS_METERS,
-                 metavar="METRES", help="laser beam radius at the scanner")
-    add_official(parser, "--beam_divergence_halfangle_deg", type=float, metavar="DEGREES",
-                 default=DEFAULT_BEAM_DIVERGENCE_HALFANGLE_DEG,
-                 help="laser beam divergence half-angle")
-    add_official(parser, "--completeness_cloud_output_path", default="", metavar="PATH",
-                 help="if set, write the ground truth coloured green (complete) / red (incomplete) "
-                      "to PATH.tolerance_<t>.ply for each tolerance")
-    add_official(parser, "--accuracy_cloud_output_path", default="", metavar="PATH",
-                 help="if set, write the reconstruction coloured green (accurate) / red (inaccurate) / "
-                      "blue (unobserved) to PATH.tolerance_<t>.ply for each tolerance")
-    parser.add_argument("--json", type=Path, default=None, metavar="PATH",
-                        help="also write the result as JSON to this file")
+    add_official(
+        parser,
+        "--reconstruction_ply_path",
+        required=True,
+        metavar="PLY",
+        help="reconstruction point cloud (PLY, global frame) to score",
+    )
+    add_official(
+        parser,
+        "--ground_truth_mlp_path",
+        required=True,
+        metavar="MLP",
+        help="MeshLab project listing the ground-truth scan PLYs and their transforms",
+    )
+    parser.add_argument(
+        "--tolerances",
+        type=parse_tolerances,
+        default=",".join(map(str, DEFAULT_TOLERANCES)),
+        metavar="LIST",
+        help="comma-separated evaluation tolerances in metres (sorted "
+        "ascending for output; default: %(default)s)",
+    )
+    add_official(
+        parser,
+        "--voxel_size",
+        type=float,
+        default=DEFAULT_VOXEL_SIZE,
+        metavar="METRES",
+        help="voxel size of the two grids that normalise point density",
+    )
+    add_official(
+        parser,
+        "--beam_start_radius_meters",
+        type=float,
+        default=DEFAULT_BEAM_START_RADIUS_METERS,
+        metavar="METRES",
+        help="laser beam radius at the scanner",
+    )
+    add_official(
+        parser,
+        "--beam_divergence_halfangle_deg",
+        type=float,
+        metavar="DEGREES",
+        default=DEFAULT_BEAM_DIVERGENCE_HALFANGLE_DEG,
+        help="laser beam divergence half-angle",
+    )
+    add_official(
+        parser,
+        "--completeness_cloud_output_path",
+        default="",
+        metavar="PATH",
+        help="if set, write the ground truth coloured green (complete) / red (incomplete) "
+        "to PATH.tolerance_<t>.ply for each tolerance",
+    )
+    add_official(
+        parser,
+        "--accuracy_cloud_output_path",
+        default="",
+        metavar="PATH",
+        help="if set, write the reconstruction coloured green (accurate) / red (inaccurate) / "
+        "blue (unobserved) to PATH.tolerance_<t>.ply for each tolerance",
+    )
+    parser.add_argument(
+        "--json", type=Path, default=None, metavar="PATH", help="also write the result as JSON to this file"
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bars or log messages")
 
 
 def format_results(result: EvaluationResult) -> str:
     """The four result lines, numbers printed like C++ `std::cout << float` (%g, 6 significant digits)."""
+
     def row(title: str, values: tuple[float, ...]) -> str:
         return title + "".join(f" {float(np.float32(v)):g}" for v in values)
 
-    return "\n".join([row("Tolerances:", result.tolerances), row("Completenesses:", result.completenesses),
-                      row("Accuracies:", result.accuracies), row("F1-scores:", result.f1_scores)])
+    return "\n".join(
+        [
+            row("Tolerances:", result.tolerances),
+            row("Completenesses:", result.completenesses),
+            row("Accuracies:", result.accuracies),
+            row("F1-scores:", result.f1_scores),
+        ]
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -106,24 +162,42 @@ def evaluate_and_write(args: argparse.Namespace, reconstruction: np.ndarray) -> 
     """Everything after the reconstruction is read (whose failures exit 1, not 2, in the official program)."""
     started = time.perf_counter()
     scans = load_scans(args.ground_truth_mlp_path)
-    logger.info("reconstruction: %d points; ground truth: %d scans, %d points", len(reconstruction),
-                len(scans), sum(len(scan.points) for scan in scans))
+    logger.info(
+        "reconstruction: %d points; ground truth: %d scans, %d points",
+        len(reconstruction),
+        len(scans),
+        sum(len(scan.points) for scan in scans),
+    )
     want_clouds = bool(args.completeness_cloud_output_path or args.accuracy_cloud_output_path)
-    result = evaluate(reconstruction, scans, args.tolerances, args.voxel_size, args.beam_start_radius_meters,
-                      args.beam_divergence_halfangle_deg, return_labels=want_clouds, quiet=args.quiet)
+    result = evaluate(
+        reconstruction,
+        scans,
+        args.tolerances,
+        args.voxel_size,
+        args.beam_start_radius_meters,
+        args.beam_divergence_halfangle_deg,
+        return_labels=want_clouds,
+        quiet=args.quiet,
+    )
     logger.info("evaluated in %.1f s", time.perf_counter() - started)
     print(format_results(result), flush=True)
     if args.completeness_cloud_output_path:
-        write_completeness_clouds(args.completeness_cloud_output_path, scans, result.completeness_labels,
-                                  result.tolerances)
+        write_completeness_clouds(
+            args.completeness_cloud_output_path, scans, result.completeness_labels, result.tolerances
+        )
     if args.accuracy_cloud_output_path:
-        write_accuracy_clouds(args.accuracy_cloud_output_path, reconstruction, result.accuracy_labels,
-                              result.tolerances)
+        write_accuracy_clouds(
+            args.accuracy_cloud_output_path, reconstruction, result.accuracy_labels, result.tolerances
+        )
     if args.json is not None:
-        record = {"reconstruction_ply_path": str(args.reconstruction_ply_path),
-                  "ground_truth_mlp_path": str(args.ground_truth_mlp_path),
-                  "voxel_size": args.voxel_size, "beam_start_radius_meters": args.beam_start_radius_meters,
-                  "beam_divergence_halfangle_deg": args.beam_divergence_halfangle_deg, **result.to_dict()}
+        record = {
+            "reconstruction_ply_path": str(args.reconstruction_ply_path),
+            "ground_truth_mlp_path": str(args.ground_truth_mlp_path),
+            "voxel_size": args.voxel_size,
+            "beam_start_radius_meters": args.beam_start_radius_meters,
+            "beam_divergence_halfangle_deg": args.beam_divergence_halfangle_deg,
+            **result.to_dict(),
+        }
         args.json.write_text(json.dumps(record, indent=2) + "\n")
 
 

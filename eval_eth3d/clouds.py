@@ -30,8 +30,9 @@ def cloud_path(prefix: str | os.PathLike, tolerance: float) -> Path:
     return Path(f"{os.fspath(prefix)}.tolerance_{float(np.float32(tolerance)):g}.ply")
 
 
-def write_accuracy_clouds(prefix: str | os.PathLike, reconstruction: np.ndarray, labels: np.ndarray,
-                          tolerances: Sequence[float]) -> list[Path]:
+def write_accuracy_clouds(
+    prefix: str | os.PathLike, reconstruction: np.ndarray, labels: np.ndarray, tolerances: Sequence[float]
+) -> list[Path]:
     """The reconstruction coloured by its (N, T) `PointLabel`s, one file per tolerance."""
     paths = [cloud_path(prefix, t) for t in tolerances]
     for column, path in enumerate(paths):
@@ -39,8 +40,9 @@ def write_accuracy_clouds(prefix: str | os.PathLike, reconstruction: np.ndarray,
     return paths
 
 
-def write_completeness_clouds(prefix: str | os.PathLike, scans: Sequence[Scan], complete: np.ndarray,
-                              tolerances: Sequence[float]) -> list[Path]:
+def write_completeness_clouds(
+    prefix: str | os.PathLike, scans: Sequence[Scan], complete: np.ndarray, tolerances: Sequence[float]
+) -> list[Path]:
     """The ground truth (global frame, scans in order) coloured by its (M, T) `complete` flags."""
     ground_truth = np.concatenate([np.zeros((0, 3), np.float32)] + [scan.global_points() for scan in scans])
     paths = [cloud_path(prefix, t) for t in tolerances]

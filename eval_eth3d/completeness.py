@@ -33,9 +33,17 @@ class CompletenessResult:
     first_tolerance: np.ndarray | None
 
 
-def compute_completeness(reconstruction: np.ndarray, scans: Sequence[Scan], tolerances: np.ndarray,
-                         voxel_size_inv: np.float32, *, chunk_size: int = 1 << 20, keep_labels: bool = False,
-                         workers: int = -1, quiet: bool = True) -> CompletenessResult:
+def compute_completeness(
+    reconstruction: np.ndarray,
+    scans: Sequence[Scan],
+    tolerances: np.ndarray,
+    voxel_size_inv: np.float32,
+    *,
+    chunk_size: int = 1 << 20,
+    keep_labels: bool = False,
+    workers: int = -1,
+    quiet: bool = True,
+) -> CompletenessResult:
     """Completeness of (N, 3) float32 global `reconstruction` points for sorted float32 `tolerances`."""
     num_tol = len(tolerances)
     num_points = sum(len(scan.points) for scan in scans)
@@ -49,13 +57,18 @@ def compute_completeness(reconstruction: np.ndarray, scans: Sequence[Scan], tole
     first = np.empty(num_points, np.uint8)  # per GT point: smallest tolerance index it is complete for
     lower = np.full(3, np.inf, np.float32)
     upper = np.full(3, -np.inf, np.float32)
-    for offset, points in tqdm(global_chunks(scans, chunk_size), total=num_chunks(scans, chunk_size),
-                               disable=quiet, desc="completeness", unit="chunk"):
+    for offset, points in tqdm(
+        global_chunks(scans, chunk_size),
+        total=num_chunks(scans, chunk_size),
+        disable=quiet,
+        desc="completeness",
+        unit="chunk",
+    ):
         _, index = tree.query(points, k=1, distance_upper_bound=search_radius, workers=workers)
         found = index < len(reconstruction)
         squared = np.full(len(points), np.inf, np.float32)
         squared[found] = squared_norm(points[found] - reconstruction[index[found]])
-        first[offset:offset + len(points)] = np.searchsorted(squared_tolerances, squared, side="left")
+        first[offset : offset + len(points)] = np.searchsorted(squared_tolerances, squared, side="left")
         lower, upper = np.minimum(lower, points.min(axis=0)), np.maximum(upper, points.max(axis=0))
 
     total_ratio = np.zeros(num_tol, np.float64)
@@ -64,7 +77,7 @@ def compute_completeness(reconstruction: np.ndarray, scans: Sequence[Scan], tole
         grid = CellKeys(lower, upper, voxel_size_inv, shift, num_bins=num_tol + 1)
         keys = np.empty(num_points, np.int64)
         for offset, points in global_chunks(scans, chunk_size):
-            keys[offset:offset + len(points)] = grid(points, first[offset:offset + len(points)])
+            keys[offset : offset + len(points)] = grid(points, first[offset : offset + len(points)])
         counts = cell_histograms(keys, num_tol + 1)
         del keys
         np.cumsum(counts, axis=1, out=counts)  # column t: points complete for tolerance t; last: all points

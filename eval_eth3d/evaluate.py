@@ -44,15 +44,25 @@ class EvaluationResult:
 
     def to_dict(self) -> dict:
         """Everything but the per-point labels, JSON-ready."""
-        return {name: getattr(self, name) for name in self.__dataclass_fields__
-                if name not in ("accuracy_labels", "completeness_labels")}
+        return {
+            name: getattr(self, name)
+            for name in self.__dataclass_fields__
+            if name not in ("accuracy_labels", "completeness_labels")
+        }
 
 
-def evaluate(reconstruction_points: np.ndarray, scans: Sequence[Scan],
-             tolerances: Sequence[float] = DEFAULT_TOLERANCES, voxel_size: float = DEFAULT_VOXEL_SIZE,
-             beam_start_radius_meters: float = DEFAULT_BEAM_START_RADIUS_METERS,
-             beam_divergence_halfangle_deg: float = DEFAULT_BEAM_DIVERGENCE_HALFANGLE_DEG, *,
-             return_labels: bool = False, workers: int = -1, quiet: bool = True) -> EvaluationResult:
+def evaluate(
+    reconstruction_points: np.ndarray,
+    scans: Sequence[Scan],
+    tolerances: Sequence[float] = DEFAULT_TOLERANCES,
+    voxel_size: float = DEFAULT_VOXEL_SIZE,
+    beam_start_radius_meters: float = DEFAULT_BEAM_START_RADIUS_METERS,
+    beam_divergence_halfangle_deg: float = DEFAULT_BEAM_DIVERGENCE_HALFANGLE_DEG,
+    *,
+    return_labels: bool = False,
+    workers: int = -1,
+    quiet: bool = True,
+) -> EvaluationResult:
     """Score (N, 3) global-frame `reconstruction_points` against `scans` exactly as ETH3D's official program."""
     tolerances = sorted(float(t) for t in tolerances)
     if not tolerances or not all(math.isfinite(t) and t > 0 for t in tolerances) or len(tolerances) > 250:
@@ -62,17 +72,32 @@ def evaluate(reconstruction_points: np.ndarray, scans: Sequence[Scan],
     if not (math.isfinite(beam_start_radius_meters) and beam_start_radius_meters >= 0):
         raise EvalError(f"beam_start_radius_meters: must be >= 0, got {beam_start_radius_meters}")
     if not (math.isfinite(beam_divergence_halfangle_deg) and 0 <= beam_divergence_halfangle_deg < 90):
-        raise EvalError(f"beam_divergence_halfangle_deg: must be in [0, 90), got {beam_divergence_halfangle_deg}")
+        raise EvalError(
+            f"beam_divergence_halfangle_deg: must be in [0, 90), got {beam_divergence_halfangle_deg}"
+        )
     reconstruction = as_points(reconstruction_points, "reconstruction points")
     tolerances32 = np.array(tolerances, np.float32)
     voxel_size_inv = voxel_size_inverse(voxel_size)
 
-    completeness = compute_completeness(reconstruction, scans, tolerances32, voxel_size_inv,
-                                        keep_labels=return_labels, workers=workers, quiet=quiet)
-    accuracy = compute_accuracy(reconstruction, scans, tolerances32, voxel_size_inv,
-                                np.float32(beam_start_radius_meters),
-                                np.float32(math.tan(math.pi / 180.0 * beam_divergence_halfangle_deg)),
-                                workers=workers, quiet=quiet)
+    completeness = compute_completeness(
+        reconstruction,
+        scans,
+        tolerances32,
+        voxel_size_inv,
+        keep_labels=return_labels,
+        workers=workers,
+        quiet=quiet,
+    )
+    accuracy = compute_accuracy(
+        reconstruction,
+        scans,
+        tolerances32,
+        voxel_size_inv,
+        np.float32(beam_start_radius_meters),
+        np.float32(math.tan(math.pi / 180.0 * beam_divergence_halfangle_deg)),
+        workers=workers,
+        quiet=quiet,
+    )
     num_points = len(reconstruction)
     completeness_labels = None
     if return_labels:
@@ -100,7 +125,9 @@ def f1_scores(accuracies: np.ndarray, completenesses: np.ndarray) -> np.ndarray:
     precision, recall = np.float32(accuracies), np.float32(completenesses)
     both_zero = (precision <= 0) & (recall <= 0)
     denominator = np.where(both_zero, np.float32(1), precision + recall)
-    return np.where(both_zero, np.float32(0), np.float32(2) * precision * recall / denominator).astype(np.float32)
+    return np.where(both_zero, np.float32(0), np.float32(2) * precision * recall / denominator).astype(
+        np.float32
+    )
 
 
 def _floats(values: np.ndarray) -> tuple[float, ...]:

@@ -54,7 +54,9 @@ def load_reconstruction(path: str | os.PathLike) -> np.ndarray:
 
 def load_scans(mlp_path: str | os.PathLike) -> list[Scan]:
     """The scans of a MeshLab project, each in its scanner frame with its `MLMatrix44` as `global_T_scan`."""
-    return [Scan(read_ply(entry.path).xyz, entry.global_T_mesh, str(entry.path)) for entry in read_mlp(mlp_path)]
+    return [
+        Scan(read_ply(entry.path).xyz, entry.global_T_mesh, str(entry.path)) for entry in read_mlp(mlp_path)
+    ]
 
 
 def global_chunks(scans: Sequence[Scan], chunk_size: int) -> Iterator[tuple[int, np.ndarray]]:

@@ -33,7 +33,9 @@ def read_mlp(path: str | os.PathLike) -> list[MeshEntry]:
     except OSError as err:
         raise EvalError(f"{path}: cannot read ({err.strerror})") from None
     if root.tag != "MeshLabProject":
-        raise EvalError(f"{path}: not a MeshLab project (root element <{root.tag}>, expected <MeshLabProject>)")
+        raise EvalError(
+            f"{path}: not a MeshLab project (root element <{root.tag}>, expected <MeshLabProject>)"
+        )
     group = root.find("MeshGroup")
     if group is None:
         raise EvalError(f"{path}: no <MeshGroup> in the MeshLab project")

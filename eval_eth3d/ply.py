@@ -17,10 +17,22 @@ import numpy as np
 from .errors import EvalError
 
 _TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
 _BYTE_ORDERS = {"ascii": None, "binary_little_endian": "<", "binary_big_endian": ">"}
 _COLOUR = ("red", "green", "blue")
@@ -133,7 +145,9 @@ def _read_header(handle: BinaryIO, path: Path) -> tuple[str | None, list[_Elemen
                 raise EvalError(f"{path}: PLY property before any element")
             prop = _parse_property(words, raw, path)
             if any(p.name == prop.name for p in elements[-1][2]):
-                raise EvalError(f"{path}: PLY element '{elements[-1][0]}' has two properties named '{prop.name}'")
+                raise EvalError(
+                    f"{path}: PLY element '{elements[-1][0]}' has two properties named '{prop.name}'"
+                )
             elements[-1][2].append(prop)
         else:
             raise EvalError(f"{path}: unknown PLY header line {raw.strip()!r}")
@@ -150,24 +164,31 @@ def _parse_property(words: list[str], raw: bytes, path: Path) -> _Property:
     raise EvalError(f"{path}: bad PLY property line {raw.strip()!r}")
 
 
-def _read_ascii(handle: BinaryIO, elements: list[_Element], vertex: _Element, path: Path) -> dict[str, np.ndarray]:
+def _read_ascii(
+    handle: BinaryIO, elements: list[_Element], vertex: _Element, path: Path
+) -> dict[str, np.ndarray]:
     """ASCII PLY: one element row per line; rows of elements before the vertices are skipped."""
     lines = [line for line in handle.read().decode("ascii", errors="replace").splitlines() if line.strip()]
     start = sum(e.count for e in elements[: elements.index(vertex)])
-    rows = lines[start:start + vertex.count]
+    rows = lines[start : start + vertex.count]
     if len(rows) < vertex.count:
         raise EvalError(f"{path}: truncated: {vertex.count} vertices declared, {len(rows)} found")
     names = [p.name for p in vertex.properties]
     try:
         if vertex.has_lists:
             table = [_ascii_row(row, vertex.properties) for row in rows]
-            return {p.name: np.array([r[i] for r in table], np.float64)
-                    for i, p in enumerate(vertex.properties) if p.count_dtype is None}
+            return {
+                p.name: np.array([r[i] for r in table], np.float64)
+                for i, p in enumerate(vertex.properties)
+                if p.count_dtype is None
+            }
         values = np.loadtxt(rows, dtype=np.float64, ndmin=2) if rows else np.empty((0, len(names)))
     except (ValueError, IndexError) as err:
         raise EvalError(f"{path}: bad ASCII vertex data ({err})") from None
     if values.shape[1] != len(names):
-        raise EvalError(f"{path}: ASCII vertex rows have {values.shape[1]} values, the header declares {len(names)}")
+        raise EvalError(
+            f"{path}: ASCII vertex rows have {values.shape[1]} values, the header declares {len(names)}"
+        )
     return {name: values[:, i] for i, name in enumerate(names)}
 
 
@@ -186,8 +207,9 @@ def _ascii_row(row: str, properties: tuple[_Property, ...]) -> list[float | None
     return out
 
 
-def _read_binary(handle: BinaryIO, elements: list[_Element], vertex: _Element, byte_order: str,
-                 path: Path) -> dict[str, np.ndarray]:
+def _read_binary(
+    handle: BinaryIO, elements: list[_Element], vertex: _Element, byte_order: str, path: Path
+) -> dict[str, np.ndarray]:
     """Binary PLY: skip the elements before the vertices, then read the vertex table in one go."""
     offset = handle.tell()
     for element in elements[: elements.index(vertex)]:

@@ -30,13 +30,21 @@ class CellKeys:
     `lower`/`upper` are the float32 min/max corners of all points that will be keyed; floor and float
     rounding are monotonic, so their cells bound every point's cell."""
 
-    def __init__(self, lower: np.ndarray, upper: np.ndarray, voxel_size_inv: np.float32, shift: np.float32,
-                 num_bins: int) -> None:
+    def __init__(
+        self,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        voxel_size_inv: np.float32,
+        shift: np.float32,
+        num_bins: int,
+    ) -> None:
         self.voxel_size_inv, self.shift, self.num_bins = voxel_size_inv, shift, num_bins
         self.lower_cell = cell_indices(lower[None, :], voxel_size_inv, shift)[0]
         self.dims = cell_indices(upper[None, :], voxel_size_inv, shift)[0] - self.lower_cell + 1
         if int(self.dims[0]) * int(self.dims[1]) * int(self.dims[2]) * num_bins >= 1 << 63:
-            raise EvalError(f"voxel grid: {self.dims.tolist()} cells do not fit an int64 key; use a larger voxel_size")
+            raise EvalError(
+                f"voxel grid: {self.dims.tolist()} cells do not fit an int64 key; use a larger voxel_size"
+            )
 
     def __call__(self, points: np.ndarray, bins: np.ndarray) -> np.ndarray:
         """(N,) int64 keys of (N, 3) float32 points with their (N,) bins in [0, num_bins)."""

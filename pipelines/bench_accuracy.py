@@ -52,8 +52,9 @@ def engine_tracks(contents) -> Tracks:
     return tracks
 
 
-def truth_of_members(gt: SceneGroundTruth, names: dict[int, str], tracks: Tracks, keypoints: dict
-                     ) -> tuple[np.ndarray, np.ndarray]:
+def truth_of_members(
+    gt: SceneGroundTruth, names: dict[int, str], tracks: Tracks, keypoints: dict
+) -> tuple[np.ndarray, np.ndarray]:
     """True position of each member's reference point in the member's image, and validity."""
     ref = tracks.reference_of_node()
     members = np.flatnonzero(~tracks.is_reference)
@@ -121,21 +122,32 @@ def lucas_kanade(scene_dir: Path, tracks: Tracks, names: dict, keypoints: dict) 
         rows = np.array(rows)
         p0 = np.array([keypoints[ri][tracks.keypoint[ref[members[r]]], :2] for r in rows], np.float32) - 0.5
         p1 = out[rows].astype(np.float32) - 0.5
-        p1_new, status, _ = cv2.calcOpticalFlowPyrLK(gray(ri), gray(mi), p0[:, None], p1[:, None].copy(),
-                                                     winSize=(11, 11), maxLevel=2,
-                                                     flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        p1_new, status, _ = cv2.calcOpticalFlowPyrLK(
+            gray(ri),
+            gray(mi),
+            p0[:, None],
+            p1[:, None].copy(),
+            winSize=(11, 11),
+            maxLevel=2,
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+        )
         ok = status[:, 0] == 1
         out[rows[ok]] = p1_new[ok, 0] + 0.5
     return out
 
 
 def stats(err: np.ndarray) -> dict:
-    return {"median": float(np.median(err)), "mean": float(np.mean(err)), "p90": float(np.percentile(err, 90)),
-            "n": int(len(err))}
+    return {
+        "median": float(np.median(err)),
+        "mean": float(np.mean(err)),
+        "p90": float(np.percentile(err, 90)),
+        "n": int(len(err)),
+    }
 
 
-def main(weights: Path, output: Path, num_images: int, width: int, presets: tuple[str, ...],
-         eth3d: bool = True) -> dict:
+def main(
+    weights: Path, output: Path, num_images: int, width: int, presets: tuple[str, ...], eth3d: bool = True
+) -> dict:
     output.mkdir(parents=True, exist_ok=True)
     scratch = output / "scratch"
     scratch.mkdir(exist_ok=True)
@@ -145,8 +157,15 @@ def main(weights: Path, output: Path, num_images: int, width: int, presets: tupl
     for preset in presets:
         scene_dir = output / "scenes" / f"heldout_{preset}"
         if not (scene_dir / "ground_truth" / "scene.json").is_file():
-            generate_scene(scene_dir, preset=preset, num_images=num_images, width=width, seed=HELD_OUT[preset],
-                           quiet=True, overwrite=True)
+            generate_scene(
+                scene_dir,
+                preset=preset,
+                num_images=num_images,
+                width=width,
+                seed=HELD_OUT[preset],
+                quiet=True,
+                overwrite=True,
+            )
         gt = SceneGroundTruth.load(scene_dir)
         scene = Scene(scene_dir.name, scene_dir)
         for start, detector in STARTS.items():
@@ -163,16 +182,23 @@ def main(weights: Path, output: Path, num_images: int, width: int, presets: tupl
             variants["opencv LK"] = lucas_kanade(scene_dir, tracks, names, contents.keypoints)
             # (mode, max edge, passes, precision): a second pass re-cuts the member patches at the refined
             # positions; the fp32 row shows what the default low-precision encoder (where the CPU has AMX) costs.
-            runs = ([(m, 1600, 1, "auto") for m in REFERENCE_MODES]
-                    + [(DEFAULT_REFERENCE_MODE, max(64, width // 2), 1, "auto"),
-                       (DEFAULT_REFERENCE_MODE, 1600, 2, "auto"), (DEFAULT_REFERENCE_MODE, 1600, 1, "fp32")])
+            runs = [(m, 1600, 1, "auto") for m in REFERENCE_MODES] + [
+                (DEFAULT_REFERENCE_MODE, max(64, width // 2), 1, "auto"),
+                (DEFAULT_REFERENCE_MODE, 1600, 2, "auto"),
+                (DEFAULT_REFERENCE_MODE, 1600, 1, "fp32"),
+            ]
             for mode, max_edge, passes, precision in runs:
                 source = start_db
                 for p in range(passes):
                     out = output / f"{preset}_{start}_{mode}_{max_edge}_{precision}_pass{p + 1}.db"
                     out.unlink(missing_ok=True)
-                    options = RefineOptions(reference_mode=mode, max_edge=max_edge, quiet=True, refine_again=p > 0,
-                                            inference=InferenceOptions(precision=precision))
+                    options = RefineOptions(
+                        reference_mode=mode,
+                        max_edge=max_edge,
+                        quiet=True,
+                        refine_again=p > 0,
+                        inference=InferenceOptions(precision=precision),
+                    )
                     refine_database(source, scene_dir / "images", out, options, model)
                     source = out
                 refined = read_copy(out, scratch).keypoints
@@ -186,13 +212,20 @@ def main(weights: Path, output: Path, num_images: int, width: int, presets: tupl
             for label, xy in variants.items():
                 err = np.linalg.norm(xy - target, axis=1)[valid]
                 rows.append({"preset": preset, "start": start, "method": label, **stats(err)})
-            for r in rows[-(len(runs) + len(variants)):]:
-                print(f"{r['preset']:8s} {r['start']:14s} {r['method']:28s} median {r['median']:.3f}  "
-                      f"mean {r['mean']:.3f}  p90 {r['p90']:.3f}  (n={r['n']})", flush=True)
+            for r in rows[-(len(runs) + len(variants)) :]:
+                print(
+                    f"{r['preset']:8s} {r['start']:14s} {r['method']:28s} median {r['median']:.3f}  "
+                    f"mean {r['mean']:.3f}  p90 {r['p90']:.3f}  (n={r['n']})",
+                    flush=True,
+                )
     result = {"weights": str(weights), "rows": rows}
     if eth3d:
-        config = RunConfig(methods=("none", "xrefine-official", "xrefine"), features=("sift", "xfeat"),
-                           weights=str(weights), quiet=True)
+        config = RunConfig(
+            methods=("none", "xrefine-official", "xrefine"),
+            features=("sift", "xfeat"),
+            weights=str(weights),
+            quiet=True,
+        )
         eth_rows, table = run_eth3d(output / "scenes", output / "eth3d", None, config)
         result["eth3d"] = eth_rows
         print(table)
@@ -205,18 +238,24 @@ def main(weights: Path, output: Path, num_images: int, width: int, presets: tupl
 def markdown(rows: list[dict]) -> str:
     lines = ["| scene | start | method | median px | mean px | p90 px | n |", "|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['preset']} | {r['start']} | {r['method']} | {r['median']:.3f} | {r['mean']:.3f} | "
-                     f"{r['p90']:.3f} | {r['n']} |")
+        lines.append(
+            f"| {r['preset']} | {r['start']} | {r['method']} | {r['median']:.3f} | {r['mean']:.3f} | "
+            f"{r['p90']:.3f} | {r['n']} |"
+        )
     return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--weights", type=Path, required=True, help="second-only weights to evaluate")
-    parser.add_argument("--output", type=Path, default=Path("outputs/bench_accuracy"), help="work/result folder")
+    parser.add_argument(
+        "--output", type=Path, default=Path("outputs/bench_accuracy"), help="work/result folder"
+    )
     parser.add_argument("--images", type=int, default=8, help="images per held-out scene")
     parser.add_argument("--width", type=int, default=960, help="image width of the held-out scenes")
     parser.add_argument("--presets", default="indoor,outdoor", help="comma-separated scene presets")
     parser.add_argument("--no-eth3d", action="store_true", help="skip the ETH3D-protocol table")
     args = parser.parse_args()
-    main(args.weights, args.output, args.images, args.width, tuple(args.presets.split(",")), not args.no_eth3d)
+    main(
+        args.weights, args.output, args.images, args.width, tuple(args.presets.split(",")), not args.no_eth3d
+    )

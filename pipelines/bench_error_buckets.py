@@ -61,8 +61,10 @@ def read_keypoints(path: Path) -> dict[int, np.ndarray]:
     """image id -> (N, 2) keypoint positions of a COLMAP database."""
     db = pycolmap.Database.open(str(path))
     try:
-        return {image.image_id: db.read_keypoints(image.image_id)[:, :2].astype(np.float64)
-                for image in db.read_all_images()}
+        return {
+            image.image_id: db.read_keypoints(image.image_id)[:, :2].astype(np.float64)
+            for image in db.read_all_images()
+        }
     finally:
         db.close()
 
@@ -82,24 +84,32 @@ def read_verified_matches(path: Path) -> tuple[dict[int, str], list[tuple[int, i
         db.close()
 
 
-def match_errors(truth: SceneGroundTruth, names: dict[int, str], pairs: list,
-                 keypoints: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+def match_errors(
+    truth: SceneGroundTruth, names: dict[int, str], pairs: list, keypoints: dict[int, np.ndarray]
+) -> tuple[np.ndarray, np.ndarray]:
     """Per match: |second-image keypoint - true correspondence of the first-image keypoint| (inf where that
     truth is hidden) and whether it is visible. With refined keypoints both ends may have moved (towards the
     track's reference), so this is how well the refined pair corresponds."""
     errors, valid = [], []
     for image1, image2, matches in pairs:
         target, ok = truth.correspondences(names[image1], keypoints[image1][matches[:, 0]], names[image2])
-        errors.append(np.where(ok, np.linalg.norm(np.nan_to_num(target) - keypoints[image2][matches[:, 1]],
-                                                  axis=1), np.inf))
+        errors.append(
+            np.where(
+                ok, np.linalg.norm(np.nan_to_num(target) - keypoints[image2][matches[:, 1]], axis=1), np.inf
+            )
+        )
         valid.append(ok)
     if not errors:
         return np.zeros(0), np.zeros(0, bool)
     return np.concatenate(errors), np.concatenate(valid)
 
 
-def track_worst_errors(truth: SceneGroundTruth, names: dict[int, str], raw: dict[int, np.ndarray],
-                       tracks: list[list[tuple[int, int]]]) -> np.ndarray:
+def track_worst_errors(
+    truth: SceneGroundTruth,
+    names: dict[int, str],
+    raw: dict[int, np.ndarray],
+    tracks: list[list[tuple[int, int]]],
+) -> np.ndarray:
     """Per track of (image id, keypoint index) observations: the largest unrefined match error over all pairs
     of them (from the one in the lower image id to the other; inf where a truth is hidden). Order-free, and
     the same error as the match table's. Batched by image pair: ray casting dominates."""
@@ -107,7 +117,7 @@ def track_worst_errors(truth: SceneGroundTruth, names: dict[int, str], raw: dict
     for n, track in enumerate(tracks):
         elements = sorted(track)
         for a, (image1, idx1) in enumerate(elements):
-            for image2, idx2 in elements[a + 1:]:
+            for image2, idx2 in elements[a + 1 :]:
                 rows.setdefault((image1, image2), []).append((n, idx1, idx2))
     worst = np.zeros(len(tracks))
     for (image1, image2), items in rows.items():
@@ -125,7 +135,9 @@ def scene_methods(features_dir: Path, wanted: list[str] | None) -> list[str]:
         return sorted(found, key=lambda m: (m != RAW, m))
     missing = [m for m in wanted if m not in found]
     if missing:
-        raise XRefineError(f"{features_dir}: no run of {', '.join(missing)} (found: {', '.join(found) or 'none'})")
+        raise XRefineError(
+            f"{features_dir}: no run of {', '.join(missing)} (found: {', '.join(found) or 'none'})"
+        )
     return list(wanted)
 
 
@@ -137,13 +149,16 @@ def find_runs(runs: list[Path], features: str) -> list[Path]:
             raise XRefineError(f"{run}: not a folder (expected the --output of bench_weights_eth3d.py)")
         scenes = sorted(p / features for p in Path(run).iterdir() if (p / features / "matches.db").is_file())
         if not scenes:
-            raise XRefineError(f"{run}: no <scene>/{features}/matches.db (wrong --features, or not a run folder?)")
+            raise XRefineError(
+                f"{run}: no <scene>/{features}/matches.db (wrong --features, or not a run folder?)"
+            )
         found += scenes
     return found
 
 
-def collect(features_dir: Path, scene: Scene, methods: list[str], tolerances: tuple[float, ...],
-            pooled: Pooled) -> None:
+def collect(
+    features_dir: Path, scene: Scene, methods: list[str], tolerances: tuple[float, ...], pooled: Pooled
+) -> None:
     """Add one scene's match errors (before and per method) and per-point labels to ``pooled``."""
     truth = SceneGroundTruth.load(scene.root)
     scans = load_scans(scene.mlp_path)
@@ -155,15 +170,19 @@ def collect(features_dir: Path, scene: Scene, methods: list[str], tolerances: tu
     for method in methods:
         moved = raw if method == RAW else read_keypoints(features_dir / method / "database.db")
         if any(moved[i].shape != raw[i].shape for i in raw):
-            raise XRefineError(f"{features_dir / method / 'database.db'}: keypoints differ in number from "
-                               f"{matches_db}; not a refined copy of it")
+            raise XRefineError(
+                f"{features_dir / method / 'database.db'}: keypoints differ in number from "
+                f"{matches_db}; not a refined copy of it"
+            )
         after = before if method == RAW else match_errors(truth, names, pairs, moved)[0]
         pooled.after.setdefault(method, []).append(after[valid])  # the matches scored before
         reconstruction = pycolmap.Reconstruction(str(features_dir / method / "triangulation"))
         point_ids = sorted(reconstruction.points3D)
         xyz = np.array([reconstruction.points3D[i].xyz for i in point_ids]).reshape(-1, 3)
-        tracks = [[(e.image_id, e.point2D_idx) for e in reconstruction.points3D[i].track.elements]
-                  for i in point_ids]
+        tracks = [
+            [(e.image_id, e.point2D_idx) for e in reconstruction.points3D[i].track.elements]
+            for i in point_ids
+        ]
         labels = evaluate(xyz, scans, tolerances, return_labels=True).accuracy_labels
         pooled.worst.setdefault(method, []).append(track_worst_errors(truth, names, raw, tracks))
         pooled.labels.setdefault(method, []).append(labels)
@@ -193,12 +212,21 @@ def match_table(before: np.ndarray, after: dict[str, np.ndarray], edges: list[fl
     """Counts and before-medians per bucket; per method the median after and the share within 1 px."""
     index = bucket_index(before, edges)
     buckets = range(len(edges) + 1)
-    return {"buckets": bucket_names(edges), "counts": [int((index == k).sum()) for k in buckets],
-            "all_before_median": median(before), "before_median": [median(before[index == k]) for k in buckets],
-            "methods": {m: {"median": median(a), "within_1px": share_within_1px(a),
-                            "bucket_median": [median(a[index == k]) for k in buckets],
-                            "bucket_within_1px": [share_within_1px(a[index == k]) for k in buckets]}
-                        for m, a in after.items()}}
+    return {
+        "buckets": bucket_names(edges),
+        "counts": [int((index == k).sum()) for k in buckets],
+        "all_before_median": median(before),
+        "before_median": [median(before[index == k]) for k in buckets],
+        "methods": {
+            m: {
+                "median": median(a),
+                "within_1px": share_within_1px(a),
+                "bucket_median": [median(a[index == k]) for k in buckets],
+                "bucket_within_1px": [share_within_1px(a[index == k]) for k in buckets],
+            }
+            for m, a in after.items()
+        },
+    }
 
 
 def point_table(worst: np.ndarray, labels: np.ndarray, edges: list[float]) -> dict:
@@ -218,7 +246,9 @@ def point_table(worst: np.ndarray, labels: np.ndarray, edges: list[float]) -> di
     total_accurate, total_observed = np.sum(rows["accurate"], axis=0), np.sum(rows["observed"], axis=0)
     rows["total_points"] = int(len(worst))
     rows["total_accurate"] = [int(v) for v in total_accurate]
-    rows["total_share_accurate"] = [float(a / o) if o else float("nan") for a, o in zip(total_accurate, total_observed)]
+    rows["total_share_accurate"] = [
+        float(a / o) if o else float("nan") for a, o in zip(total_accurate, total_observed)
+    ]
     return rows
 
 
@@ -227,24 +257,40 @@ def markdown(summary: dict) -> str:
     matches, points = summary["matches"], summary["points"]
     labels = [tolerance_label(t) for t in summary["tolerances"]]
     head = ["method", "all"] + matches["buckets"]
-    lines = [f"Verified {summary['features']} matches of {summary['num_scenes']} scenes by their error before "
-             "refinement: median px after (share within 1 px)", "",
-             "| " + " | ".join(head) + " |", "|" + "---|" * len(head),
-             "| matches | " + " | ".join(f"{n:,}" for n in [sum(matches["counts"]), *matches["counts"]]) + " |",
-             "| unrefined | " + " | ".join(f"{v:.3f}" for v in [matches["all_before_median"],
-                                                                   *matches["before_median"]]) + " |"]
+    lines = [
+        f"Verified {summary['features']} matches of {summary['num_scenes']} scenes by their error before "
+        "refinement: median px after (share within 1 px)",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+        "| matches | " + " | ".join(f"{n:,}" for n in [sum(matches["counts"]), *matches["counts"]]) + " |",
+        "| unrefined | "
+        + " | ".join(f"{v:.3f}" for v in [matches["all_before_median"], *matches["before_median"]])
+        + " |",
+    ]
     for method, row in matches["methods"].items():
         cells = [f"{row['median']:.3f} ({100 * row['within_1px']:.0f} %)"] + [
-            f"{m:.3f} ({100 * w:.0f} %)" for m, w in zip(row["bucket_median"], row["bucket_within_1px"])]
+            f"{m:.3f} ({100 * w:.0f} %)" for m, w in zip(row["bucket_median"], row["bucket_within_1px"])
+        ]
         lines.append(f"| {method} | " + " | ".join(cells) + " |")
     head = ["method", "all"] + points["buckets"]
-    lines += ["", f"Triangulated points by the worst unrefined error in their track: points, share accurate at "
-              f"{' / '.join(labels)} among observed (%)", "",
-              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += [
+        "",
+        f"Triangulated points by the worst unrefined error in their track: points, share accurate at "
+        f"{' / '.join(labels)} among observed (%)",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+    ]
     for method, row in points["methods"].items():
-        cells = [(row["total_points"], row["total_share_accurate"])] + list(zip(row["points"], row["share_accurate"]))
-        lines.append(f"| {method} | " + " | ".join(
-            f"{n:,}: " + " / ".join(f"{100 * s:.1f}" for s in shares) for n, shares in cells) + " |")
+        cells = [(row["total_points"], row["total_share_accurate"])] + list(
+            zip(row["points"], row["share_accurate"])
+        )
+        lines.append(
+            f"| {method} | "
+            + " | ".join(f"{n:,}: " + " / ".join(f"{100 * s:.1f}" for s in shares) for n, shares in cells)
+            + " |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -252,6 +298,7 @@ def plot(summary: dict, path: Path) -> None:
     """Per match bucket the share of the error left (median after / median before), and per point bucket the
     share accurate at the middle tolerance."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -279,9 +326,16 @@ def plot(summary: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def main(runs: list[Path], scene_root: Path, output: Path, features: str = "sift", methods: list[str] | None = None,
-         edges: tuple[float, ...] = (1, 2, 3, 4, 6, 8), tolerances: tuple[float, ...] = DEFAULT_TOLERANCES,
-         quiet: bool = False) -> dict:
+def main(
+    runs: list[Path],
+    scene_root: Path,
+    output: Path,
+    features: str = "sift",
+    methods: list[str] | None = None,
+    edges: tuple[float, ...] = (1, 2, 3, 4, 6, 8),
+    tolerances: tuple[float, ...] = DEFAULT_TOLERANCES,
+    quiet: bool = False,
+) -> dict:
     """Pool every scene of ``runs`` (their ground truth under ``scene_root``) and write the two tables."""
     edges = sorted(float(e) for e in edges)
     if not edges or edges[0] <= 0 or len(set(edges)) != len(edges):
@@ -296,12 +350,20 @@ def main(runs: list[Path], scene_root: Path, output: Path, features: str = "sift
         collect(features_dir, scene, chosen, tolerances, pooled)
     before = np.concatenate(pooled.before)
     after = {m: np.concatenate(pooled.after[m]) for m in chosen}
-    point_rows = {m: point_table(np.concatenate(pooled.worst[m]), np.concatenate(pooled.labels[m]), edges)
-                  for m in chosen}
-    summary = {"runs": [str(r) for r in runs], "features": features, "num_scenes": len(folders),
-               "scenes": [str(f.parent) for f in folders], "tolerances": list(tolerances), "edges": edges,
-               "matches": match_table(before, after, edges),
-               "points": {"buckets": bucket_names(edges) + ["no truth"], "methods": point_rows}}
+    point_rows = {
+        m: point_table(np.concatenate(pooled.worst[m]), np.concatenate(pooled.labels[m]), edges)
+        for m in chosen
+    }
+    summary = {
+        "runs": [str(r) for r in runs],
+        "features": features,
+        "num_scenes": len(folders),
+        "scenes": [str(f.parent) for f in folders],
+        "tolerances": list(tolerances),
+        "edges": edges,
+        "matches": match_table(before, after, edges),
+        "points": {"buckets": bucket_names(edges) + ["no truth"], "methods": point_rows},
+    }
     output = Path(output)
     output.mkdir(parents=True, exist_ok=True)
     (output / "buckets.json").write_text(json.dumps(summary, indent=1) + "\n")
@@ -313,23 +375,42 @@ def main(runs: list[Path], scene_root: Path, output: Path, features: str = "sift
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--runs", type=Path, nargs="+", required=True,
-                        help="output folders of bench_weights_eth3d.py / xrefine-sfm eth3d (pooled)")
-    parser.add_argument("--scene-root", type=Path, required=True,
-                        help="folder holding the rendered scenes of those runs (with ground_truth/)")
+    parser.add_argument(
+        "--runs",
+        type=Path,
+        nargs="+",
+        required=True,
+        help="output folders of bench_weights_eth3d.py / xrefine-sfm eth3d (pooled)",
+    )
+    parser.add_argument(
+        "--scene-root",
+        type=Path,
+        required=True,
+        help="folder holding the rendered scenes of those runs (with ground_truth/)",
+    )
     parser.add_argument("--features", default="sift", help="the runs' detector folder (sift, xfeat)")
-    parser.add_argument("--methods", nargs="+", default=None,
-                        help="method folders to compare (default: all in the first scene; 'none' is raw)")
-    parser.add_argument("--edges", type=float, nargs="+", default=[1, 2, 3, 4, 6, 8],
-                        help="bucket bounds in px of the unrefined error (the last bucket is open)")
+    parser.add_argument(
+        "--methods",
+        nargs="+",
+        default=None,
+        help="method folders to compare (default: all in the first scene; 'none' is raw)",
+    )
+    parser.add_argument(
+        "--edges",
+        type=float,
+        nargs="+",
+        default=[1, 2, 3, 4, 6, 8],
+        help="bucket bounds in px of the unrefined error (the last bucket is open)",
+    )
     parser.add_argument("--output", type=Path, default=Path("outputs/error_buckets"), help="output folder")
     parser.add_argument("--quiet", action="store_true", help="no progress bar, only warnings")
     args = parser.parse_args()
     if args.quiet:
         logger.setLevel("WARNING")
     try:
-        result = main(args.runs, args.scene_root, args.output, args.features, args.methods, args.edges,
-                      quiet=args.quiet)
+        result = main(
+            args.runs, args.scene_root, args.output, args.features, args.methods, args.edges, quiet=args.quiet
+        )
     except XRefineError as err:
         raise SystemExit(f"error: {err}") from None
     print(result["table"])

@@ -26,15 +26,25 @@ import numpy as np
 from eval_eth3d import f1_scores, load_reconstruction, load_scans, write_ply
 from eval_eth3d.accuracy import compute_accuracy
 from eval_eth3d.completeness import compute_completeness
-from eval_eth3d.evaluate import (DEFAULT_BEAM_DIVERGENCE_HALFANGLE_DEG, DEFAULT_BEAM_START_RADIUS_METERS,
-                                 DEFAULT_VOXEL_SIZE)
+from eval_eth3d.evaluate import (
+    DEFAULT_BEAM_DIVERGENCE_HALFANGLE_DEG,
+    DEFAULT_BEAM_START_RADIUS_METERS,
+    DEFAULT_VOXEL_SIZE,
+)
 from eval_eth3d.voxels import voxel_size_inverse
 
 ROOM = (np.array([0.0, 0.0, 0.0]), np.array([30.0, 20.0, 6.0]))
-BOXES = [(np.array([5.0, 4.0, 0.0]), np.array([8.0, 7.0, 2.5])),
-         (np.array([18.0, 12.0, 0.0]), np.array([20.0, 16.0, 4.0])),
-         (np.array([12.0, 2.0, 0.0]), np.array([13.0, 3.0, 6.0]))]
-STATIONS = [((4.0, 15.0, 1.6), 0.3), ((25.0, 5.0, 1.5), 1.9), ((15.0, 10.0, 1.7), -2.2), ((9.0, 9.0, 1.4), 3.0)]
+BOXES = [
+    (np.array([5.0, 4.0, 0.0]), np.array([8.0, 7.0, 2.5])),
+    (np.array([18.0, 12.0, 0.0]), np.array([20.0, 16.0, 4.0])),
+    (np.array([12.0, 2.0, 0.0]), np.array([13.0, 3.0, 6.0])),
+]
+STATIONS = [
+    ((4.0, 15.0, 1.6), 0.3),
+    ((25.0, 5.0, 1.5), 1.9),
+    ((15.0, 10.0, 1.7), -2.2),
+    ((9.0, 9.0, 1.4), 3.0),
+]
 TOLERANCES = (0.01, 0.02, 0.05)
 
 
@@ -64,10 +74,14 @@ def make_scene(folder: Path, num_scan_points: int, num_reconstruction: int, seed
     per_station = num_scan_points // len(STATIONS)
     num_azimuth = int(round(math.sqrt(per_station * 1.25)))
     num_inclination = per_station // num_azimuth
-    azimuth, inclination = np.meshgrid(np.linspace(-math.pi, math.pi, num_azimuth, endpoint=False),
-                                       np.linspace(0.05 * math.pi, 0.83 * math.pi, num_inclination))
-    local_directions = np.stack([np.sin(inclination) * np.cos(azimuth), np.sin(inclination) * np.sin(azimuth),
-                                 np.cos(inclination)], axis=-1).reshape(-1, 3)
+    azimuth, inclination = np.meshgrid(
+        np.linspace(-math.pi, math.pi, num_azimuth, endpoint=False),
+        np.linspace(0.05 * math.pi, 0.83 * math.pi, num_inclination),
+    )
+    local_directions = np.stack(
+        [np.sin(inclination) * np.cos(azimuth), np.sin(inclination) * np.sin(azimuth), np.cos(inclination)],
+        axis=-1,
+    ).reshape(-1, 3)
     meshes, samples = [], []
     for k, (position, yaw) in enumerate(STATIONS, start=1):
         rotation, origin = yaw_pitch(yaw), np.array(position)
@@ -80,17 +94,29 @@ def make_scene(folder: Path, num_scan_points: int, num_reconstruction: int, seed
         matrix = np.eye(4)
         matrix[:3, :3], matrix[:3, 3] = rotation, origin
         rows = "\n".join(" ".join(f"{v:.9g}" for v in row) for row in matrix)
-        meshes.append(f'  <MLMesh label="scan{k}" filename="scan{k}.ply">\n   <MLMatrix44>\n{rows}\n</MLMatrix44>\n'
-                      f'  </MLMesh>\n')
-    (folder / "scan_alignment.mlp").write_text("<!DOCTYPE MeshLabDocument>\n<MeshLabProject>\n <MeshGroup>\n"
-                                               + "".join(meshes) + " </MeshGroup>\n</MeshLabProject>\n")
+        meshes.append(
+            f'  <MLMesh label="scan{k}" filename="scan{k}.ply">\n   <MLMatrix44>\n{rows}\n</MLMatrix44>\n'
+            f"  </MLMesh>\n"
+        )
+    (folder / "scan_alignment.mlp").write_text(
+        "<!DOCTYPE MeshLabDocument>\n<MeshLabProject>\n <MeshGroup>\n"
+        + "".join(meshes)
+        + " </MeshGroup>\n</MeshLabProject>\n"
+    )
     reconstruction = np.concatenate(samples) + rng.normal(0, 0.01, (len(STATIONS) * len(samples[0]), 3))
     outliers = rng.random(len(reconstruction)) < 0.1
     reconstruction[outliers] = rng.uniform(ROOM[0], ROOM[1], (int(outliers.sum()), 3))
-    write_ply(folder / "reconstruction.ply", reconstruction.astype(np.float32),
-              np.full((len(reconstruction), 3), 128, np.uint8))
-    return {"mlp": str(folder / "scan_alignment.mlp"), "reconstruction": str(folder / "reconstruction.ply"),
-            "scan_points": len(STATIONS) * len(local_directions), "reconstruction_points": len(reconstruction)}
+    write_ply(
+        folder / "reconstruction.ply",
+        reconstruction.astype(np.float32),
+        np.full((len(reconstruction), 3), 128, np.uint8),
+    )
+    return {
+        "mlp": str(folder / "scan_alignment.mlp"),
+        "reconstruction": str(folder / "reconstruction.ply"),
+        "scan_points": len(STATIONS) * len(local_directions),
+        "reconstruction_points": len(reconstruction),
+    }
 
 
 def peak_rss_mib() -> float:
@@ -116,18 +142,26 @@ def measure(reconstruction_path: str, mlp_path: str) -> dict:
     phase("completeness", begin)
     begin = time.perf_counter()
     tan_divergence = math.tan(math.pi / 180.0 * DEFAULT_BEAM_DIVERGENCE_HALFANGLE_DEG)
-    accuracy = compute_accuracy(reconstruction, scans, tolerances, voxel_size_inv,
-                                np.float32(DEFAULT_BEAM_START_RADIUS_METERS), np.float32(tan_divergence))
+    accuracy = compute_accuracy(
+        reconstruction,
+        scans,
+        tolerances,
+        voxel_size_inv,
+        np.float32(DEFAULT_BEAM_START_RADIUS_METERS),
+        np.float32(tan_divergence),
+    )
     phase("accuracy", begin)
     phase("total", started)
-    return {"phases": phases,
-            "tolerances": list(TOLERANCES),
-            "completenesses": completeness.completeness.tolist(),
-            "accuracies": accuracy.accuracy.tolist(),
-            "f1_scores": f1_scores(accuracy.accuracy, completeness.completeness).tolist(),
-            "completeness_cells": completeness.num_cells,
-            "accurate_points": accuracy.num_accurate.tolist(),
-            "inaccurate_points": accuracy.num_inaccurate.tolist()}
+    return {
+        "phases": phases,
+        "tolerances": list(TOLERANCES),
+        "completenesses": completeness.completeness.tolist(),
+        "accuracies": accuracy.accuracy.tolist(),
+        "f1_scores": f1_scores(accuracy.accuracy, completeness.completeness).tolist(),
+        "completeness_cells": completeness.num_cells,
+        "accurate_points": accuracy.num_accurate.tolist(),
+        "inaccurate_points": accuracy.num_inaccurate.tolist(),
+    }
 
 
 def main(output: Path, num_scan_points: int, num_reconstruction: int, workdir: Path | None) -> dict:
@@ -141,7 +175,9 @@ def main(output: Path, num_scan_points: int, num_reconstruction: int, workdir: P
         scene["generate_seconds"] = time.perf_counter() - begin
         with ProcessPoolExecutor(1, mp_context=spawn) as pool:
             record = pool.submit(measure, scene["reconstruction"], scene["mlp"]).result()
-    record["scene"] = {key: scene[key] for key in ("scan_points", "reconstruction_points", "generate_seconds")}
+    record["scene"] = {
+        key: scene[key] for key in ("scan_points", "reconstruction_points", "generate_seconds")
+    }
     record["cpus"] = os.cpu_count()
     print(f"{'phase':<20}{'seconds':>10}{'peak RSS MiB':>15}")
     for row in record["phases"]:
@@ -155,11 +191,21 @@ def main(output: Path, num_scan_points: int, num_reconstruction: int, workdir: P
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
-    parser.add_argument("--output", type=Path, default=Path("outputs/bench_eval_eth3d.json"),
-                        help="where to write the JSON record")
-    parser.add_argument("--scan_points", type=int, default=20_000_000, help="total scan points over 4 stations")
+    parser.add_argument(
+        "--output",
+        type=Path,
+        default=Path("outputs/bench_eval_eth3d.json"),
+        help="where to write the JSON record",
+    )
+    parser.add_argument(
+        "--scan_points", type=int, default=20_000_000, help="total scan points over 4 stations"
+    )
     parser.add_argument("--reconstruction_points", type=int, default=200_000, help="reconstruction points")
-    parser.add_argument("--workdir", type=Path, default=None,
-                        help="folder for the temporary scene files (~250 MB at the default size)")
+    parser.add_argument(
+        "--workdir",
+        type=Path,
+        default=None,
+        help="folder for the temporary scene files (~250 MB at the default size)",
+    )
     args = parser.parse_args()
     main(args.output, args.scan_points, args.reconstruction_points, args.workdir)

@@ -97,17 +97,31 @@ def measure(net: XRefineNet, track_length: int, members: int, batch_size: int | 
     pairwise = best_time(run_baseline, repeats)
     first = slice(0, batch_size)
     first_tracks, local_track = torch.unique(track_t[first], return_inverse=True)
-    work_ratio = (counted_flops(lambda: baseline(ref_t[track_t[first]], mem_t[first]))
-                  / counted_flops(lambda: net.refine_members(ref_t[first_tracks], mem_t[first], local_track)))
+    work_ratio = counted_flops(lambda: baseline(ref_t[track_t[first]], mem_t[first])) / counted_flops(
+        lambda: net.refine_members(ref_t[first_tracks], mem_t[first], local_track)
+    )
     n = len(member_track)
-    return {"track_length": track_length, "refined": n, "batch_size": batch_size, "work_ratio": work_ratio,
-            "nview_fp32_kps_per_s": n / nview_fp32, "nview_default_kps_per_s": n / nview_default,
-            "pairwise_kps_per_s": n / pairwise, "speedup_fp32": pairwise / nview_fp32,
-            "speedup_default": pairwise / nview_default}
+    return {
+        "track_length": track_length,
+        "refined": n,
+        "batch_size": batch_size,
+        "work_ratio": work_ratio,
+        "nview_fp32_kps_per_s": n / nview_fp32,
+        "nview_default_kps_per_s": n / nview_default,
+        "pairwise_kps_per_s": n / pairwise,
+        "speedup_fp32": pairwise / nview_fp32,
+        "speedup_default": pairwise / nview_default,
+    }
 
 
-def main(weights: dict[str, Path | None], members: int, batch_size: int | None, repeats: int,
-         threads: int | None, output: Path | None) -> list[dict]:
+def main(
+    weights: dict[str, Path | None],
+    members: int,
+    batch_size: int | None,
+    repeats: int,
+    threads: int | None,
+    output: Path | None,
+) -> list[dict]:
     if threads:
         torch.set_num_threads(threads)
     precision = InferenceOptions().resolved_precision(torch.device("cpu"))
@@ -118,39 +132,71 @@ def main(weights: dict[str, Path | None], members: int, batch_size: int | None, 
         for length in TRACK_LENGTHS:
             row = {"variant": variant, **measure(net, length, members, batch_size, repeats)}
             rows.append(row)
-            print(f"{variant:6s} L={length:3d}  n-view fp32 {row['nview_fp32_kps_per_s']:7.0f}  "
-                  f"n-view {precision} {row['nview_default_kps_per_s']:7.0f}  "
-                  f"pairwise {row['pairwise_kps_per_s']:7.0f} kp/s   speed-up {row['speedup_fp32']:.2f}x / "
-                  f"{row['speedup_default']:.2f}x (work ratio {row['work_ratio']:.2f}x)", flush=True)
-    print(f"\n| variant | track length | n-view fp32 kp/s | n-view default ({precision} encoder) kp/s | "
-          "pairwise (official design, fp32) kp/s | work ratio | speed-up fp32 | speed-up default |")
+            print(
+                f"{variant:6s} L={length:3d}  n-view fp32 {row['nview_fp32_kps_per_s']:7.0f}  "
+                f"n-view {precision} {row['nview_default_kps_per_s']:7.0f}  "
+                f"pairwise {row['pairwise_kps_per_s']:7.0f} kp/s   speed-up {row['speedup_fp32']:.2f}x / "
+                f"{row['speedup_default']:.2f}x (work ratio {row['work_ratio']:.2f}x)",
+                flush=True,
+            )
+    print(
+        f"\n| variant | track length | n-view fp32 kp/s | n-view default ({precision} encoder) kp/s | "
+        "pairwise (official design, fp32) kp/s | work ratio | speed-up fp32 | speed-up default |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['variant']} | {r['track_length']} | {r['nview_fp32_kps_per_s']:.0f} | "
-              f"{r['nview_default_kps_per_s']:.0f} | {r['pairwise_kps_per_s']:.0f} | {r['work_ratio']:.2f}x | "
-              f"{r['speedup_fp32']:.2f}x | "
-              f"{r['speedup_default']:.2f}x |")
+        print(
+            f"| {r['variant']} | {r['track_length']} | {r['nview_fp32_kps_per_s']:.0f} | "
+            f"{r['nview_default_kps_per_s']:.0f} | {r['pairwise_kps_per_s']:.0f} | {r['work_ratio']:.2f}x | "
+            f"{r['speedup_fp32']:.2f}x | "
+            f"{r['speedup_default']:.2f}x |"
+        )
     if output:
-        output.write_text(json.dumps({"threads": torch.get_num_threads(), "members": members,
-                                      "default_precision": precision, "rows": rows}, indent=2))
+        output.write_text(
+            json.dumps(
+                {
+                    "threads": torch.get_num_threads(),
+                    "members": members,
+                    "default_precision": precision,
+                    "rows": rows,
+                },
+                indent=2,
+            )
+        )
         print(f"wrote {output}")
     return rows
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--weights-dir", type=Path, default=None,
-                        help="folder with the official *_adjust_only_second_keypoint.pth files "
-                             "(default: random weights, which time the same)")
+    parser.add_argument(
+        "--weights-dir",
+        type=Path,
+        default=None,
+        help="folder with the official *_adjust_only_second_keypoint.pth files "
+        "(default: random weights, which time the same)",
+    )
     parser.add_argument("--members", type=int, default=16384, help="refined keypoints per measurement")
-    parser.add_argument("--batch-size", type=int, default=None,
-                        help="members per forward pass, the same for both paths (default: the engine's CPU "
-                             "default for the variant)")
+    parser.add_argument(
+        "--batch-size",
+        type=int,
+        default=None,
+        help="members per forward pass, the same for both paths (default: the engine's CPU "
+        "default for the variant)",
+    )
     parser.add_argument("--repeats", type=int, default=5, help="timed repeats (the best is kept)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     parser.add_argument("--output", type=Path, default=Path("bench_model.json"), help="JSON result file")
     args = parser.parse_args()
-    names = {"small": "xrefine_small_general_adjust_only_second_keypoint.pth",
-             "large": "xrefine_large_general_adjust_only_second_keypoint.pth"}
-    main({v: (args.weights_dir / n if args.weights_dir else None) for v, n in names.items()},
-         args.members, args.batch_size, args.repeats, args.threads, args.output)
+    names = {
+        "small": "xrefine_small_general_adjust_only_second_keypoint.pth",
+        "large": "xrefine_large_general_adjust_only_second_keypoint.pth",
+    }
+    main(
+        {v: (args.weights_dir / n if args.weights_dir else None) for v, n in names.items()},
+        args.members,
+        args.batch_size,
+        args.repeats,
+        args.threads,
+        args.output,
+    )

@@ -65,10 +65,14 @@ def scores(model_dir: Path, truth_dir: Path, scans) -> dict:
     aligned = np.linalg.norm(np.array([sim * c for c in centres]) - true, axis=1)
     points = np.array([sim * p.xyz for p in rec.points3D.values()])
     result = evaluate(points, scans, TOLERANCES)
-    return {"points3D": rec.num_points3D(), "reprojection_px": rec.compute_mean_reprojection_error(),
-            "position_mm_max": 1000 * float(np.linalg.norm(centres - true, axis=1).max()),
-            "aligned_position_mm_mean": 1000 * float(aligned.mean()), "aligned_scale": sim.scale,
-            "accuracy": dict(zip(TOLERANCES, result.accuracies))}
+    return {
+        "points3D": rec.num_points3D(),
+        "reprojection_px": rec.compute_mean_reprojection_error(),
+        "position_mm_max": 1000 * float(np.linalg.norm(centres - true, axis=1).max()),
+        "aligned_position_mm_mean": 1000 * float(aligned.mean()),
+        "aligned_scale": sim.scale,
+        "accuracy": dict(zip(TOLERANCES, result.accuracies)),
+    }
 
 
 def run_variant(scene: Scene, sigma: float, weights: str, work: Path, seed: int) -> dict:
@@ -83,41 +87,73 @@ def run_variant(scene: Scene, sigma: float, weights: str, work: Path, seed: int)
     model = work / f"input_{sigma}"
     rec = triangulate_model(load_model(scene.calibration_dir), noisy, scene.image_dir, model)
     rec.export_PLY(model / "reconstruction.ply")
-    report, _ = refine_model(noisy, scene.image_dir, model, work / f"refined_fixed_{sigma}",
-                             output=work / f"refined_{sigma}.db", retriangulate=True, bundle_adjust=True,
-                             weights=weights, reference="lowest-error", quiet=True)
+    report, _ = refine_model(
+        noisy,
+        scene.image_dir,
+        model,
+        work / f"refined_fixed_{sigma}",
+        output=work / f"refined_{sigma}.db",
+        retriangulate=True,
+        bundle_adjust=True,
+        weights=weights,
+        reference="lowest-error",
+        quiet=True,
+    )
     write_refined_model(model, work / f"refined_{sigma}.db", work / f"refined_free_{sigma}", True, True, True)
     for poses in ("fixed", "free"):
         write_refined_model(model, noisy, work / f"raw_{poses}_{sigma}", True, True, poses == "free")
     scans = load_scans(scene.mlp_path)
-    rows = {name: scores(work / f"{name}_{sigma}", scene.calibration_dir, scans)
-            for name in ("input", "raw_fixed", "refined_fixed", "raw_free", "refined_free")}
+    rows = {
+        name: scores(work / f"{name}_{sigma}", scene.calibration_dir, scans)
+        for name in ("input", "raw_fixed", "refined_fixed", "raw_free", "refined_free")
+    }
     rows["refined_fixed"]["shift_px_median"] = report.shift_px_median
     for strategy in REFERENCES:  # the reference choice, with fixed poses (lowest-error is refined_fixed)
         name = f"ref {strategy}"
         out = work / f"refined_{strategy}_{sigma}"
-        report, _ = refine_model(noisy, scene.image_dir, model, out, output=work / f"refined_{strategy}_{sigma}.db",
-                                 retriangulate=True, bundle_adjust=True, weights=weights, reference=strategy,
-                                 quiet=True)
+        report, _ = refine_model(
+            noisy,
+            scene.image_dir,
+            model,
+            out,
+            output=work / f"refined_{strategy}_{sigma}.db",
+            retriangulate=True,
+            bundle_adjust=True,
+            weights=weights,
+            reference=strategy,
+            quiet=True,
+        )
         rows[name] = {**scores(out, scene.calibration_dir, scans), "shift_px_median": report.shift_px_median}
     return rows
 
 
-def main(weights: str, output: Path | None, noise: list[float], num_images: int, width: int, seed: int,
-         work_dir: Path, preset: str = "indoor") -> dict:
+def main(
+    weights: str,
+    output: Path | None,
+    noise: list[float],
+    num_images: int,
+    width: int,
+    seed: int,
+    work_dir: Path,
+    preset: str = "indoor",
+) -> dict:
     work_dir.mkdir(parents=True, exist_ok=True)
     root = work_dir / "scene"
     if not root.exists():
         generate_scene(root, preset=preset, num_images=num_images, width=width, seed=seed, quiet=True)
     scene = Scene(preset, root)
     results = {str(s): run_variant(scene, s, weights, work_dir, seed) for s in noise}
-    print(f"{'noise':>5} {'model':>22} {'points':>6} {'reproj px':>9} {'pos max mm':>10} {'aligned mm':>10} "
-          + " ".join(f"{'acc ' + str(int(t * 100)) + 'cm':>8}" for t in TOLERANCES))
+    print(
+        f"{'noise':>5} {'model':>22} {'points':>6} {'reproj px':>9} {'pos max mm':>10} {'aligned mm':>10} "
+        + " ".join(f"{'acc ' + str(int(t * 100)) + 'cm':>8}" for t in TOLERANCES)
+    )
     for sigma, rows in results.items():
         for name, r in rows.items():
-            print(f"{sigma:>5} {name:>22} {r['points3D']:>6} {r['reprojection_px']:>9.3f} "
-                  f"{r['position_mm_max']:>10.2f} {r['aligned_position_mm_mean']:>10.2f} "
-                  + " ".join(f"{100 * r['accuracy'][t]:>7.1f}%" for t in TOLERANCES))
+            print(
+                f"{sigma:>5} {name:>22} {r['points3D']:>6} {r['reprojection_px']:>9.3f} "
+                f"{r['position_mm_max']:>10.2f} {r['aligned_position_mm_mean']:>10.2f} "
+                + " ".join(f"{100 * r['accuracy'][t]:>7.1f}%" for t in TOLERANCES)
+            )
     if output:
         output.write_text(json.dumps(results, indent=2, default=str) + "\n")
     return results
@@ -127,13 +163,33 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     parser.add_argument("--weights", required=True, help="second-only XRefine weights (.pth or .pt)")
     parser.add_argument("--output", type=Path, help="write the results as JSON here")
-    parser.add_argument("--noise", type=float, nargs="+", default=[0.0, 1.0],
-                        help="Gaussian noise (px per axis) added to the SIFT keypoints, one run each")
+    parser.add_argument(
+        "--noise",
+        type=float,
+        nargs="+",
+        default=[0.0, 1.0],
+        help="Gaussian noise (px per axis) added to the SIFT keypoints, one run each",
+    )
     parser.add_argument("--num-images", type=int, default=8, help="images of the rendered scene")
-    parser.add_argument("--preset", default="indoor", choices=("indoor", "outdoor"), help="rendered scene preset")
+    parser.add_argument(
+        "--preset", default="indoor", choices=("indoor", "outdoor"), help="rendered scene preset"
+    )
     parser.add_argument("--width", type=int, default=640, help="image width of the rendered scene (px)")
     parser.add_argument("--seed", type=int, default=5, help="scene and noise seed")
-    parser.add_argument("--work-dir", type=Path, default=Path("outputs/bench_model_tracks"),
-                        help="scene, databases and models (reused when present)")
+    parser.add_argument(
+        "--work-dir",
+        type=Path,
+        default=Path("outputs/bench_model_tracks"),
+        help="scene, databases and models (reused when present)",
+    )
     args = parser.parse_args()
-    main(args.weights, args.output, args.noise, args.num_images, args.width, args.seed, args.work_dir, args.preset)
+    main(
+        args.weights,
+        args.output,
+        args.noise,
+        args.num_images,
+        args.width,
+        args.seed,
+        args.work_dir,
+        args.preset,
+    )

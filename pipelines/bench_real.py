@@ -47,7 +47,6 @@ from xrefine_sfm.inference import InferenceOptions
 from xrefine_sfm.matching import exhaustive_pairs, match_mutual_nn
 from xrefine_sfm.model_tracks import bundle_adjust, update_points2D
 from xrefine_sfm.refine import RefineOptions, load_model, refine_database
-from xrefine_sfm.triangulate import TriangulationSummary
 from xrefine_sfm.triangulate import main as triangulate_known_poses
 
 DEFAULT_PHOTOS = Path(__file__).resolve().parents[1] / ".." / "shared" / "real" / "sacre_coeur" / "images"
@@ -65,6 +64,7 @@ QUICK_STEREO_KEYPOINTS, QUICK_PHOTOS, QUICK_MAX_EDGE, QUICK_FEATURES = 400, 8, 8
 
 
 # --- methods --------------------------------------------------------------------------------------------
+
 
 @dataclass
 class Method:
@@ -109,14 +109,18 @@ def parse_variant(spec: str) -> tuple[str, dict]:
     if not sep or not name or not rest:
         raise XRefineError(f"--variant {spec!r}: expected NAME=field=value[,field=value]")
     changes = {}
-    defaults = {**{k: getattr(RefineOptions(), k) for k in OPTION_FIELDS},
-                **{k: getattr(InferenceOptions(), k) for k in INFERENCE_FIELDS}}
+    defaults = {
+        **{k: getattr(RefineOptions(), k) for k in OPTION_FIELDS},
+        **{k: getattr(InferenceOptions(), k) for k in INFERENCE_FIELDS},
+    }
     for item in rest.split(","):
         key, sep, value = item.partition("=")
         key = key.strip().replace("-", "_")
         if not sep or key not in defaults:
-            raise XRefineError(f"--variant {spec!r}: {key!r} is not a refine option (choose from "
-                               f"{', '.join(sorted(defaults))})")
+            raise XRefineError(
+                f"--variant {spec!r}: {key!r} is not a refine option (choose from "
+                f"{', '.join(sorted(defaults))})"
+            )
         try:
             changes[key] = parse_value(value.strip(), defaults[key])
         except ValueError as err:
@@ -127,13 +131,18 @@ def parse_variant(spec: str) -> tuple[str, dict]:
 def build_methods(official: Path | None, variants: list[str], threads: int | None) -> list[Method]:
     """raw, shipped (default options), official (when given), then each variant over the default options."""
     base = RefineOptions(quiet=True, inference=InferenceOptions(threads=threads))
-    methods = [Method("raw", "keypoints as they start, unrefined"),
-               Method("shipped", "refine_database with default options (shipped weights)", base)]
+    methods = [
+        Method("raw", "keypoints as they start, unrefined"),
+        Method("shipped", "refine_database with default options (shipped weights)", base),
+    ]
     if official is not None:
         if not official.is_file():
             raise XRefineError(f"{official}: --official checkpoint not found")
-        methods.append(Method("official", f"default options with weights {official.name}",
-                              replace(base, weights=official)))
+        methods.append(
+            Method(
+                "official", f"default options with weights {official.name}", replace(base, weights=official)
+            )
+        )
     for spec in variants:
         name, changes = parse_variant(spec)
         if any(m.name == name for m in methods):
@@ -170,8 +179,9 @@ class Refiner:
         if method.options is None:
             return database
         output.unlink(missing_ok=True)
-        refine_database(database, image_dir, output, method.options, self.model(method),
-                        **(method.changes or {}))
+        refine_database(
+            database, image_dir, output, method.options, self.model(method), **(method.changes or {})
+        )
         return output
 
 
@@ -189,8 +199,10 @@ def patch_classes(disparity: np.ndarray, xy: np.ndarray) -> np.ndarray:
     col, row = np.floor(xy[:, 0]).astype(int), np.floor(xy[:, 1]).astype(int)
     out = np.empty(len(xy), dtype=object)
     for k, (c, r) in enumerate(zip(col, row)):
-        patch = disparity[max(r - PATCH_RADIUS, 0):min(r + PATCH_RADIUS + 1, height),
-                          max(c - PATCH_RADIUS, 0):min(c + PATCH_RADIUS + 1, width)]
+        patch = disparity[
+            max(r - PATCH_RADIUS, 0) : min(r + PATCH_RADIUS + 1, height),
+            max(c - PATCH_RADIUS, 0) : min(c + PATCH_RADIUS + 1, width),
+        ]
         if not np.isfinite(patch).all():
             out[k] = "invalid-in-patch"
         else:
@@ -206,12 +218,16 @@ def disparity_at(disparity: np.ndarray, xy: np.ndarray) -> np.ndarray:
     c0 = np.clip(np.floor(u).astype(int), 0, width - 2)
     r0 = np.clip(np.floor(v).astype(int), 0, height - 2)
     fu, fv = np.clip(u - c0, 0, 1), np.clip(v - r0, 0, 1)
-    corners = np.stack([disparity[r0, c0], disparity[r0, c0 + 1], disparity[r0 + 1, c0],
-                        disparity[r0 + 1, c0 + 1]], 1).astype(np.float64)
-    bilinear = ((1 - fv) * ((1 - fu) * corners[:, 0] + fu * corners[:, 1])
-                + fv * ((1 - fu) * corners[:, 2] + fu * corners[:, 3]))
-    own = disparity[np.clip(np.floor(xy[:, 1]).astype(int), 0, height - 1),
-                    np.clip(np.floor(xy[:, 0]).astype(int), 0, width - 1)].astype(np.float64)
+    corners = np.stack(
+        [disparity[r0, c0], disparity[r0, c0 + 1], disparity[r0 + 1, c0], disparity[r0 + 1, c0 + 1]], 1
+    ).astype(np.float64)
+    bilinear = (1 - fv) * ((1 - fu) * corners[:, 0] + fu * corners[:, 1]) + fv * (
+        (1 - fu) * corners[:, 2] + fu * corners[:, 3]
+    )
+    own = disparity[
+        np.clip(np.floor(xy[:, 1]).astype(int), 0, height - 1),
+        np.clip(np.floor(xy[:, 0]).astype(int), 0, width - 1),
+    ].astype(np.float64)
     with np.errstate(invalid="ignore"):
         agree = np.isfinite(corners).all(axis=1) & (np.ptp(corners, axis=1) < 1.0)
     out = np.where(agree, bilinear, own)
@@ -222,11 +238,15 @@ def error_stats(start_error: np.ndarray, end_error: np.ndarray) -> dict:
     """Median / p90 / p99 / mean of the end error and the shares > 0.5 px worse / better than at the start."""
     if len(end_error) == 0:
         return {"n": 0, "median": None, "p90": None, "p99": None, "mean": None, "worse": None, "better": None}
-    return {"n": int(len(end_error)), "median": float(np.median(end_error)),
-            "p90": float(np.percentile(end_error, 90)), "p99": float(np.percentile(end_error, 99)),
-            "mean": float(np.mean(end_error)),
-            "worse": float(np.mean(end_error > start_error + CHANGE_PX)),
-            "better": float(np.mean(end_error < start_error - CHANGE_PX))}
+    return {
+        "n": int(len(end_error)),
+        "median": float(np.median(end_error)),
+        "p90": float(np.percentile(end_error, 90)),
+        "p99": float(np.percentile(end_error, 99)),
+        "mean": float(np.mean(end_error)),
+        "worse": float(np.mean(end_error > start_error + CHANGE_PX)),
+        "better": float(np.mean(end_error < start_error - CHANGE_PX)),
+    }
 
 
 def stereo_scores(start: np.ndarray, end: np.ndarray, truth: np.ndarray, classes: np.ndarray) -> dict:
@@ -242,6 +262,7 @@ def stereo_scores(start: np.ndarray, end: np.ndarray, truth: np.ndarray, classes
 
 
 # --- stereo: data and run ---------------------------------------------------------------------------------
+
 
 @dataclass
 class StereoStart:
@@ -259,8 +280,13 @@ def unique_positions(keypoints: np.ndarray, descriptors: np.ndarray) -> tuple[np
     return keypoints[first], descriptors[first]
 
 
-def stereo_starts(left_gray: np.ndarray, right_gray: np.ndarray, disparity: np.ndarray, limit: int | None,
-                  rng: np.random.Generator) -> tuple[dict[str, StereoStart], dict]:
+def stereo_starts(
+    left_gray: np.ndarray,
+    right_gray: np.ndarray,
+    disparity: np.ndarray,
+    limit: int | None,
+    rng: np.random.Generator,
+) -> tuple[dict[str, StereoStart], dict]:
     """The three starts of the right keypoints, for left SIFT keypoints whose truth lies inside the image
     (at most ``limit`` of them, drawn at random), and how many keypoints were detected / had no truth."""
     height, width = disparity.shape
@@ -279,20 +305,28 @@ def stereo_starts(left_gray: np.ndarray, right_gray: np.ndarray, disparity: np.n
     matches, _ = match_mutual_nn(l2_normalised(left_desc), l2_normalised(right_desc))
     near = np.all(np.abs(right[matches[:, 1], :2] - truth[matches[:, 0]]) <= SIFT_MATCH_WINDOW_PX, axis=1)
     il, ir = matches[near, 0].astype(int), matches[near, 1].astype(int)
-    return {"quantised": StereoStart(left, np.floor(truth) + 0.5, truth),
-            "sift": StereoStart(left[il], right[ir], truth[il]),
-            "gt+N(0,1px)": StereoStart(left, noisy, truth)}, counts
+    return {
+        "quantised": StereoStart(left, np.floor(truth) + 0.5, truth),
+        "sift": StereoStart(left[il], right[ir], truth[il]),
+        "gt+N(0,1px)": StereoStart(left, noisy, truth),
+    }, counts
 
 
 def write_stereo_database(path: Path, start: StereoStart, width: int, height: int) -> None:
     """Image 1 = left (references), image 2 = right (members), one camera, one verified match per keypoint."""
-    camera = pycolmap.Camera.create_from_model_id(1, pycolmap.CameraModelId.PINHOLE, 1.2 * width, width,
-                                                  height)
+    camera = pycolmap.Camera.create_from_model_id(
+        1, pycolmap.CameraModelId.PINHOLE, 1.2 * width, width, height
+    )
     index = np.arange(len(start.left))
     path.unlink(missing_ok=True)
-    create_database(path, [camera], [(1, "left.png", 1), (2, "right.png", 1)],
-                    {1: start.left.astype(np.float32), 2: start.right.astype(np.float32)},
-                    matches={(1, 2): np.c_[index, index]}, verified={(1, 2): np.c_[index, index]})
+    create_database(
+        path,
+        [camera],
+        [(1, "left.png", 1), (2, "right.png", 1)],
+        {1: start.left.astype(np.float32), 2: start.right.astype(np.float32)},
+        matches={(1, 2): np.c_[index, index]},
+        verified={(1, 2): np.c_[index, index]},
+    )
 
 
 def copy_database(source: Path, target: Path) -> Path:
@@ -324,8 +358,9 @@ def run_stereo(work: Path, refiner: Refiner, quick: bool) -> dict:
     for name, rgb in (("left.png", left_rgb), ("right.png", right_rgb)):
         cv2.imwrite(str(images / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     gray = [cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) for rgb in (left_rgb, right_rgb)]
-    starts, counts = stereo_starts(*gray, disparity, QUICK_STEREO_KEYPOINTS if quick else None,
-                           np.random.default_rng(NOISE_SEED))
+    starts, counts = stereo_starts(
+        *gray, disparity, QUICK_STEREO_KEYPOINTS if quick else None, np.random.default_rng(NOISE_SEED)
+    )
     rows = []
     for start_name, start in starts.items():
         database = work / f"{safe(start_name)}.db"
@@ -333,19 +368,30 @@ def run_stereo(work: Path, refiner: Refiner, quick: bool) -> dict:
         classes = patch_classes(disparity, start.left[:, :2])
         for method in refiner.methods:
             progress(f"stereo: {start_name} start, {method.name} ({len(start.left)} keypoints)")
-            refined = read_keypoints(refiner.run(method, database, images, work / f"{safe(start_name)}_"
-                                                 f"{safe(method.name)}.db"), work)
+            refined = read_keypoints(
+                refiner.run(method, database, images, work / f"{safe(start_name)}_{safe(method.name)}.db"),
+                work,
+            )
             left = start.left[:, :2].astype(np.float32)
             moved_references = int(np.any(refined["left.png"][:, :2] != left, axis=1).sum())
-            scores = stereo_scores(start.right[:, :2], refined["right.png"][:, :2].astype(np.float64),
-                                   start.truth, classes)
+            scores = stereo_scores(
+                start.right[:, :2], refined["right.png"][:, :2].astype(np.float64), start.truth, classes
+            )
             for subset in ("all", *PATCH_CLASSES):
-                rows.append({"start": start_name, "method": method.name, "subset": subset, **scores[subset],
-                             "references_moved": moved_references})
+                rows.append(
+                    {
+                        "start": start_name,
+                        "method": method.name,
+                        "subset": subset,
+                        **scores[subset],
+                        "references_moved": moved_references,
+                    }
+                )
     return {"image_size": [width, height], "left_keypoints": counts, "rows": rows}
 
 
 # --- multi-view: held-out reprojection --------------------------------------------------------------------
+
 
 def triangulate_weighted(cams: np.ndarray, rays: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """A 3D point from ``cams`` [K, 3, 4] (cam_from_world) and normalised image points ``rays`` [K, 2]:
@@ -359,7 +405,7 @@ def triangulate_weighted(cams: np.ndarray, rays: np.ndarray, weights: np.ndarray
         cam = cams[:, :, :3] @ xyz + cams[:, :, 3]  # [K, 3]
         z = cam[:, 2:3]
         residual = (cam[:, :2] / z - rays) * weights[:, None]
-        jac = (cams[:, :2, :3] / z[:, :, None] - cam[:, :2, None] * cams[:, None, 2, :3] / z[:, :, None] ** 2)
+        jac = cams[:, :2, :3] / z[:, :, None] - cam[:, :2, None] * cams[:, None, 2, :3] / z[:, :, None] ** 2
         jac = (jac * weights[:, None, None]).reshape(-1, 3)
         step = np.linalg.lstsq(jac, -residual.reshape(-1), rcond=None)[0]
         xyz = xyz + step
@@ -405,11 +451,17 @@ def held_out_stats(errors: np.ndarray) -> dict:
     finite = errors[np.isfinite(errors)]
     if not len(finite):
         return {"n": 0, "median": None, "mean": None, "p90": None, "behind": int(len(errors))}
-    return {"n": int(len(finite)), "median": float(np.median(finite)), "mean": float(np.mean(finite)),
-            "p90": float(np.percentile(finite, 90)), "behind": int(len(errors) - len(finite))}
+    return {
+        "n": int(len(finite)),
+        "median": float(np.median(finite)),
+        "mean": float(np.mean(finite)),
+        "p90": float(np.percentile(finite, 90)),
+        "behind": int(len(errors) - len(finite)),
+    }
 
 
 # --- multi-view: run ------------------------------------------------------------------------------------
+
 
 def mapping_options() -> pycolmap.IncrementalPipelineOptions:
     """Deterministic incremental mapping: one thread, a fixed seed."""
@@ -435,13 +487,17 @@ def map_from_scratch(database: Path, image_dir: Path, work: Path) -> pycolmap.Re
 def model_stats(rec: pycolmap.Reconstruction | None) -> dict:
     if rec is None:
         return {"images": 0, "points": 0, "track_length": None, "reprojection_error": None}
-    return {"images": rec.num_reg_images(), "points": rec.num_points3D(),
-            "track_length": rec.compute_mean_track_length(),
-            "reprojection_error": rec.compute_mean_reprojection_error()}
+    return {
+        "images": rec.num_reg_images(),
+        "points": rec.num_points3D(),
+        "track_length": rec.compute_mean_track_length(),
+        "reprojection_error": rec.compute_mean_reprojection_error(),
+    }
 
 
-def sift_database(image_dir: Path, names: list[str], database: Path, threads: int | None,
-                  quick: bool) -> None:
+def sift_database(
+    image_dir: Path, names: list[str], database: Path, threads: int | None, quick: bool
+) -> None:
     """COLMAP SIFT (one camera per image) and exhaustive matching with verification into ``database``."""
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = threads or -1
@@ -449,9 +505,15 @@ def sift_database(image_dir: Path, names: list[str], database: Path, threads: in
         extraction.max_image_size = QUICK_MAX_EDGE
         extraction.sift.max_num_features = QUICK_FEATURES
     reader = pycolmap.ImageReaderOptions()
-    pycolmap.extract_features(database, image_dir, image_names=names,
-                              camera_mode=pycolmap.CameraMode.PER_IMAGE, reader_options=reader,
-                              extraction_options=extraction, device=pycolmap.Device.cpu)
+    pycolmap.extract_features(
+        database,
+        image_dir,
+        image_names=names,
+        camera_mode=pycolmap.CameraMode.PER_IMAGE,
+        reader_options=reader,
+        extraction_options=extraction,
+        device=pycolmap.Device.cpu,
+    )
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = threads or -1
     pycolmap.set_random_seed(0)
@@ -480,14 +542,19 @@ def xfeat_database(image_dir: Path, rec: pycolmap.Reconstruction, database: Path
     ids = {im.name: im.image_id for im in images}
     matches = {}
     for a, b in exhaustive_pairs(sorted(ids, key=ids.get)):
-        m, _ = match_mutual_nn(features[a].descriptors, features[b].descriptors, spec.ratio,
-                               spec.min_similarity)
+        m, _ = match_mutual_nn(
+            features[a].descriptors, features[b].descriptors, spec.ratio, spec.min_similarity
+        )
         if len(m):
             matches[(ids[a], ids[b])] = m
     database.unlink(missing_ok=True)
-    create_database(database, list(rec.cameras.values()),
-                    [(im.image_id, im.name, im.camera_id) for im in images],
-                    {ids[n]: f.keypoints[:, :2] for n, f in features.items()}, matches=matches)
+    create_database(
+        database,
+        list(rec.cameras.values()),
+        [(im.image_id, im.name, im.camera_id) for im in images],
+        {ids[n]: f.keypoints[:, :2] for n, f in features.items()},
+        matches=matches,
+    )
 
 
 def triangulated_set(rec_dir: Path, database: Path, image_dir: Path, work: Path) -> tuple[Path, Path]:
@@ -508,11 +575,21 @@ def score_method(set_db: Path, set_model: Path, mapped: Path, image_dir: Path, w
     bundle_adjust(rec, refine_poses=True)
     held_out = held_out_stats(held_out_errors(rec))
     pycolmap.set_random_seed(0)
-    known = triangulate_known_poses(mapped, set_db, image_dir, work / "known_pose", verification="known-pose",
-                                    num_threads=1, overwrite=True)
-    known_stats = {"images": known.num_reg_images, "points": known.num_points3D,
-                   "track_length": known.mean_track_length,
-                   "reprojection_error": known.mean_reprojection_error}
+    known = triangulate_known_poses(
+        mapped,
+        set_db,
+        image_dir,
+        work / "known_pose",
+        verification="known-pose",
+        num_threads=1,
+        overwrite=True,
+    )
+    known_stats = {
+        "images": known.num_reg_images,
+        "points": known.num_points3D,
+        "track_length": known.mean_track_length,
+        "reprojection_error": known.mean_reprojection_error,
+    }
     scratch = model_stats(map_from_scratch(set_db, image_dir, work / "from_scratch"))
     return {"held_out": held_out, "known_pose": known_stats, "from_scratch": scratch}
 
@@ -557,13 +634,24 @@ def run_multiview(work: Path, photos: Path, refiner: Refiner, threads: int | Non
             folder = work / "runs" / f"{safe(set_name)}_{safe(method.name)}"
             folder.mkdir(parents=True, exist_ok=True)
             refined = refiner.run(method, set_db, photos, folder / "refined.db")
-            rows.append({"set": set_name, "method": method.name,
-                         **score_method(refined, set_model, mapped, photos, folder)})
-    return {"photos": str(photos), "images": names, "mapped": model_stats(mapped_rec), "rows": rows,
-            "notes": notes}
+            rows.append(
+                {
+                    "set": set_name,
+                    "method": method.name,
+                    **score_method(refined, set_model, mapped, photos, folder),
+                }
+            )
+    return {
+        "photos": str(photos),
+        "images": names,
+        "mapped": model_stats(mapped_rec),
+        "rows": rows,
+        "notes": notes,
+    }
 
 
 # --- output ---------------------------------------------------------------------------------------------
+
 
 def safe(name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
@@ -599,42 +687,69 @@ def fmt(value, digits: int = 3) -> str:
 def markdown(result: dict) -> str:
     """The tables of a result (as written to bench_real.json)."""
     cpu = result["cpu"]
-    lines = [f"# bench_real ({cpu['model_name']}, AMX {'yes' if cpu['amx'] else 'no'}, "
-             f"{result['wall_s']:.0f} s{', quick' if result['quick'] else ''})", "",
-             "Methods: " + "; ".join(f"**{m['name']}**: {m['description']}" for m in result["methods"]), ""]
+    lines = [
+        f"# bench_real ({cpu['model_name']}, AMX {'yes' if cpu['amx'] else 'no'}, "
+        f"{result['wall_s']:.0f} s{', quick' if result['quick'] else ''})",
+        "",
+        "Methods: " + "; ".join(f"**{m['name']}**: {m['description']}" for m in result["methods"]),
+        "",
+    ]
     stereo = result.get("stereo")
     if stereo:
-        lines += ["## Stereo (motorcycle), error to the truth in px", "",
-                  "| start | method | patches | n | median | p90 | p99 | mean | > 0.5 px worse "
-                  "| > 0.5 px better |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+        lines += [
+            "## Stereo (motorcycle), error to the truth in px",
+            "",
+            "| start | method | patches | n | median | p90 | p99 | mean | > 0.5 px worse | > 0.5 px better |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
         for r in stereo["rows"]:
-            lines.append(f"| {r['start']} | {r['method']} | {r['subset']} | {r['n']} | {fmt(r['median'])} | "
-                         f"{fmt(r['p90'])} | {fmt(r['p99'])} | {fmt(r['mean'])} | {pct(r['worse'])} | "
-                         f"{pct(r['better'])} |")
+            lines.append(
+                f"| {r['start']} | {r['method']} | {r['subset']} | {r['n']} | {fmt(r['median'])} | "
+                f"{fmt(r['p90'])} | {fmt(r['p99'])} | {fmt(r['mean'])} | {pct(r['worse'])} | "
+                f"{pct(r['better'])} |"
+            )
         counts = stereo["left_keypoints"]
-        lines += ["", f"Left SIFT keypoints (one per position): {counts['detected']}, of which "
-                  f"{counts['no_truth']} have no truth (no disparity at the keypoint, or the truth outside "
-                  "the right image) and are left out.", ""]
+        lines += [
+            "",
+            f"Left SIFT keypoints (one per position): {counts['detected']}, of which "
+            f"{counts['no_truth']} have no truth (no disparity at the keypoint, or the truth outside "
+            "the right image) and are left out.",
+            "",
+        ]
     multiview = result.get("multiview")
     if multiview:
-        lines += [f"## Multi-view ({len(multiview['images'])} photos of {multiview['photos']})", "",
-                  "Held-out reprojection, px (tracks with >= 3 views, model bundle-adjusted on the set's "
-                  "keypoints):",
-                  "", "| keypoints | method | n | median | mean | p90 |", "|---|---|---|---|---|---|"]
+        lines += [
+            f"## Multi-view ({len(multiview['images'])} photos of {multiview['photos']})",
+            "",
+            "Held-out reprojection, px (tracks with >= 3 views, model bundle-adjusted on the set's "
+            "keypoints):",
+            "",
+            "| keypoints | method | n | median | mean | p90 |",
+            "|---|---|---|---|---|---|",
+        ]
         for r in multiview["rows"]:
             h = r["held_out"]
-            lines.append(f"| {r['set']} | {r['method']} | {h['n']} | {fmt(h['median'])} | {fmt(h['mean'])} | "
-                         f"{fmt(h['p90'])} |")
-        for key, title in (("known_pose", "Known-pose triangulation (the mapped poses)"),
-                           ("from_scratch", "From-scratch incremental mapping")):
-            lines += ["", f"{title}:", "",
-                      "| keypoints | method | images | points | track length | reprojection error px |",
-                      "|---|---|---|---|---|---|"]
+            lines.append(
+                f"| {r['set']} | {r['method']} | {h['n']} | {fmt(h['median'])} | {fmt(h['mean'])} | "
+                f"{fmt(h['p90'])} |"
+            )
+        for key, title in (
+            ("known_pose", "Known-pose triangulation (the mapped poses)"),
+            ("from_scratch", "From-scratch incremental mapping"),
+        ):
+            lines += [
+                "",
+                f"{title}:",
+                "",
+                "| keypoints | method | images | points | track length | reprojection error px |",
+                "|---|---|---|---|---|---|",
+            ]
             for r in multiview["rows"]:
                 s = r[key]
-                lines.append(f"| {r['set']} | {r['method']} | {s['images']} | {s['points']} | "
-                             f"{fmt(s['track_length'], 2)} | {fmt(s['reprojection_error'])} |")
+                lines.append(
+                    f"| {r['set']} | {r['method']} | {s['images']} | {s['points']} | "
+                    f"{fmt(s['track_length'], 2)} | {fmt(s['reprojection_error'])} |"
+                )
         lines += [""] + [f"Note: {n}" for n in multiview["notes"]]
     return "\n".join(lines).rstrip() + "\n"
 
@@ -657,14 +772,19 @@ def main(argv: list[str] | None = None) -> dict:
     args.output.mkdir(parents=True, exist_ok=True)
     work = args.output / "work"
     shutil.rmtree(work, ignore_errors=True)
-    result = {"command": " ".join(sys.argv if argv is None else ["bench_real.py", *argv]), "cpu": cpu_info(),
-              "quick": args.quick, "threads": args.threads,
-              "methods": [{"name": m.name, "description": m.description} for m in methods]}
+    result = {
+        "command": " ".join(sys.argv if argv is None else ["bench_real.py", *argv]),
+        "cpu": cpu_info(),
+        "quick": args.quick,
+        "threads": args.threads,
+        "methods": [{"name": m.name, "description": m.description} for m in methods],
+    }
     if "stereo" in sections:
         result["stereo"] = run_stereo(work / "stereo", refiner, args.quick)
     if "multiview" in sections:
-        result["multiview"] = run_multiview(work / "multiview", args.photos, refiner, args.threads,
-                                            args.quick)
+        result["multiview"] = run_multiview(
+            work / "multiview", args.photos, refiner, args.threads, args.quick
+        )
     result["wall_s"] = time.perf_counter() - started
     (args.output / "bench_real.json").write_text(json.dumps(result, indent=2) + "\n")
     table = markdown(result)
@@ -674,28 +794,56 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--output", type=Path, default=Path("outputs/bench_real"),
-                        help="result folder: bench_real.json, bench_real.md and work/ (replaced on each run)")
-    parser.add_argument("--photos", type=Path, default=DEFAULT_PHOTOS,
-                        help="folder of real photos of one scene for the multi-view section "
-                             "(default: ../shared/real/sacre_coeur/images next to the repository)")
-    parser.add_argument("--official", type=Path, default=None,
-                        help="an official *_adjust_only_second_keypoint.pth checkpoint, scored as 'official'")
-    parser.add_argument("--variant", action="append", default=[], metavar="NAME=field=value[,field=value]",
-                        help="an extra method: the default options with these RefineOptions/InferenceOptions "
-                             "fields changed, e.g. maxshift1=max_shift=1 or conf02=min_confidence=0.2 "
-                             "(repeatable)")
-    parser.add_argument("--sections", default=",".join(SECTIONS),
-                        help=f"comma-separated sections to run: {', '.join(SECTIONS)} (default: both)")
-    parser.add_argument("--threads", type=int, default=None,
-                        help="threads for the network and for COLMAP's feature extraction and matching "
-                             "(default: their own choice); mapping and triangulation always use one thread")
-    parser.add_argument("--quick", action="store_true",
-                        help=f"smoke run: {QUICK_STEREO_KEYPOINTS} stereo keypoints, the first "
-                             f"{QUICK_PHOTOS} photos at {QUICK_MAX_EDGE} px, at most {QUICK_FEATURES} SIFT "
-                             "features each")
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--output",
+        type=Path,
+        default=Path("outputs/bench_real"),
+        help="result folder: bench_real.json, bench_real.md and work/ (replaced on each run)",
+    )
+    parser.add_argument(
+        "--photos",
+        type=Path,
+        default=DEFAULT_PHOTOS,
+        help="folder of real photos of one scene for the multi-view section "
+        "(default: ../shared/real/sacre_coeur/images next to the repository)",
+    )
+    parser.add_argument(
+        "--official",
+        type=Path,
+        default=None,
+        help="an official *_adjust_only_second_keypoint.pth checkpoint, scored as 'official'",
+    )
+    parser.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        metavar="NAME=field=value[,field=value]",
+        help="an extra method: the default options with these RefineOptions/InferenceOptions "
+        "fields changed, e.g. maxshift1=max_shift=1 or conf02=min_confidence=0.2 "
+        "(repeatable)",
+    )
+    parser.add_argument(
+        "--sections",
+        default=",".join(SECTIONS),
+        help=f"comma-separated sections to run: {', '.join(SECTIONS)} (default: both)",
+    )
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="threads for the network and for COLMAP's feature extraction and matching "
+        "(default: their own choice); mapping and triangulation always use one thread",
+    )
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"smoke run: {QUICK_STEREO_KEYPOINTS} stereo keypoints, the first "
+        f"{QUICK_PHOTOS} photos at {QUICK_MAX_EDGE} px, at most {QUICK_FEATURES} SIFT "
+        "features each",
+    )
     return parser.parse_args(argv)
 
 

@@ -54,7 +54,9 @@ def make_images(folder: Path, count: int, seed: int = 0) -> list[str]:
     return names
 
 
-def make_database(path: Path, names: list[str], keypoints_per_image: int, track_length: int, seed: int = 0) -> None:
+def make_database(
+    path: Path, names: list[str], keypoints_per_image: int, track_length: int, seed: int = 0
+) -> None:
     """Every keypoint in a track of ``track_length`` consecutive images, matched to the next two members
     (as a sequence would be)."""
     rng = np.random.default_rng(seed)
@@ -67,27 +69,39 @@ def make_database(path: Path, names: list[str], keypoints_per_image: int, track_
     index = np.empty(image.size, np.int64)
     index[order] = np.arange(image.size) - np.repeat(np.cumsum(counts) - counts, counts)
     index = index.reshape(image.shape)
-    keypoints = {i + 1: rng.uniform((6, 6), (WIDTH - 6, HEIGHT - 6), (counts[i], 2)).astype(np.float32)
-                 for i in range(num_images)}
+    keypoints = {
+        i + 1: rng.uniform((6, 6), (WIDTH - 6, HEIGHT - 6), (counts[i], 2)).astype(np.float32)
+        for i in range(num_images)
+    }
     edges = []
     for gap in (1, 2):
         for a in range(track_length - gap):
             ia, ib, ka, kb = image[:, a], image[:, a + gap], index[:, a], index[:, a + gap]
             swap = ia > ib  # COLMAP stores a pair once, lower image id first
-            edges.append(np.c_[np.where(swap, ib, ia), np.where(swap, ia, ib),
-                               np.where(swap, kb, ka), np.where(swap, ka, kb)])
+            edges.append(
+                np.c_[
+                    np.where(swap, ib, ia),
+                    np.where(swap, ia, ib),
+                    np.where(swap, kb, ka),
+                    np.where(swap, ka, kb),
+                ]
+            )
     edges = np.concatenate(edges)
     edges = edges[np.lexsort((edges[:, 1], edges[:, 0]))]
     starts = np.flatnonzero(np.r_[True, np.any(edges[1:, :2] != edges[:-1, :2], axis=1)])
     verified = {(int(e[0, 0]) + 1, int(e[0, 1]) + 1): e[:, 2:] for e in np.split(edges, starts[1:])}
-    camera = pycolmap.Camera.create_from_model_id(1, pycolmap.CameraModelId.SIMPLE_RADIAL, 600.0, WIDTH, HEIGHT)
+    camera = pycolmap.Camera.create_from_model_id(
+        1, pycolmap.CameraModelId.SIMPLE_RADIAL, 600.0, WIDTH, HEIGHT
+    )
     path.unlink(missing_ok=True)
-    create_database(path, [camera], [(i + 1, names[i], 1) for i in range(num_images)], keypoints,
-                    verified=verified)
+    create_database(
+        path, [camera], [(i + 1, names[i], 1) for i in range(num_images)], keypoints, verified=verified
+    )
 
 
-def network_throughput(model, track_length: int, options: InferenceOptions, members: int = 16384,
-                       repeats: int = 3) -> float:
+def network_throughput(
+    model, track_length: int, options: InferenceOptions, members: int = 16384, repeats: int = 3
+) -> float:
     """Refined keypoints per second of ``refine_tracks`` alone on random uint8 patches (best of ``repeats``)."""
     rng = np.random.default_rng(0)
     num_tracks = members // (track_length - 1)
@@ -122,19 +136,37 @@ def options(threads: int | None) -> RefineOptions:
     return RefineOptions(quiet=True, inference=InferenceOptions(threads=threads))
 
 
-def run_child(database: Path, images: Path, weights: str, threads: int | None, env: dict | None = None) -> dict:
+def run_child(
+    database: Path, images: Path, weights: str, threads: int | None, env: dict | None = None
+) -> dict:
     output = database.with_name(database.stem + "_refined.db")
     output.unlink(missing_ok=True)
-    result = subprocess.run([sys.executable, __file__, "--child", str(database), str(images), weights, str(output),
-                             str(threads or 0)], capture_output=True, text=True, check=True,
-                            env={**os.environ, **(env or {})})
+    result = subprocess.run(
+        [
+            sys.executable,
+            __file__,
+            "--child",
+            str(database),
+            str(images),
+            weights,
+            str(output),
+            str(threads or 0),
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+        env={**os.environ, **(env or {})},
+    )
     return json.loads(result.stdout.strip().splitlines()[-1])
 
 
 # (label, OMP_WAIT_POLICY, --threads). An empty OMP_WAIT_POLICY is ignored by libgomp: its own default, which
 # spins for a while before sleeping (what every run had before the package set PASSIVE).
-THREAD_SETTINGS = (("OpenMP default, torch's threads", "", None), ("passive, torch's threads (default)", "PASSIVE", None),
-                   ("passive, --threads 1", "PASSIVE", 1))
+THREAD_SETTINGS = (
+    ("OpenMP default, torch's threads", "", None),
+    ("passive, torch's threads (default)", "PASSIVE", None),
+    ("passive, --threads 1", "PASSIVE", 1),
+)
 
 
 def thread_settings(database: Path, images: Path, weights: str, repeats: int = 2) -> list[dict]:
@@ -144,17 +176,26 @@ def thread_settings(database: Path, images: Path, weights: str, repeats: int = 2
         busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(load)]
         try:
             for label, policy, threads in THREAD_SETTINGS:
-                runs = [run_child(database, images, weights, threads, {"OMP_WAIT_POLICY": policy})
-                        for _ in range(repeats)]
+                runs = [
+                    run_child(database, images, weights, threads, {"OMP_WAIT_POLICY": policy})
+                    for _ in range(repeats)
+                ]
                 seconds = min(sum(r["report"]["seconds"].values()) for r in runs)
-                rows.append({"busy_processes": load, "setting": label, "omp_wait_policy": policy,
-                             "threads": threads, "total_s": seconds})
+                rows.append(
+                    {
+                        "busy_processes": load,
+                        "setting": label,
+                        "omp_wait_policy": policy,
+                        "threads": threads,
+                        "total_s": seconds,
+                    }
+                )
         finally:
             for process in busy:
                 process.kill()
                 process.wait()
         one_thread = rows[-1]["total_s"]
-        for row in rows[-len(THREAD_SETTINGS):]:
+        for row in rows[-len(THREAD_SETTINGS) :]:
             row["ratio_to_one_thread"] = row["total_s"] / one_thread
     return rows
 
@@ -163,85 +204,146 @@ def per_keypoint(report: dict) -> dict:
     """Times per refined keypoint (members) and per track keypoint (members + references)."""
     seconds, refined, tracked = report["seconds"], report["keypoints_refined"], report["keypoints_in_tracks"]
     total = sum(seconds.values())
-    return {"refined": refined, "track_keypoints": tracked, "total_s": total, "us_per_kp": 1e6 * total / refined,
-            "us_per_track_kp": 1e6 * total / tracked, "inference_us_per_kp": 1e6 * seconds["inference"] / refined,
-            "kp_per_s_without_decoding": refined / (total - seconds["decode_patches"])}
+    return {
+        "refined": refined,
+        "track_keypoints": tracked,
+        "total_s": total,
+        "us_per_kp": 1e6 * total / refined,
+        "us_per_track_kp": 1e6 * total / tracked,
+        "inference_us_per_kp": 1e6 * seconds["inference"] / refined,
+        "kp_per_s_without_decoding": refined / (total - seconds["decode_patches"]),
+    }
 
 
-def main(weights: str, work: Path, sizes: list[int], lengths: list[int], threads: int | None,
-         json_path: Path | None, sections: set[int] = frozenset({1, 2, 4})) -> dict:
+def main(
+    weights: str,
+    work: Path,
+    sizes: list[int],
+    lengths: list[int],
+    threads: int | None,
+    json_path: Path | None,
+    sections: set[int] = frozenset({1, 2, 4}),
+) -> dict:
     work.mkdir(parents=True, exist_ok=True)
     model = load_weights(weights)
     network = InferenceOptions(threads=threads)
-    results: dict = {"load_average_start": os.getloadavg(), "cpu_count": os.cpu_count(), "threads": threads,
-                     "scaling": [], "memory": [], "threads_sweep": []}
+    results: dict = {
+        "load_average_start": os.getloadavg(),
+        "cpu_count": os.cpu_count(),
+        "threads": threads,
+        "scaling": [],
+        "memory": [],
+        "threads_sweep": [],
+    }
     names = make_images(work / "images", 400)
     if 1 in sections:
         track_length_sweep(results, model, work, names, lengths, threads, network)
     if 2 in sections:
         job_size_sweep(results, model, weights, work, names, sizes, threads, network)
     if 4 in sections:
-        print(f"\n4. thread settings, {sizes[0]} track keypoints, tracks of {MEMORY_TRACK_LENGTH}, "
-              f"{os.cpu_count()} cores (each run in a subprocess, best of 2)")
+        print(
+            f"\n4. thread settings, {sizes[0]} track keypoints, tracks of {MEMORY_TRACK_LENGTH}, "
+            f"{os.cpu_count()} cores (each run in a subprocess, best of 2)"
+        )
         db = work / "threads.db"
         make_database(db, names, sizes[0] // len(names), MEMORY_TRACK_LENGTH)
         results["threads_sweep"] = thread_settings(db, work / "images", weights)
         print(f"{'busy':>4} {'setting':<36} {'total s':>8} {'x 1 thread':>10}")
         for row in results["threads_sweep"]:
-            print(f"{row['busy_processes']:>4} {row['setting']:<36} {row['total_s']:>8.2f} "
-                  f"{row['ratio_to_one_thread']:>10.2f}")
+            print(
+                f"{row['busy_processes']:>4} {row['setting']:<36} {row['total_s']:>8.2f} "
+                f"{row['ratio_to_one_thread']:>10.2f}"
+            )
     results["load_average_end"] = os.getloadavg()
-    print(f"   load average (1, 5, 15 min) at the start {results['load_average_start']}, "
-          f"at the end {results['load_average_end']}")
+    print(
+        f"   load average (1, 5, 15 min) at the start {results['load_average_start']}, "
+        f"at the end {results['load_average_end']}"
+    )
     if json_path:
         json_path.write_text(json.dumps(results, indent=2) + "\n")
     return results
 
 
-def track_length_sweep(results: dict, model, work: Path, names: list[str], lengths: list[int],
-                       threads: int | None, network: InferenceOptions) -> None:
+def track_length_sweep(
+    results: dict,
+    model,
+    work: Path,
+    names: list[str],
+    lengths: list[int],
+    threads: int | None,
+    network: InferenceOptions,
+) -> None:
     """Section 1: time per refined keypoint for each track length at a fixed number of track keypoints."""
-    print(f"1. track-length sweep, {SCALING_KEYPOINTS} track keypoints per run (best of {SCALING_REPEATS}), "
-          f"{max(lengths)} images")
-    print(f"{'length':>6} {'refined':>8} {'total s':>8} {'us/kp':>7} {'us/track kp':>11} {'infer us/kp':>11} "
-          f"{'net kp/s':>9}")
+    print(
+        f"1. track-length sweep, {SCALING_KEYPOINTS} track keypoints per run (best of {SCALING_REPEATS}), "
+        f"{max(lengths)} images"
+    )
+    print(
+        f"{'length':>6} {'refined':>8} {'total s':>8} {'us/kp':>7} {'us/track kp':>11} {'infer us/kp':>11} "
+        f"{'net kp/s':>9}"
+    )
     for length in lengths:
         db = work / f"scaling_{length}.db"
-        make_database(db, names[:max(lengths)], SCALING_KEYPOINTS // max(lengths), length)
+        make_database(db, names[: max(lengths)], SCALING_KEYPOINTS // max(lengths), length)
         output = work / f"scaling_{length}_refined.db"
         reports = []
         for _ in range(SCALING_REPEATS):
             output.unlink(missing_ok=True)
             reports.append(asdict(refine_database(db, work / "images", output, options(threads), model)))
         report = min(reports, key=lambda r: sum(r["seconds"].values()))
-        row = {"track_length": length, **per_keypoint(report),
-               "network_kp_per_s": network_throughput(model, length, network)}
+        row = {
+            "track_length": length,
+            **per_keypoint(report),
+            "network_kp_per_s": network_throughput(model, length, network),
+        }
         results["scaling"].append(row)
-        print(f"{length:>6} {row['refined']:>8} {row['total_s']:>8.2f} {row['us_per_kp']:>7.1f} "
-              f"{row['us_per_track_kp']:>11.1f} {row['inference_us_per_kp']:>11.1f} {row['network_kp_per_s']:>9.0f}")
+        print(
+            f"{length:>6} {row['refined']:>8} {row['total_s']:>8.2f} {row['us_per_kp']:>7.1f} "
+            f"{row['us_per_track_kp']:>11.1f} {row['inference_us_per_kp']:>11.1f} {row['network_kp_per_s']:>9.0f}"
+        )
     for key in ("us_per_kp", "us_per_track_kp"):
         values = [r[key] for r in results["scaling"]]
         results[f"spread_{key}"] = max(values) / min(values) - 1
         print(f"   spread of {key}: {100 * results[f'spread_{key}']:.0f}% (flat within 25% = linear)")
-    print("   (a track of length 2 costs two encoded patches per refined keypoint, longer tracks share the reference)")
+    print(
+        "   (a track of length 2 costs two encoded patches per refined keypoint, longer tracks share the reference)"
+    )
 
 
-def job_size_sweep(results: dict, model, weights: str, work: Path, names: list[str], sizes: list[int],
-                   threads: int | None, network: InferenceOptions) -> None:
+def job_size_sweep(
+    results: dict,
+    model,
+    weights: str,
+    work: Path,
+    names: list[str],
+    sizes: list[int],
+    threads: int | None,
+    network: InferenceOptions,
+) -> None:
     """Sections 2 and 3: peak memory and throughput from a small to a large job."""
-    print(f"\n2./3. job size sweep, tracks of {MEMORY_TRACK_LENGTH}, 400 images of {WIDTH}x{HEIGHT} "
-          "(each run in a subprocess)")
-    print(f"{'track kps':>9} {'refined':>8} {'total s':>8} {'peak RSS MB':>11} {'kp/s w/o decode':>15} {'net kp/s':>9}")
+    print(
+        f"\n2./3. job size sweep, tracks of {MEMORY_TRACK_LENGTH}, 400 images of {WIDTH}x{HEIGHT} "
+        "(each run in a subprocess)"
+    )
+    print(
+        f"{'track kps':>9} {'refined':>8} {'total s':>8} {'peak RSS MB':>11} {'kp/s w/o decode':>15} {'net kp/s':>9}"
+    )
     for size in sizes:
         db = work / f"memory_{size}.db"
         make_database(db, names, size // len(names), MEMORY_TRACK_LENGTH)
         run = run_child(db, work / "images", weights, threads)
-        row = {**per_keypoint(run["report"]), "peak_rss_mb": run["peak_rss_mb"],
-               "baseline_rss_mb": run["baseline_rss_mb"], "seconds": run["report"]["seconds"],
-               "network_kp_per_s": network_throughput(model, MEMORY_TRACK_LENGTH, network)}
+        row = {
+            **per_keypoint(run["report"]),
+            "peak_rss_mb": run["peak_rss_mb"],
+            "baseline_rss_mb": run["baseline_rss_mb"],
+            "seconds": run["report"]["seconds"],
+            "network_kp_per_s": network_throughput(model, MEMORY_TRACK_LENGTH, network),
+        }
         results["memory"].append(row)
-        print(f"{row['track_keypoints']:>9} {row['refined']:>8} {row['total_s']:>8.1f} {row['peak_rss_mb']:>11.0f} "
-              f"{row['kp_per_s_without_decoding']:>15.0f} {row['network_kp_per_s']:>9.0f}")
+        print(
+            f"{row['track_keypoints']:>9} {row['refined']:>8} {row['total_s']:>8.1f} {row['peak_rss_mb']:>11.0f} "
+            f"{row['kp_per_s_without_decoding']:>15.0f} {row['network_kp_per_s']:>9.0f}"
+        )
         for leftover in (db, Path(f"{db}-wal"), Path(f"{db}-shm"), db.with_name(db.stem + "_refined.db")):
             leftover.unlink(missing_ok=True)
     if len(results["memory"]) > 1:
@@ -254,14 +356,30 @@ if __name__ == "__main__":
         child(Path(sys.argv[2]), Path(sys.argv[3]), sys.argv[4], Path(sys.argv[5]), int(sys.argv[6]) or None)
         sys.exit(0)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--weights", required=True, help="official *_adjust_only_second_keypoint.pth or our .pt")
-    parser.add_argument("--work", type=Path, default=Path("/tmp/bench_refine"), help="scratch folder (images, dbs)")
+    parser.add_argument(
+        "--weights", required=True, help="official *_adjust_only_second_keypoint.pth or our .pt"
+    )
+    parser.add_argument(
+        "--work", type=Path, default=Path("/tmp/bench_refine"), help="scratch folder (images, dbs)"
+    )
     parser.add_argument("--sizes", default="100000,2000000", help="track keypoints of the job-size sweep")
     parser.add_argument("--lengths", default=",".join(map(str, LENGTHS)), help="track lengths of the sweep")
     parser.add_argument("--threads", type=int, help="torch CPU threads (unset: torch's default)")
-    parser.add_argument("--sections", default="1,2,4",
-                        help="which sections to run: 1 track lengths, 2 job sizes (with 3), 4 thread settings")
-    parser.add_argument("--json", type=Path, default=Path("bench_refine.json"), help="where to write the results")
+    parser.add_argument(
+        "--sections",
+        default="1,2,4",
+        help="which sections to run: 1 track lengths, 2 job sizes (with 3), 4 thread settings",
+    )
+    parser.add_argument(
+        "--json", type=Path, default=Path("bench_refine.json"), help="where to write the results"
+    )
     args = parser.parse_args()
-    main(args.weights, args.work, [int(s) for s in args.sizes.split(",")], [int(s) for s in args.lengths.split(",")],
-         args.threads, args.json, {int(s) for s in args.sections.split(",")})
+    main(
+        args.weights,
+        args.work,
+        [int(s) for s in args.sizes.split(",")],
+        [int(s) for s in args.lengths.split(",")],
+        args.threads,
+        args.json,
+        {int(s) for s in args.sections.split(",")},
+    )

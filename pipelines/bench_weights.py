@@ -38,8 +38,10 @@ from xrefine_sfm.training.keypoints import detect, quantise
 from xrefine_sfm.training.scenes import overlapping_pairs, render_scenes, split_specs
 from xrefine_sfm.weights import load_weights
 
-OFFICIAL = {"official second-only": "xrefine_small_general_adjust_only_second_keypoint.pth",
-            "official two-view": "xrefine_small_general.pth"}
+OFFICIAL = {
+    "official second-only": "xrefine_small_general_adjust_only_second_keypoint.pth",
+    "official two-view": "xrefine_small_general.pth",
+}
 BENCH_SCENES, BENCH_IMAGES, BENCH_WIDTH = 4, 6, 800
 MAX_ERROR = 4.0  # px
 INITIAL_ERROR_BINS = (0.0, 1.0, 2.0, 3.0, MAX_ERROR)  # px, the last bin closed
@@ -47,6 +49,7 @@ INITIAL_ERROR_BINS = (0.0, 1.0, 2.0, 3.0, MAX_ERROR)  # px, the last bin closed
 
 def read_rgb(gt: SceneGroundTruth, name: str) -> np.ndarray:
     import cv2
+
     return cv2.cvtColor(cv2.imread(str(gt.scene_dir / "images" / name)), cv2.COLOR_BGR2RGB)
 
 
@@ -77,13 +80,19 @@ def resampled_reference(model, pair: dict, ref: np.ndarray, member: np.ndarray) 
     """Refined members with the reference patch cut exactly at the sub-pixel reference (refine's default)."""
     references = extract_patches_bilinear(pair["image1"], ref)
     members = extract_patches(pair["image2"], member)
-    delta, _ = refine_tracks(model, references, members, np.arange(len(ref)), InferenceOptions(precision="fp32"))
+    delta, _ = refine_tracks(
+        model, references, members, np.arange(len(ref)), InferenceOptions(precision="fp32")
+    )
     return patch_base(member) + delta
 
 
 def stats(errors: np.ndarray) -> dict:
-    return {"median": float(np.median(errors)), "p90": float(np.percentile(errors, 90)),
-            "mean": float(errors.mean()), "count": int(len(errors))}
+    return {
+        "median": float(np.median(errors)),
+        "p90": float(np.percentile(errors, 90)),
+        "mean": float(errors.mean()),
+        "count": int(len(errors)),
+    }
 
 
 def initial_error_bin(initial: np.ndarray) -> np.ndarray:
@@ -95,8 +104,13 @@ def bin_label(index: int) -> str:
     return f"{INITIAL_ERROR_BINS[index]:g}-{INITIAL_ERROR_BINS[index + 1]:g} px"
 
 
-def main(cache_dir: Path, official_dir: Path, candidates: dict[str, str], max_error: float = MAX_ERROR,
-         threads: int = 1) -> dict:
+def main(
+    cache_dir: Path,
+    official_dir: Path,
+    candidates: dict[str, str],
+    max_error: float = MAX_ERROR,
+    threads: int = 1,
+) -> dict:
     torch.set_num_threads(threads)
     models = {name: load_weights(official_dir / file) for name, file in OFFICIAL.items()}
     models.update({name: load_weights(spec) for name, spec in candidates.items()})
@@ -129,7 +143,8 @@ def main(cache_dir: Path, official_dir: Path, candidates: dict[str, str], max_er
                     finite = np.isfinite(err)
                     for preset in (spec.preset, "all"):
                         errors.setdefault((preset, kind, method), []).append(
-                            np.stack([initial[finite], err[finite]], axis=1))
+                            np.stack([initial[finite], err[finite]], axis=1)
+                        )
     order = {"all": 0, "indoor": 1, "outdoor": 2, "pixel": 0, "sift": 1}
     keys = sorted(errors, key=lambda k: (order[k[0]], order[k[1]]))  # stable: methods keep their order
     table, by_initial = {}, {}
@@ -139,10 +154,17 @@ def main(cache_dir: Path, official_dir: Path, candidates: dict[str, str], max_er
         if preset != "all" or method == "unrefined":  # unrefined: the bin edges themselves
             continue
         bins = initial_error_bin(rows[:, 0])
-        by_initial[f"{kind}/{method}"] = {bin_label(b): stats(rows[bins == b, 1])
-                                          for b in range(len(INITIAL_ERROR_BINS) - 1) if (bins == b).any()}
-    return {"scenes": [s.name for s in specs], "max_error_px": max_error, "rows": table,
-            "by_initial_error": by_initial}
+        by_initial[f"{kind}/{method}"] = {
+            bin_label(b): stats(rows[bins == b, 1])
+            for b in range(len(INITIAL_ERROR_BINS) - 1)
+            if (bins == b).any()
+        }
+    return {
+        "scenes": [s.name for s in specs],
+        "max_error_px": max_error,
+        "rows": table,
+        "by_initial_error": by_initial,
+    }
 
 
 def print_table(result: dict) -> None:
@@ -151,27 +173,51 @@ def print_table(result: dict) -> None:
         print(f"{key:<62} {row['median']:8.3f} {row['p90']:8.3f} {row['mean']:8.3f} {row['count']:7d}")
     labels = [bin_label(b) for b in range(len(INITIAL_ERROR_BINS) - 1)]
     width = max(len(key) for key in result["by_initial_error"]) + 1
-    print(f"\nall scenes, by unrefined error: median / p90 px (count)\n{'keypoints / method':<{width}}"
-          + "".join(f"{label:>22}" for label in labels))
+    print(
+        f"\nall scenes, by unrefined error: median / p90 px (count)\n{'keypoints / method':<{width}}"
+        + "".join(f"{label:>22}" for label in labels)
+    )
     for key, bins in result["by_initial_error"].items():
-        cells = [f"{bins[label]['median']:.3f} / {bins[label]['p90']:.3f} ({bins[label]['count']})"
-                 if label in bins else "-" for label in labels]
+        cells = [
+            f"{bins[label]['median']:.3f} / {bins[label]['p90']:.3f} ({bins[label]['count']})"
+            if label in bins
+            else "-"
+            for label in labels
+        ]
         print(f"{key:<{width}}" + "".join(f"{cell:>22}" for cell in cells))
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cache-dir", type=Path, default=Path("/tmp/xrefine_train_cache"),
-                        help="training cache whose scenes/ folder holds (or receives) the benchmark scenes")
-    parser.add_argument("--official-dir", type=Path, default=Path("/work/shared/reference/weights"),
-                        help="folder with the official checkpoints (comparison only)")
-    parser.add_argument("--weights", nargs="+", default=["ours second-only=xrefine_small_second",
-                                                         "ours two-view=xrefine_small_twoview"],
-                        metavar="NAME=SPEC", help="our weights to compare: a shipped name or a path to a .pt")
-    parser.add_argument("--max-error", type=float, default=MAX_ERROR,
-                        help="leave out matches whose unrefined member is farther than this from the truth (px)")
+    parser.add_argument(
+        "--cache-dir",
+        type=Path,
+        default=Path("/tmp/xrefine_train_cache"),
+        help="training cache whose scenes/ folder holds (or receives) the benchmark scenes",
+    )
+    parser.add_argument(
+        "--official-dir",
+        type=Path,
+        default=Path("/work/shared/reference/weights"),
+        help="folder with the official checkpoints (comparison only)",
+    )
+    parser.add_argument(
+        "--weights",
+        nargs="+",
+        default=["ours second-only=xrefine_small_second", "ours two-view=xrefine_small_twoview"],
+        metavar="NAME=SPEC",
+        help="our weights to compare: a shipped name or a path to a .pt",
+    )
+    parser.add_argument(
+        "--max-error",
+        type=float,
+        default=MAX_ERROR,
+        help="leave out matches whose unrefined member is farther than this from the truth (px)",
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
-    parser.add_argument("--output", type=Path, default=Path("outputs/bench_weights.json"), help="JSON result file")
+    parser.add_argument(
+        "--output", type=Path, default=Path("outputs/bench_weights.json"), help="JSON result file"
+    )
     args = parser.parse_args()
     candidates = dict(item.split("=", 1) for item in args.weights)
     result = main(args.cache_dir, args.official_dir, candidates, args.max_error, args.threads)

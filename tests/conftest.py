@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import importlib.util
 import os
-import sys
 import shutil
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +21,15 @@ OFFICIAL_CHECKPOINTS = {
     "large_general": "xrefine_large_general.pth",
     "large_aos": "xrefine_large_general_adjust_only_second_keypoint.pth",
 }
+# Fixtures that render an ETH3D-layout scene (ray casting, seconds to minutes): their tests are marked
+# `renders`, which `make test-fast` leaves out.
+RENDERING_FIXTURES = {"synthetic_scene_small", "synthetic_scene_outdoor", "synthetic_scene"}
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        if RENDERING_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.renders)
 
 
 @pytest.fixture(scope="session")
@@ -38,12 +47,16 @@ def reference_dir() -> Path:
 @pytest.fixture(scope="session")
 def load_pipeline():
     """``load_pipeline("name")``: the module ``pipelines/name.py`` (the folder is scripts, not a package)."""
+
     def load(name: str):
-        spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[1] / "pipelines" / f"{name}.py")
+        spec = importlib.util.spec_from_file_location(
+            name, Path(__file__).resolve().parents[1] / "pipelines" / f"{name}.py"
+        )
         module = importlib.util.module_from_spec(spec)
         sys.modules[name] = module  # dataclasses look their module up there
         spec.loader.exec_module(module)
         return module
+
     return load
 
 
@@ -57,25 +70,47 @@ def official_weights(reference_dir: Path) -> dict[str, Path]:
 def synthetic_scene_small(tmp_path_factory) -> Path:
     """A small rendered indoor scene in ETH3D layout (5 images, 480 px), shared by the whole session."""
     from xrefine_sfm.synthetic import generate_scene
-    return Path(generate_scene(tmp_path_factory.mktemp("scenes") / "indoor_small", preset="indoor", num_images=5,
-                               width=480, seed=11, quiet=True))
+
+    return Path(
+        generate_scene(
+            tmp_path_factory.mktemp("scenes") / "indoor_small",
+            preset="indoor",
+            num_images=5,
+            width=480,
+            seed=11,
+            quiet=True,
+        )
+    )
 
 
 @pytest.fixture(scope="session")
 def synthetic_scene_outdoor(tmp_path_factory) -> Path:
     """A small rendered outdoor (facade) scene in ETH3D layout (5 images, 480 px, 0.3 degree scans)."""
     from xrefine_sfm.synthetic import generate_scene
-    return Path(generate_scene(tmp_path_factory.mktemp("scenes") / "outdoor_small", preset="outdoor", num_images=5,
-                               width=480, seed=12, quiet=True, scan_step_deg=0.3))
+
+    return Path(
+        generate_scene(
+            tmp_path_factory.mktemp("scenes") / "outdoor_small",
+            preset="outdoor",
+            num_images=5,
+            width=480,
+            seed=12,
+            quiet=True,
+            scan_step_deg=0.3,
+        )
+    )
 
 
 @pytest.fixture(scope="session", params=["indoor", "outdoor"])
 def synthetic_scene(request) -> Path:
     """Each small synthetic scene in turn: the indoor one, then the outdoor one."""
-    return request.getfixturevalue("synthetic_scene_small" if request.param == "indoor" else "synthetic_scene_outdoor")
+    return request.getfixturevalue(
+        "synthetic_scene_small" if request.param == "indoor" else "synthetic_scene_outdoor"
+    )
 
 
 # --- rendered planar scenes with known homographies (refinement tests) ------------------------------------
+
 
 @dataclass
 class PlanarScene:
@@ -94,7 +129,7 @@ class PlanarScene:
         p = np.c_[np.asarray(xy, np.float64), np.ones(len(xy))] @ h.T
         return p[:, :2] / p[:, 2:]
 
-    def copy_to(self, folder: Path) -> "PlanarScene":
+    def copy_to(self, folder: Path) -> PlanarScene:
         """The same scene with its own copy of the database (the images are shared, read-only)."""
         folder.mkdir(parents=True, exist_ok=True)
         target = folder / self.database.name
@@ -102,26 +137,36 @@ class PlanarScene:
         return PlanarScene(target, self.image_dir, self.homographies, self.keypoints, self.names)
 
 
-def _view_homography(rng: np.random.Generator, width: int, height: int, texture_size: int, zoom: float) -> np.ndarray:
+def _view_homography(
+    rng: np.random.Generator, width: int, height: int, texture_size: int, zoom: float
+) -> np.ndarray:
     """Texture (COLMAP px) -> view (COLMAP px): rotation, zoom, mild perspective, a shift of a few pixels."""
     angle = rng.uniform(-0.2, 0.2)
     c, s = np.cos(angle) * zoom, np.sin(angle) * zoom
     centre = np.array([[1, 0, -texture_size / 2], [0, 1, -texture_size / 2], [0, 0, 1]])
     perspective = np.array([[1, 0, 0], [0, 1, 0], [*rng.uniform(-3e-4, 3e-4, 2), 1]])
     rotate = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-    place = np.array([[1, 0, width / 2 + rng.uniform(-5, 5)], [0, 1, height / 2 + rng.uniform(-5, 5)], [0, 0, 1]])
+    place = np.array(
+        [[1, 0, width / 2 + rng.uniform(-5, 5)], [0, 1, height / 2 + rng.uniform(-5, 5)], [0, 0, 1]]
+    )
     return place @ rotate @ perspective @ centre
 
 
-def render_view(texture: np.ndarray, homography: np.ndarray, width: int, height: int, supersample: int = 4
-                ) -> np.ndarray:
+def render_view(
+    texture: np.ndarray, homography: np.ndarray, width: int, height: int, supersample: int = 4
+) -> np.ndarray:
     """Area-averaged rendering: warp at ``supersample`` x resolution, then average each block into one pixel."""
     to_cv = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1]])
     from_cv = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
     scale = np.diag([supersample, supersample, 1.0])
     warp = to_cv @ scale @ homography @ from_cv
-    big = cv2.warpPerspective(texture, warp, (width * supersample, height * supersample), flags=cv2.INTER_LINEAR,
-                              borderMode=cv2.BORDER_REFLECT)
+    big = cv2.warpPerspective(
+        texture,
+        warp,
+        (width * supersample, height * supersample),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REFLECT,
+    )
     return cv2.resize(big, (width, height), interpolation=cv2.INTER_AREA)
 
 
@@ -132,12 +177,22 @@ def _sift_keypoints(image: np.ndarray, limit: int) -> tuple[np.ndarray, np.ndarr
     xy = np.array([k.pt for k in found], np.float64) + 0.5
     scale = np.array([k.size / 2 for k in found])
     angle = np.deg2rad([k.angle for k in found])
-    affine = np.stack([scale * np.cos(angle), -scale * np.sin(angle), scale * np.sin(angle), scale * np.cos(angle)], 1)
+    affine = np.stack(
+        [scale * np.cos(angle), -scale * np.sin(angle), scale * np.sin(angle), scale * np.cos(angle)], 1
+    )
     return np.c_[xy, affine].astype(np.float32), np.clip(desc, 0, 255).astype(np.uint8)
 
 
-def build_planar_scene(root: Path, detector: str = "grid", num_views: int = 5, width: int = 400, height: int = 300,
-                       noise: float = 1.0, zooms: tuple[float, ...] | None = None, seed: int = 0) -> PlanarScene:
+def build_planar_scene(
+    root: Path,
+    detector: str = "grid",
+    num_views: int = 5,
+    width: int = 400,
+    height: int = 300,
+    noise: float = 1.0,
+    zooms: tuple[float, ...] | None = None,
+    seed: int = 0,
+) -> PlanarScene:
     """A COLMAP database + PNG images of a textured plane.
 
     ``grid``: detections of Shi-Tomasi corners of the texture with ``noise`` px Gaussian noise, quantised to
@@ -157,7 +212,9 @@ def build_planar_scene(root: Path, detector: str = "grid", num_views: int = 5, w
     image_dir = root / "images"
     image_dir.mkdir(parents=True, exist_ok=True)
     ids = list(range(1, num_views + 1))
-    homographies = {i: _view_homography(rng, width, height, texture.shape[0], zooms[k]) for k, i in enumerate(ids)}
+    homographies = {
+        i: _view_homography(rng, width, height, texture.shape[0], zooms[k]) for k, i in enumerate(ids)
+    }
     names = {i: f"view_{i:02d}.png" for i in ids}
     views = {i: render_view(texture, homographies[i], width, height) for i in ids}
     for i in ids:
@@ -168,8 +225,9 @@ def build_planar_scene(root: Path, detector: str = "grid", num_views: int = 5, w
         corners = cv2.goodFeaturesToTrack(gray, 400, 0.01, 12).reshape(-1, 2) + 0.5
         for i in ids:
             true = _apply(homographies[i], corners)
-            visible = np.flatnonzero((true[:, 0] > 8) & (true[:, 0] < width - 8)
-                                     & (true[:, 1] > 8) & (true[:, 1] < height - 8))
+            visible = np.flatnonzero(
+                (true[:, 0] > 8) & (true[:, 0] < width - 8) & (true[:, 1] > 8) & (true[:, 1] < height - 8)
+            )
             detected = np.floor(true[visible] + rng.normal(0, noise, (len(visible), 2))) + 0.5
             extra = np.floor(rng.uniform((0, 0), (width, height), (40, 2))) + 0.5
             kps = np.r_[detected, extra]
@@ -204,12 +262,21 @@ def build_planar_scene(root: Path, detector: str = "grid", num_views: int = 5, w
             m = np.c_[ia[keep], ib[keep]]
             verified[(a, b)] = m
             num_wrong = len(m) // 20 + 1
-            wrong = np.c_[rng.integers(0, len(keypoints[a]), num_wrong), rng.integers(0, len(keypoints[b]), num_wrong)]
+            wrong = np.c_[
+                rng.integers(0, len(keypoints[a]), num_wrong), rng.integers(0, len(keypoints[b]), num_wrong)
+            ]
             raw[(a, b)] = np.r_[m, wrong]
     camera = pycolmap.Camera.create_from_model_id(1, pycolmap.CameraModelId.PINHOLE, 500.0, width, height)
     database = root / "database.db"
-    create_database(database, [camera], [(i, names[i], 1) for i in ids], keypoints, matches=raw, verified=verified,
-                    descriptors=descriptors or None)
+    create_database(
+        database,
+        [camera],
+        [(i, names[i], 1) for i in ids],
+        keypoints,
+        matches=raw,
+        verified=verified,
+        descriptors=descriptors or None,
+    )
     return PlanarScene(database, image_dir, homographies, keypoints, names)
 
 
@@ -222,7 +289,8 @@ def _apply(homography: np.ndarray, xy: np.ndarray) -> np.ndarray:
 def make_planar_scene(tmp_path_factory):
     """``make_planar_scene(detector, **options)``: a new scene (see ``build_planar_scene``) in its own folder."""
     return lambda detector="grid", **options: build_planar_scene(
-        tmp_path_factory.mktemp(f"planar_{detector}"), detector, **options)
+        tmp_path_factory.mktemp(f"planar_{detector}"), detector, **options
+    )
 
 
 @pytest.fixture(scope="session")
@@ -249,6 +317,7 @@ def default_weights() -> Path:
     clone, so tests of the engine, hloc, runner and CLI need no reference dir (only parity tests do)."""
     from xrefine_sfm.refine import DEFAULT_WEIGHTS
     from xrefine_sfm.weights import shipped_weights
+
     return shipped_weights()[DEFAULT_WEIGHTS]
 
 
@@ -256,6 +325,7 @@ def default_weights() -> Path:
 def default_model(default_weights: Path):
     """The shipped default network, loaded once for the session."""
     from xrefine_sfm.weights import load_weights
+
     return load_weights(default_weights)
 
 
@@ -281,9 +351,12 @@ def dump_database(path: Path, scratch: Path) -> DatabaseDump:
         return DatabaseDump(
             images=images,
             keypoints={i: db.read_keypoints(i) for i in images},
-            descriptors={i: np.asarray(db.read_descriptors(i).data) for i in images if db.exists_descriptors(i)},
+            descriptors={
+                i: np.asarray(db.read_descriptors(i).data) for i in images if db.exists_descriptors(i)
+            },
             matches={p: np.asarray(m) for p, m in zip(pair_ids, matches)},
-            verified={p: np.asarray(g.inlier_matches) for p, g in zip(tvg_ids, tvgs)})
+            verified={p: np.asarray(g.inlier_matches) for p, g in zip(tvg_ids, tvgs)},
+        )
 
 
 @pytest.fixture

@@ -26,8 +26,9 @@ def hloc_pair(name0: str, name1: str, separator: str = "/") -> str:
     return name0.replace("/", "-") + separator + name1.replace("/", "-")
 
 
-def write_hloc_files(scene: Path, out: Path, reverse_every: int = 0, legacy: bool = False,
-                     as_half: bool = False) -> HlocFiles:
+def write_hloc_files(
+    scene: Path, out: Path, reverse_every: int = 0, legacy: bool = False, as_half: bool = False
+) -> HlocFiles:
     """SIFT features (hloc convention: COLMAP - 0.5) of an ETH3D-layout scene, mutual-NN matches of every
     pair; with ``reverse_every`` k, every k-th pair is stored as (name1, name0); ``legacy``: 'a_b' groups;
     ``as_half``: keypoints, scores and descriptors as float16 (hloc's default ``as_half=True``)."""

@@ -36,7 +36,9 @@ def test_buckets_are_half_open_with_an_open_top_and_a_no_truth_bucket(buckets):
     assert table["before_median"][:2] == [pytest.approx(0.6), pytest.approx(1.75)]
     assert np.isnan(table["before_median"][2]) and table["all_before_median"] == pytest.approx(1.5)
     x = table["methods"]["x"]
-    assert x["bucket_median"][:2] == [pytest.approx(0.7), pytest.approx(0.55)] and x["bucket_median"][3] == 9.5
+    assert (
+        x["bucket_median"][:2] == [pytest.approx(0.7), pytest.approx(0.55)] and x["bucket_median"][3] == 9.5
+    )
     assert x["bucket_within_1px"][:2] == [0.5, 1.0] and np.isnan(x["bucket_within_1px"][2])
     assert x["within_1px"] == pytest.approx(3 / 5) and x["median"] == pytest.approx(0.9)
 
@@ -69,7 +71,10 @@ def test_match_and_track_errors_recover_offsets_put_on_the_truth(buckets, truth)
     raw = {1: xy1, 2: xy2.copy(), 3: xy3 + offset}
     raw[2][0] += [1.2, 0.0]  # one member of image 2 off by 1.2 px
     n = len(xy1)
-    pairs = [(1, 2, np.stack([np.arange(n), np.arange(n)], 1)), (1, 3, np.stack([np.arange(n), np.arange(n)], 1))]
+    pairs = [
+        (1, 2, np.stack([np.arange(n), np.arange(n)], 1)),
+        (1, 3, np.stack([np.arange(n), np.arange(n)], 1)),
+    ]
     errors, valid = buckets.match_errors(truth, names, pairs, raw)
     assert valid.all()
     np.testing.assert_allclose(errors[:n], [1.2] + [0.0] * (n - 1), atol=1e-4)
@@ -81,10 +86,12 @@ def test_match_and_track_errors_recover_offsets_put_on_the_truth(buckets, truth)
     errors, valid = buckets.match_errors(truth, names, pairs, hidden)
     assert not valid.any() and np.isinf(errors).all()
 
-    tracks = [[(3, 1), (1, 1), (2, 1)],  # element order must not matter: 5 px from views 1 and 2 to view 3
-              [(1, 0), (2, 0)],  # 1.2 px
-              [(2, 2), (1, 2)],  # exact
-              [(1, 3), (2, 3)]]
+    tracks = [
+        [(3, 1), (1, 1), (2, 1)],  # element order must not matter: 5 px from views 1 and 2 to view 3
+        [(1, 0), (2, 0)],  # 1.2 px
+        [(2, 2), (1, 2)],  # exact
+        [(1, 3), (2, 3)],
+    ]
     outside = {**raw, 1: raw[1].copy()}
     outside[1][3] = [-50.0, -50.0]  # outside the image: no truth
     worst = buckets.track_worst_errors(truth, names, outside, tracks)
@@ -112,7 +119,9 @@ def test_a_real_run_adds_up_to_the_runner_evaluation(buckets, load_pipeline, syn
     assert sum(matches["counts"]) > 100
     assert ours["bucket_median"][1] < 0.8 * matches["before_median"][1]  # 1-2 px matches are pulled in
     for method in ("none", "ours"):
-        evaluation = json.loads((run / "indoor_11" / "sift" / method / "results.json").read_text())["evaluation"]
+        evaluation = json.loads((run / "indoor_11" / "sift" / method / "results.json").read_text())[
+            "evaluation"
+        ]
         points = summary["points"]["methods"][method]
         assert points["total_points"] == evaluation["num_reconstruction_points"]
         assert points["total_accurate"] == list(evaluation["num_accurate"])

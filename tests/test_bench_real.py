@@ -36,8 +36,12 @@ def synthetic_model(num_views: int, points: np.ndarray) -> pycolmap.Reconstructi
         pose = look_at(np.array([6 * np.sin(angle), 0.3 * i, -6 * np.cos(angle)]), np.zeros(3))
         cam = (pose.matrix() @ np.c_[points, np.ones(len(points))].T).T
         xy = FOCAL * cam[:, :2] / cam[:, 2:] + [WIDTH / 2, HEIGHT / 2]
-        image = pycolmap.Image(name=f"{i}.png", camera_id=1, image_id=i,
-                               points2D=pycolmap.Point2DList([pycolmap.Point2D(p) for p in xy]))
+        image = pycolmap.Image(
+            name=f"{i}.png",
+            camera_id=1,
+            image_id=i,
+            points2D=pycolmap.Point2DList([pycolmap.Point2D(p) for p in xy]),
+        )
         rec.add_image_with_trivial_frame(image, pose)
         for k, point_id in enumerate(point_ids):
             rec.add_observation(point_id, pycolmap.TrackElement(i, k))
@@ -46,8 +50,12 @@ def synthetic_model(num_views: int, points: np.ndarray) -> pycolmap.Reconstructi
 
 def observation_index(rec: pycolmap.Reconstruction) -> list[tuple[int, int]]:
     """(image id, point2D index) of each error ``held_out_errors`` returns, in its order."""
-    return [(e.image_id, e.point2D_idx) for p in rec.points3D.values() if len(p.track.elements) >= 3
-            for e in p.track.elements]
+    return [
+        (e.image_id, e.point2D_idx)
+        for p in rec.points3D.values()
+        if len(p.track.elements) >= 3
+        for e in p.track.elements
+    ]
 
 
 @pytest.fixture
@@ -90,8 +98,9 @@ def test_stereo_scores_shares_and_classes(bench):
     # ends: 1.2 px (0.8 worse), 0.5 px (0.1 worse: not counted), 0.2 px (1.8 better), 1.8 px (0.2 better:
     # not counted), 0.3 px (same), 1.0 px (0.7 worse)
     end = truth + [[1.2, 0], [0.5, 0], [0.0, 0.2], [1.8, 0], [0.0, 0.3], [0.0, -1.0]]
-    classes = np.array(["smooth", "smooth", "discontinuous", "discontinuous", "invalid-in-patch", "smooth"],
-                       dtype=object)
+    classes = np.array(
+        ["smooth", "smooth", "discontinuous", "discontinuous", "invalid-in-patch", "smooth"], dtype=object
+    )
     scores = bench.stereo_scores(start, end, truth, classes)
     assert scores["all"]["n"] == 6
     assert scores["all"]["worse"] == pytest.approx(2 / 6)
@@ -108,11 +117,15 @@ def test_patch_classes_from_a_disparity_map(bench):
     disparity = np.full((60, 80), 10.0, np.float32)
     disparity[:, 40:] = 16.0  # a 6 px depth step at column 40
     disparity[50:, 10:13] = np.inf  # occluded pixels
-    xy = np.array([[20.5, 20.5],   # far from both: smooth
-                   [36.5, 20.5],   # patch columns 31..41 cross the step: discontinuous
-                   [34.4, 20.5],   # columns 29..39: just left of the step, smooth
-                   [11.5, 45.5],   # rows 40..50 reach the inf pixels
-                   [2.5, 2.5]])    # patch cut at the border, all valid: smooth
+    xy = np.array(
+        [
+            [20.5, 20.5],  # far from both: smooth
+            [36.5, 20.5],  # patch columns 31..41 cross the step: discontinuous
+            [34.4, 20.5],  # columns 29..39: just left of the step, smooth
+            [11.5, 45.5],  # rows 40..50 reach the inf pixels
+            [2.5, 2.5],
+        ]
+    )  # patch cut at the border, all valid: smooth
     expected = ["smooth", "discontinuous", "smooth", "invalid-in-patch", "smooth"]
     assert list(bench.patch_classes(disparity, xy)) == expected
     disparity[:, 40:] = 14.9  # a 4.9 px step is not a discontinuity
@@ -137,7 +150,9 @@ def test_disparity_at_does_not_mix_across_an_edge(bench):
 def test_variant_parsing(bench):
     assert bench.parse_variant("maxshift1=max_shift=1") == ("maxshift1", {"max_shift": 1})
     assert bench.parse_variant("c=min_confidence=0.2,passes=2,reference-mode=snap") == (
-        "c", {"min_confidence": 0.2, "passes": 2, "reference_mode": "snap"})
+        "c",
+        {"min_confidence": 0.2, "passes": 2, "reference_mode": "snap"},
+    )
     with pytest.raises(bench.XRefineError, match="not a refine option"):
         bench.parse_variant("bad=nope=1")
     with pytest.raises(bench.XRefineError, match="expected NAME"):

@@ -17,24 +17,42 @@ def bench(load_pipeline):
 
 
 def result(scene, category, method, accuracies, completenesses=(0.1, 0.2, 0.3)):
-    return {"scene": scene, "category": category, "features": "sift", "method": method,
-            "evaluation": {"tolerances": [0.01, 0.02, 0.05], "accuracies": list(accuracies),
-                           "completenesses": list(completenesses)}}
+    return {
+        "scene": scene,
+        "category": category,
+        "features": "sift",
+        "method": method,
+        "evaluation": {
+            "tolerances": [0.01, 0.02, 0.05],
+            "accuracies": list(accuracies),
+            "completenesses": list(completenesses),
+        },
+    }
 
 
 def test_paired_differences_match_hand_computation(bench):
-    results = [result("i1", "indoor", "official", (0.90, 0.95, 0.99)), result("i1", "indoor", "ours", (0.92, 0.94, 0.99)),
-               result("i2", "indoor", "official", (0.80, 0.90, 0.98)), result("i2", "indoor", "ours", (0.86, 0.91, 0.97)),
-               result("o1", "outdoor", "official", (0.70, 0.80, 0.90)), result("o1", "outdoor", "ours", (0.70, 0.83, 0.90)),
-               result("o1", "outdoor", "none", (0.5, 0.6, 0.7))]
-    rows = {(r["method"], r["category"], r["metric"], r["tolerance"]): r
-            for r in bench.paired_differences(results, "official", "sift")}
+    results = [
+        result("i1", "indoor", "official", (0.90, 0.95, 0.99)),
+        result("i1", "indoor", "ours", (0.92, 0.94, 0.99)),
+        result("i2", "indoor", "official", (0.80, 0.90, 0.98)),
+        result("i2", "indoor", "ours", (0.86, 0.91, 0.97)),
+        result("o1", "outdoor", "official", (0.70, 0.80, 0.90)),
+        result("o1", "outdoor", "ours", (0.70, 0.83, 0.90)),
+        result("o1", "outdoor", "none", (0.5, 0.6, 0.7)),
+    ]
+    rows = {
+        (r["method"], r["category"], r["metric"], r["tolerance"]): r
+        for r in bench.paired_differences(results, "official", "sift")
+    }
     indoor_1cm = rows[("ours", "indoor", "accuracy", 0.01)]  # +2 and +6 points
     assert indoor_1cm["mean"] == pytest.approx(4.0)
     assert indoor_1cm["stderr"] == pytest.approx(np.std([2.0, 6.0], ddof=1) / np.sqrt(2))
     assert (indoor_1cm["ahead"], indoor_1cm["level"], indoor_1cm["behind"]) == (2, 0, 0)
     indoor_2cm = rows[("ours", "indoor", "accuracy", 0.02)]  # -1 and +1
-    assert indoor_2cm["mean"] == pytest.approx(0.0, abs=1e-9) and (indoor_2cm["ahead"], indoor_2cm["behind"]) == (1, 1)
+    assert indoor_2cm["mean"] == pytest.approx(0.0, abs=1e-9) and (
+        indoor_2cm["ahead"],
+        indoor_2cm["behind"],
+    ) == (1, 1)
     everywhere_5cm = rows[("ours", "all", "accuracy", 0.05)]  # 0, -1, 0 over three scenes
     assert everywhere_5cm["num_scenes"] == 3 and everywhere_5cm["mean"] == pytest.approx(-1 / 3)
     assert (everywhere_5cm["ahead"], everywhere_5cm["level"], everywhere_5cm["behind"]) == (0, 2, 1)
@@ -51,17 +69,27 @@ def test_paired_differences_match_hand_computation(bench):
 
 def test_weight_names_are_checked(bench):
     assert bench.parse_weights(["ours=xrefine_small_second", "b.2=/x/y.pth"]) == {
-        "ours": "xrefine_small_second", "b.2": "/x/y.pth"}
-    for bad, message in ((["ours"], "expected NAME=SPEC"), (["a/b=x"], "expected NAME=SPEC"),
-                         (["none=x"], "taken by the raw keypoints"), (["a=x", "a=y"], "given twice")):
+        "ours": "xrefine_small_second",
+        "b.2": "/x/y.pth",
+    }
+    for bad, message in (
+        (["ours"], "expected NAME=SPEC"),
+        (["a/b=x"], "expected NAME=SPEC"),
+        (["none=x"], "taken by the raw keypoints"),
+        (["a=x", "a=y"], "given twice"),
+    ):
         with pytest.raises(XRefineError, match=message):
             bench.parse_weights(bad)
-    assert (bench.official_label(1), bench.official_label(2)) == ("official", "official_p2")  # no clash in a folder
+    assert (bench.official_label(1), bench.official_label(2)) == (
+        "official",
+        "official_p2",
+    )  # no clash in a folder
 
 
 @pytest.mark.slow
-def test_same_weights_under_two_names_tie_on_every_scene(bench, synthetic_scene_small, synthetic_scene_outdoor,
-                                                          tmp_path):
+def test_same_weights_under_two_names_tie_on_every_scene(
+    bench, synthetic_scene_small, synthetic_scene_outdoor, tmp_path
+):
     scene_root = tmp_path / "scenes"
     scene_root.mkdir()
     # The session's rendered scenes have seeds 11 (indoor) and 12 (outdoor): exactly what render() would name them.
@@ -74,8 +102,9 @@ def test_same_weights_under_two_names_tie_on_every_scene(bench, synthetic_scene_
     assert (synthetic_scene_small / "ground_truth" / "scene.json").stat().st_mtime_ns == stamp  # reused
 
     out = tmp_path / "out"
-    summary = bench.main(scenes, out, {"a": "xrefine_small_second", "b": "xrefine_small_second"}, "a",
-                         quiet=True)
+    summary = bench.main(
+        scenes, out, {"a": "xrefine_small_second", "b": "xrefine_small_second"}, "a", quiet=True
+    )
     for scene in ("indoor_11", "outdoor_12"):
         base = out / scene / "sift"
         assert sorted(p.name for p in base.iterdir() if p.is_dir()) == ["a", "b", "none"]
@@ -90,14 +119,18 @@ def test_same_weights_under_two_names_tie_on_every_scene(bench, synthetic_scene_
     assert all(r["mean"] == 0 and r["level"] == r["num_scenes"] for r in ties)
     assert {r["category"]: r["num_scenes"] for r in ties} == {"indoor": 1, "outdoor": 1, "all": 2}
     assert {(r["method"], r["category"]) for r in summary["means"]} == {
-        (m, c) for m in ("none", "a", "b") for c in ("indoor", "outdoor", "all")}
+        (m, c) for m in ("none", "a", "b") for c in ("indoor", "outdoor", "all")
+    }
     for name in ("results.md", "results.csv", "results.png", "paired.md", "summary.json"):
         assert (out / name).stat().st_size > 0
 
     # A finished folder is reused only for the weights and options that made it, never silently for others.
-    with pytest.raises(XRefineError, match=r"indoor_11/sift/b/results.json: made by xrefine with weights "
-                                           r"xrefine_small_second and options \{\}, asked for xrefine with "
-                                           r"weights /elsewhere.pt and options \{\}; give this run another name"):
+    with pytest.raises(
+        XRefineError,
+        match=r"indoor_11/sift/b/results.json: made by xrefine with weights "
+        r"xrefine_small_second and options \{\}, asked for xrefine with "
+        r"weights /elsewhere.pt and options \{\}; give this run another name",
+    ):
         bench.main(scenes, out, {"a": "xrefine_small_second", "b": "/elsewhere.pt"}, "a", quiet=True)
     with pytest.raises(XRefineError, match=r"sift/a/results.json: .* asked for .* options \{'passes': 2\}"):
         bench.main(scenes, out, {"a": "xrefine_small_second"}, "a", quiet=True, passes=2)

@@ -17,9 +17,17 @@ HEAVY = ("torch", "open3d", "pycolmap", "h5py", "scipy", "matplotlib")
 
 def imported_after(argv: list[str]) -> tuple[int, list[str], str]:
     """Run ``main(argv)`` in a fresh interpreter; its exit code, the heavy modules it loaded, its stdout."""
-    code = ("import json, sys\nfrom xrefine_sfm.cli import main\ntry:\n    rc = main(%r)\nexcept SystemExit as e:\n"
-            "    rc = e.code\nprint(json.dumps([rc, sorted(m for m in %r if m in sys.modules)]))" % (argv, HEAVY))
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    code = (
+        "import json, sys\nfrom xrefine_sfm.cli import main\ntry:\n    rc = main(json.loads(sys.argv[1]))\n"
+        "except SystemExit as e:\n    rc = e.code\n"
+        "print(json.dumps([rc, sorted(m for m in json.loads(sys.argv[2]) if m in sys.modules)]))"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code, json.dumps(argv), json.dumps(HEAVY)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     rc, modules = json.loads(result.stdout.strip().splitlines()[-1])
     return rc, modules, result.stdout
 
@@ -73,8 +81,18 @@ def test_hand_written_defaults_are_not_doubled(capsys):
 
 def test_every_subcommand_error_has_one_prefixed_line_and_exit_2(tmp_path, capsys):
     missing = tmp_path / "missing.ply"
-    assert main(["eval-eth3d", "--reconstruction-ply-path", str(missing),
-                 "--ground-truth-mlp-path", str(tmp_path / "scan.mlp")]) == 2
+    assert (
+        main(
+            [
+                "eval-eth3d",
+                "--reconstruction-ply-path",
+                str(missing),
+                "--ground-truth-mlp-path",
+                str(tmp_path / "scan.mlp"),
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("xrefine-sfm eval-eth3d: error: ") and str(missing) in err[0]
     assert main(["refine", "--database", str(tmp_path / "none.db"), "--image-path", str(tmp_path)]) == 2
@@ -86,8 +104,9 @@ def test_package_import_sets_a_passive_openmp_wait_unless_the_user_chose():
     def policy(env: dict) -> str:
         code = "import xrefine_sfm, os; print(os.environ['OMP_WAIT_POLICY'])"
         environ = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
-        return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                              env={**environ, **env}).stdout.strip()
+        return subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, check=True, env={**environ, **env}
+        ).stdout.strip()
 
     assert policy({}) == "PASSIVE"
     assert policy({"OMP_WAIT_POLICY": "ACTIVE"}) == "ACTIVE"

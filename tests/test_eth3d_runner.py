@@ -60,6 +60,11 @@ def test_scene_categories_follow_eth3d_names(tmp_path):
 
 def test_cli_rejects_unknown_methods_before_any_work(synthetic_scene_small, tmp_path, capsys):
     root = str(synthetic_scene_small.parent)
-    assert cli_main(["eth3d", "--dataset-root", root, "--refine", "none,magic", "--output", str(tmp_path)]) == 2
-    assert "unknown refinement method 'magic'; choose from none, xrefine, xrefine-resample" in capsys.readouterr().err
+    assert (
+        cli_main(["eth3d", "--dataset-root", root, "--refine", "none,magic", "--output", str(tmp_path)]) == 2
+    )
+    assert (
+        "unknown refinement method 'magic'; choose from none, xrefine, xrefine-resample"
+        in capsys.readouterr().err
+    )
     assert not any(tmp_path.iterdir())

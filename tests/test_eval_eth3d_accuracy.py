@@ -7,8 +7,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_eval_eth3d_scenes import (WALL_CASES, WALL_TOLERANCES, A, I, U, rigid_transform, two_grid_scene,
-                                    wall_scan)
+from test_eval_eth3d_scenes import (
+    WALL_CASES,
+    WALL_TOLERANCES,
+    A,
+    I,
+    U,
+    rigid_transform,
+    two_grid_scene,
+    wall_scan,
+)
 
 from eval_eth3d import PointLabel, Scan, evaluate
 
@@ -59,20 +67,30 @@ def test_beam_radius_grows_with_range():
     result = evaluate(points, [scan], (0.01,), beam_divergence_halfangle_deg=0.0, return_labels=True)
     assert labels_of(result) == [(U,), (U,)]
     # A 3 mm wide beam start catches both again.
-    result = evaluate(points, [scan], (0.01,), beam_start_radius_meters=0.003, beam_divergence_halfangle_deg=0.0,
-                      return_labels=True)
+    result = evaluate(
+        points,
+        [scan],
+        (0.01,),
+        beam_start_radius_meters=0.003,
+        beam_divergence_halfangle_deg=0.0,
+        return_labels=True,
+    )
     assert labels_of(result) == [(A,), (A,)]
 
 
-@pytest.mark.parametrize("scan_point, expected", [
-    ((10.0, 0.0, 0.0), I),   # along = +0.5 mm: inside the beam (beam >= r), 10 m in front of the surface
-    ((0.0, 10.0, 0.0), I),   # along = 0 is not "behind the scanner": still tested
-    ((-10.0, 0.0, 0.0), U),  # along < 0: the ray leaves on the other side of the scanner
-])
+@pytest.mark.parametrize(
+    "scan_point, expected",
+    [
+        ((10.0, 0.0, 0.0), I),  # along = +0.5 mm: inside the beam (beam >= r), 10 m in front of the surface
+        ((0.0, 10.0, 0.0), I),  # along = 0 is not "behind the scanner": still tested
+        ((-10.0, 0.0, 0.0), U),  # along < 0: the ray leaves on the other side of the scanner
+    ],
+)
 def test_point_within_the_beam_start_of_the_scanner(scan_point, expected):
     """A point 0.5 mm from the scanner (closer than the 1.125 mm beam start): every forward ray contains it."""
-    result = evaluate(np.array([[0.0005, 0.0, 0.0]]), [Scan(np.array([scan_point]), np.eye(4))], (0.01,),
-                      return_labels=True)
+    result = evaluate(
+        np.array([[0.0005, 0.0, 0.0]]), [Scan(np.array([scan_point]), np.eye(4))], (0.01,), return_labels=True
+    )
     assert labels_of(result) == [(expected,)]
 
 
@@ -96,8 +114,13 @@ def test_scans_merge_first_tolerance_and_free_space_flag():
 def test_voxel_averaging_pools_both_grids():
     scene = two_grid_scene()
     scan = Scan(scene["scan_local"], scene["global_T_scan"])
-    result = evaluate(scene["reconstruction"], [scan], scene["tolerances"][::-1], voxel_size=scene["voxel_size"],
-                      return_labels=True)
+    result = evaluate(
+        scene["reconstruction"],
+        [scan],
+        scene["tolerances"][::-1],
+        voxel_size=scene["voxel_size"],
+        return_labels=True,
+    )
     assert result.tolerances == scene["tolerances"]
     assert labels_of(result) == scene["accuracy_labels"]
     assert result.accuracies == pytest.approx(scene["accuracies"], abs=1e-6)

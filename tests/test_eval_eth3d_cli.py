@@ -27,9 +27,15 @@ EXPECTED_LINES = [
 ]
 GREEN, RED, BLUE = [0, 255, 0], [255, 0, 0], [0, 0, 255]
 PROG = "python -m eval_eth3d"
-OFFICIAL_FLAGS = ("--reconstruction_ply_path", "--ground_truth_mlp_path", "--voxel_size",
-                  "--beam_start_radius_meters", "--beam_divergence_halfangle_deg",
-                  "--completeness_cloud_output_path", "--accuracy_cloud_output_path")
+OFFICIAL_FLAGS = (
+    "--reconstruction_ply_path",
+    "--ground_truth_mlp_path",
+    "--voxel_size",
+    "--beam_start_radius_meters",
+    "--beam_divergence_halfangle_deg",
+    "--completeness_cloud_output_path",
+    "--accuracy_cloud_output_path",
+)
 
 
 def write_scene(folder: Path, matrix_last_row: str = "0 0 0 1") -> tuple[Path, Path]:
@@ -37,26 +43,44 @@ def write_scene(folder: Path, matrix_last_row: str = "0 0 0 1") -> tuple[Path, P
     scene = two_grid_scene()
     (folder / "scans").mkdir()
     scan = scene["scan_local"]
-    head = f"ply\nformat binary_little_endian 1.0\nelement vertex {len(scan)}\n" \
-           "property float x\nproperty float y\nproperty float z\nend_header\n"
-    (folder / "scans" / "scan1.ply").write_bytes(head.encode() + b"".join(struct.pack("<fff", *p) for p in scan))
+    head = (
+        f"ply\nformat binary_little_endian 1.0\nelement vertex {len(scan)}\n"
+        "property float x\nproperty float y\nproperty float z\nend_header\n"
+    )
+    (folder / "scans" / "scan1.ply").write_bytes(
+        head.encode() + b"".join(struct.pack("<fff", *p) for p in scan)
+    )
     rows = [f"{x!r} {y!r} {z!r} 128 128 128" for x, y, z in scene["reconstruction"].tolist()]
     reconstruction = folder / "reconstruction.ply"
-    reconstruction.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty double x\nproperty double y\n"
-                              "property double z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\n"
-                              "end_header\n" + "\n".join(rows) + "\n")
+    reconstruction.write_text(
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty double x\nproperty double y\n"
+        "property double z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\n"
+        "end_header\n" + "\n".join(rows) + "\n"
+    )
     rows_3x4 = scene["global_T_scan"][:3].tolist()
     matrix = "\n".join(" ".join(repr(v) for v in row) for row in rows_3x4) + f"\n{matrix_last_row}\n"
     mlp = folder / "scan_alignment.mlp"
-    mlp.write_text(f'<!DOCTYPE MeshLabDocument>\n<MeshLabProject>\n <MeshGroup>\n'
-                   f'  <MLMesh label="scan1" filename="scans/scan1.ply">\n   <MLMatrix44>\n{matrix}</MLMatrix44>\n'
-                   f'  </MLMesh>\n </MeshGroup>\n</MeshLabProject>\n')
+    mlp.write_text(
+        f"<!DOCTYPE MeshLabDocument>\n<MeshLabProject>\n <MeshGroup>\n"
+        f'  <MLMesh label="scan1" filename="scans/scan1.ply">\n   <MLMatrix44>\n{matrix}</MLMatrix44>\n'
+        f"  </MLMesh>\n </MeshGroup>\n</MeshLabProject>\n"
+    )
     return reconstruction, mlp
 
 
 def scene_args(reconstruction: Path, mlp: Path, *extra: str) -> list[str]:
-    return ["--reconstruction_ply_path", str(reconstruction), "--ground_truth_mlp_path", str(mlp),
-            "--tolerances", "0.02,0.01", "--voxel_size", "0.1", "--quiet", *extra]
+    return [
+        "--reconstruction_ply_path",
+        str(reconstruction),
+        "--ground_truth_mlp_path",
+        str(mlp),
+        "--tolerances",
+        "0.02,0.01",
+        "--voxel_size",
+        "0.1",
+        "--quiet",
+        *extra,
+    ]
 
 
 def test_prints_the_four_official_lines_and_writes_json(tmp_path, capsys):
@@ -76,20 +100,36 @@ def test_prints_the_four_official_lines_and_writes_json(tmp_path, capsys):
 
 def test_gflags_style_equals_and_default_beam_parameters(tmp_path, capsys):
     reconstruction, mlp = write_scene(tmp_path)
-    args = [f"--reconstruction_ply_path={reconstruction}", f"--ground_truth_mlp_path={mlp}", "--tolerances=0.01,0.02",
-            "--voxel_size=0.1", "--beam_start_radius_meters=0.001125", "--beam_divergence_halfangle_deg=0.011",
-            "--quiet"]
+    args = [
+        f"--reconstruction_ply_path={reconstruction}",
+        f"--ground_truth_mlp_path={mlp}",
+        "--tolerances=0.01,0.02",
+        "--voxel_size=0.1",
+        "--beam_start_radius_meters=0.001125",
+        "--beam_divergence_halfangle_deg=0.011",
+        "--quiet",
+    ]
     assert main(args) == 0
     assert capsys.readouterr().out.splitlines()[-4:] == EXPECTED_LINES
 
 
 def test_dashed_spellings_of_the_official_flags(tmp_path, capsys):
     reconstruction, mlp = write_scene(tmp_path)
-    args = ["--reconstruction-ply-path", str(reconstruction), f"--ground-truth-mlp-path={mlp}",
-            "--tolerances=0.01,0.02", "--voxel-size", "0.1", "--beam-start-radius-meters=0.001125",
-            "--beam-divergence-halfangle-deg=0.011",
-            "--accuracy-cloud-output-path", str(tmp_path / "acc"), "--completeness-cloud-output-path",
-            str(tmp_path / "comp"), "--quiet"]
+    args = [
+        "--reconstruction-ply-path",
+        str(reconstruction),
+        f"--ground-truth-mlp-path={mlp}",
+        "--tolerances=0.01,0.02",
+        "--voxel-size",
+        "0.1",
+        "--beam-start-radius-meters=0.001125",
+        "--beam-divergence-halfangle-deg=0.011",
+        "--accuracy-cloud-output-path",
+        str(tmp_path / "acc"),
+        "--completeness-cloud-output-path",
+        str(tmp_path / "comp"),
+        "--quiet",
+    ]
     assert main(args) == 0
     assert capsys.readouterr().out.splitlines()[-4:] == EXPECTED_LINES
     assert (tmp_path / "acc.tolerance_0.01.ply").is_file()
@@ -120,10 +160,25 @@ def test_coloured_clouds_per_tolerance(tmp_path, capsys):
     reconstruction, mlp = write_scene(tmp_path)
     accuracy, completeness = tmp_path / "out" / "acc", tmp_path / "out" / "comp"
     accuracy.parent.mkdir()
-    assert main(scene_args(reconstruction, mlp, "--accuracy_cloud_output_path", str(accuracy),
-                           "--completeness_cloud_output_path", str(completeness))) == 0
+    assert (
+        main(
+            scene_args(
+                reconstruction,
+                mlp,
+                "--accuracy_cloud_output_path",
+                str(accuracy),
+                "--completeness_cloud_output_path",
+                str(completeness),
+            )
+        )
+        == 0
+    )
     assert sorted(p.name for p in accuracy.parent.iterdir()) == [
-        "acc.tolerance_0.01.ply", "acc.tolerance_0.02.ply", "comp.tolerance_0.01.ply", "comp.tolerance_0.02.ply"]
+        "acc.tolerance_0.01.ply",
+        "acc.tolerance_0.02.ply",
+        "comp.tolerance_0.01.ply",
+        "comp.tolerance_0.02.ply",
+    ]
     scene = two_grid_scene()
     cloud = read_ply(f"{accuracy}.tolerance_0.01.ply")
     assert np.allclose(cloud.xyz, scene["reconstruction"], atol=1e-6)
@@ -137,8 +192,10 @@ def test_coloured_clouds_per_tolerance(tmp_path, capsys):
 
 def test_unobserved_points_are_blue_in_the_accuracy_cloud(tmp_path, capsys):
     reconstruction, mlp = write_scene(tmp_path)
-    reconstruction.write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
-                              "property float z\nend_header\n9 9 9\n")
+    reconstruction.write_text(
+        "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
+        "property float z\nend_header\n9 9 9\n"
+    )
     assert main(scene_args(reconstruction, mlp, "--accuracy_cloud_output_path", str(tmp_path / "a"))) == 0
     assert read_ply(tmp_path / "a.tolerance_0.01.ply").colour.tolist() == [BLUE]
     assert capsys.readouterr().out.splitlines()[-2] == "Accuracies: 0 0"
@@ -159,7 +216,9 @@ def test_missing_reconstruction_exits_2(tmp_path, capsys):
 def test_reconstruction_without_xyz_exits_2(tmp_path, capsys):
     _, mlp = write_scene(tmp_path)
     bad = tmp_path / "uv.ply"
-    bad.write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty float u\nproperty float v\nend_header\n1 2\n")
+    bad.write_text(
+        "ply\nformat ascii 1.0\nelement vertex 1\nproperty float u\nproperty float v\nend_header\n1 2\n"
+    )
     assert main(scene_args(bad, mlp)) == 2
     assert one_error_line(capsys) == f"{PROG}: error: {bad}: the PLY vertex element has no x/y/z property"
 
@@ -183,8 +242,16 @@ def test_missing_scan_and_missing_mlp_exit_1(tmp_path, capsys):
 def test_bad_tolerance_list_is_a_usage_error(tmp_path, capsys):
     reconstruction, mlp = write_scene(tmp_path)
     with pytest.raises(SystemExit) as info:
-        main(["--reconstruction_ply_path", str(reconstruction), "--ground_truth_mlp_path", str(mlp),
-              "--tolerances", "0.01,two"])
+        main(
+            [
+                "--reconstruction_ply_path",
+                str(reconstruction),
+                "--ground_truth_mlp_path",
+                str(mlp),
+                "--tolerances",
+                "0.01,two",
+            ]
+        )
     assert info.value.code == 2
     assert "not a comma-separated list of numbers: '0.01,two'" in capsys.readouterr().err
 
@@ -201,10 +268,17 @@ def test_xrefine_sfm_subcommand_errors_are_its_own_one_line_exit_2(tmp_path):
     """Through `xrefine-sfm`, in its own process: a failure the standalone program exits 1 for, and an
     unreadable reconstruction (2), both read `xrefine-sfm eval-eth3d: error: ...` and exit 2."""
     reconstruction, mlp = write_scene(tmp_path)
-    for ply, where, missing in ((reconstruction, tmp_path / "none.mlp", tmp_path / "none.mlp"),
-                                (tmp_path / "none.ply", mlp, tmp_path / "none.ply")):
-        done = subprocess.run([sys.executable, "-m", "xrefine_sfm", "eval-eth3d", *scene_args(ply, where)],
-                              capture_output=True, text=True, cwd=Path(__file__).parents[1], timeout=120)
+    for ply, where, missing in (
+        (reconstruction, tmp_path / "none.mlp", tmp_path / "none.mlp"),
+        (tmp_path / "none.ply", mlp, tmp_path / "none.ply"),
+    ):
+        done = subprocess.run(
+            [sys.executable, "-m", "xrefine_sfm", "eval-eth3d", *scene_args(ply, where)],
+            capture_output=True,
+            text=True,
+            cwd=Path(__file__).parents[1],
+            timeout=120,
+        )
         expected = f"xrefine-sfm eval-eth3d: error: {missing}: no such file\n"
         assert (done.returncode, done.stderr) == (2, expected)
 
@@ -212,13 +286,25 @@ def test_xrefine_sfm_subcommand_errors_are_its_own_one_line_exit_2(tmp_path):
 def test_python_dash_m_without_xrefine_sfm(tmp_path):
     """`python -m eval_eth3d` works, and eval_eth3d never imports xrefine_sfm."""
     reconstruction, mlp = write_scene(tmp_path)
-    code = ("import runpy, sys; sys.argv = ['eval_eth3d'] + sys.argv[1:]\n"
-            "try:\n    runpy.run_module('eval_eth3d', run_name='__main__')\n"
-            "finally:\n    assert 'xrefine_sfm' not in sys.modules, 'eval_eth3d imported xrefine_sfm'\n")
-    done = subprocess.run([sys.executable, "-c", code, *scene_args(reconstruction, mlp)], capture_output=True,
-                          text=True, cwd=Path(__file__).parents[1], timeout=120)
+    code = (
+        "import runpy, sys; sys.argv = ['eval_eth3d'] + sys.argv[1:]\n"
+        "try:\n    runpy.run_module('eval_eth3d', run_name='__main__')\n"
+        "finally:\n    assert 'xrefine_sfm' not in sys.modules, 'eval_eth3d imported xrefine_sfm'\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code, *scene_args(reconstruction, mlp)],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).parents[1],
+        timeout=120,
+    )
     assert done.returncode == 0, done.stderr
     assert done.stdout.splitlines()[-4:] == EXPECTED_LINES
-    done = subprocess.run([sys.executable, "-c", code, *scene_args(tmp_path / "none.ply", mlp)],
-                          capture_output=True, text=True, cwd=Path(__file__).parents[1], timeout=120)
+    done = subprocess.run(
+        [sys.executable, "-c", code, *scene_args(tmp_path / "none.ply", mlp)],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).parents[1],
+        timeout=120,
+    )
     assert (done.returncode, done.stderr) == (2, f"{PROG}: error: {tmp_path / 'none.ply'}: no such file\n")

@@ -14,8 +14,13 @@ from eval_eth3d import EvalError, Scan, evaluate, f1_scores
 
 def test_completeness_by_hand_on_a_tiny_case():
     scene = completeness_scene()
-    result = evaluate(scene["reconstruction"], [Scan(scene["ground_truth"], np.eye(4))], scene["tolerances"],
-                      voxel_size=scene["voxel_size"], return_labels=True)
+    result = evaluate(
+        scene["reconstruction"],
+        [Scan(scene["ground_truth"], np.eye(4))],
+        scene["tolerances"],
+        voxel_size=scene["voxel_size"],
+        return_labels=True,
+    )
     assert result.completenesses == pytest.approx(scene["completenesses"], abs=1e-6)
     assert result.num_complete == scene["num_complete"]
     assert result.num_completeness_cells == scene["num_cells"]
@@ -38,7 +43,9 @@ def test_scans_are_moved_to_the_global_frame_and_pooled():
 def test_tolerances_are_sorted_and_results_follow_them():
     scene = completeness_scene()
     scan = Scan(scene["ground_truth"], np.eye(4))
-    result = evaluate(scene["reconstruction"], [scan], scene["tolerances"][::-1], voxel_size=scene["voxel_size"])
+    result = evaluate(
+        scene["reconstruction"], [scan], scene["tolerances"][::-1], voxel_size=scene["voxel_size"]
+    )
     assert result.tolerances == scene["tolerances"]
     assert result.completenesses == pytest.approx(scene["completenesses"], abs=1e-6)
 
@@ -46,8 +53,13 @@ def test_tolerances_are_sorted_and_results_follow_them():
 def test_two_grid_scene_completeness_and_f1():
     scene = two_grid_scene()
     scan = Scan(scene["scan_local"], scene["global_T_scan"])
-    result = evaluate(scene["reconstruction"], [scan], scene["tolerances"], voxel_size=scene["voxel_size"],
-                      return_labels=True)
+    result = evaluate(
+        scene["reconstruction"],
+        [scan],
+        scene["tolerances"],
+        voxel_size=scene["voxel_size"],
+        return_labels=True,
+    )
     assert result.completenesses == pytest.approx(scene["completenesses"], abs=1e-6)
     assert result.f1_scores == pytest.approx(scene["f1_scores"], abs=1e-6)
     assert result.completeness_labels.tolist() == [list(row) for row in scene["complete"]]
@@ -55,8 +67,13 @@ def test_two_grid_scene_completeness_and_f1():
 
 def test_empty_reconstruction_scores_zero():
     scene = completeness_scene()
-    result = evaluate(np.zeros((0, 3)), [Scan(scene["ground_truth"], np.eye(4))], (0.05, 0.01),
-                      voxel_size=scene["voxel_size"], return_labels=True)
+    result = evaluate(
+        np.zeros((0, 3)),
+        [Scan(scene["ground_truth"], np.eye(4))],
+        (0.05, 0.01),
+        voxel_size=scene["voxel_size"],
+        return_labels=True,
+    )
     assert result.tolerances == (0.01, 0.05)
     assert result.completenesses == (0.0, 0.0)
     assert result.accuracies == (0.0, 0.0)
@@ -68,16 +85,20 @@ def test_empty_reconstruction_scores_zero():
 
 def test_f1_is_the_harmonic_mean_and_zero_when_both_are_zero():
     assert f1_scores(np.array([0.5, 0.0, 0.0, 1.0]), np.array([0.25, 0.0, 0.3, 1.0])) == pytest.approx(
-        [2 * 0.5 * 0.25 / 0.75, 0.0, 0.0, 1.0])
+        [2 * 0.5 * 0.25 / 0.75, 0.0, 0.0, 1.0]
+    )
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"tolerances": ()}, "tolerances"),
-    ({"tolerances": (0.01, -0.02)}, "tolerances"),
-    ({"voxel_size": 0.0}, "voxel_size"),
-    ({"beam_start_radius_meters": -1.0}, "beam_start_radius_meters"),
-    ({"beam_divergence_halfangle_deg": 90.0}, "beam_divergence_halfangle_deg"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"tolerances": ()}, "tolerances"),
+        ({"tolerances": (0.01, -0.02)}, "tolerances"),
+        ({"voxel_size": 0.0}, "voxel_size"),
+        ({"beam_start_radius_meters": -1.0}, "beam_start_radius_meters"),
+        ({"beam_divergence_halfangle_deg": 90.0}, "beam_divergence_halfangle_deg"),
+    ],
+)
 def test_bad_parameters_are_rejected(kwargs, message):
     scan = Scan(np.ones((1, 3)), np.eye(4))
     with pytest.raises(EvalError, match=message):
@@ -100,6 +121,8 @@ def test_cells_use_a_true_floor_for_negative_coordinates():
     x = 0.035 completes only b at 1 cm. floor: grid 0 {a}, {b, c}; grid 1 (+0.5) {a, b}, {c}
     -> (0 + 1/2 + 1/2 + 0) / 4 = 0.25. (Truncation towards zero would merge a, b, c in grid 0: 0.2778.)"""
     ground_truth = np.array([[-0.03, 0.02, 0.02], [0.03, 0.02, 0.02], [0.07, 0.02, 0.02]])
-    result = evaluate(np.array([[0.035, 0.02, 0.02]]), [Scan(ground_truth, np.eye(4))], (0.01,), voxel_size=0.1)
+    result = evaluate(
+        np.array([[0.035, 0.02, 0.02]]), [Scan(ground_truth, np.eye(4))], (0.01,), voxel_size=0.1
+    )
     assert result.completenesses == pytest.approx((0.25,), abs=1e-6)
     assert result.num_completeness_cells == 4 and result.num_complete == (1,)

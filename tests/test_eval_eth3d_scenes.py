@@ -33,14 +33,14 @@ def wall_scan(x: float = 10.0) -> np.ndarray:
 # Points against wall_scan(10), tolerances (0.01, 0.02, 0.05), and their labels per tolerance.
 WALL_TOLERANCES = (0.01, 0.02, 0.05)
 WALL_CASES = [
-    ((9.995, 0.0, 0.0), (A, A, A)),     # on the central ray, 5 mm in front of the wall
-    ((9.985, 0.0, 0.0), (I, A, A)),     # 15 mm in front: in seen free space, accurate from 2 cm
-    ((9.9, 0.0, 0.0), (I, I, I)),       # 10 cm in front
-    ((10.1, 0.0, 0.0), (U, U, U)),      # 10 cm behind the wall: never seen, so never wrong
-    ((10.03, 0.0, 0.0), (U, U, A)),     # 3 cm behind: only the 5 cm tolerance reaches the wall point
-    ((9.9, 0.05, 0.05), (U, U, U)),     # between rays: no beam passes within 7 cm
-    ((9.995, 0.002, 0.0), (A, A, A)),   # 2 mm off the central ray < beam 3.04 mm; d = 5.39 mm
-    ((9.995, 0.004, 0.0), (U, U, U)),   # 4 mm off the ray > beam: unobserved, though 6.4 mm from a scan point
+    ((9.995, 0.0, 0.0), (A, A, A)),  # on the central ray, 5 mm in front of the wall
+    ((9.985, 0.0, 0.0), (I, A, A)),  # 15 mm in front: in seen free space, accurate from 2 cm
+    ((9.9, 0.0, 0.0), (I, I, I)),  # 10 cm in front
+    ((10.1, 0.0, 0.0), (U, U, U)),  # 10 cm behind the wall: never seen, so never wrong
+    ((10.03, 0.0, 0.0), (U, U, A)),  # 3 cm behind: only the 5 cm tolerance reaches the wall point
+    ((9.9, 0.05, 0.05), (U, U, U)),  # between rays: no beam passes within 7 cm
+    ((9.995, 0.002, 0.0), (A, A, A)),  # 2 mm off the central ray < beam 3.04 mm; d = 5.39 mm
+    ((9.995, 0.004, 0.0), (U, U, U)),  # 4 mm off the ray > beam: unobserved, though 6.4 mm from a scan point
 ]
 
 
@@ -61,7 +61,9 @@ def two_grid_scene() -> dict:
     @1cm: (1/2 + 1 + 0) + (1 + 0 + 1 + 0) = 3.5 over 7 cells = 0.5; @2cm: 5/7 = 0.714286.
     F1 @1cm = 2 * 0.7 * 0.5 / 1.2 = 0.583333; @2cm = 2 * 1 * (5/7) / (12/7) = 0.833333."""
     reconstruction_local = np.array([[4.997, 0.0, 1.02], [4.985, 0.0, 1.07], [5.003, 0.0, 1.18]])
-    scan_local = np.concatenate([reconstruction_local * (5.0 / reconstruction_local[:, :1]), [[5.0, 0.0, 1.63]]])
+    scan_local = np.concatenate(
+        [reconstruction_local * (5.0 / reconstruction_local[:, :1]), [[5.0, 0.0, 1.63]]]
+    )
     global_T_scan = np.eye(4)
     global_T_scan[:3, 3] = (0.02, 0.033, 0.0)
     return {
@@ -118,7 +120,9 @@ def test_wall_cases_match_their_comments():
     no_ray = {(9.9, 0.05, 0.05), (9.995, 0.004, 0.0)}
     for case, _ in WALL_CASES:
         point = np.array(case)
-        in_beam = [s for s in rays if point @ s >= 0 and _ray_distance(point, s) <= beam(np.linalg.norm(point))]
+        in_beam = [
+            s for s in rays if point @ s >= 0 and _ray_distance(point, s) <= beam(np.linalg.norm(point))
+        ]
         if case in no_ray:
             assert in_beam == []
         else:
@@ -136,7 +140,9 @@ def test_two_grid_scene_arithmetic():
     for point, ray in zip(local, scene["scan_local"][:3]):
         assert _ray_distance(point, ray) < 1e-12
     for point in local:  # every other ray is far outside the beam
-        others = [_ray_distance(point, ray) for ray in scene["scan_local"] if _ray_distance(point, ray) > 1e-9]
+        others = [
+            _ray_distance(point, ray) for ray in scene["scan_local"] if _ray_distance(point, ray) > 1e-9
+        ]
         assert min(others) > 0.04
     cells = lambda p, shift: np.floor(p * 10 + shift).astype(int).tolist()  # noqa: E731
     assert cells(scene["reconstruction"], 0.0) == [[50, 0, 10], [50, 0, 10], [50, 0, 11]]

@@ -24,7 +24,9 @@ from xrefine_sfm.training.keypoints import detect
 
 def photo_pair() -> tuple[np.ndarray, np.ndarray]:
     photo = (load_photo("astronaut") * 255).astype(np.uint8)
-    gray = cv2.resize(cv2.cvtColor(photo, cv2.COLOR_RGB2GRAY), (700, 700), interpolation=cv2.INTER_CUBIC)[:528, :656]
+    gray = cv2.resize(cv2.cvtColor(photo, cv2.COLOR_RGB2GRAY), (700, 700), interpolation=cv2.INTER_CUBIC)[
+        :528, :656
+    ]
     return gray, cv2.resize(gray, (328, 264), interpolation=cv2.INTER_AREA)
 
 

@@ -39,7 +39,10 @@ def db_contents(path, scratch):
 
 def test_pair_names_are_hlocs():
     assert names_to_pair(A, B) == "dslr_images_undistorted-DSC_2389.JPG/dslr_images_undistorted-DSC_2390.JPG"
-    assert names_to_pair(A, B, "_") == "dslr_images_undistorted-DSC_2389.JPG_dslr_images_undistorted-DSC_2390.JPG"
+    assert (
+        names_to_pair(A, B, "_")
+        == "dslr_images_undistorted-DSC_2389.JPG_dslr_images_undistorted-DSC_2390.JPG"
+    )
 
 
 def test_find_pair_order_and_legacy(tmp_path):
@@ -98,12 +101,16 @@ def test_float16_keypoints_are_widened_keeping_their_layout(tmp_path):
     features = tmp_path / "features.h5"
     keypoints = np.array([[300.25, 10.5], [1030.0, 700.0], [5.0, 6.0]], np.float16)
     with h5py.File(features, "w") as f:
-        kp = f.create_group("sub/a.jpg").create_dataset("keypoints", data=keypoints, chunks=(2, 2),
-                                                         compression="gzip", compression_opts=4, shuffle=True)
+        kp = f.create_group("sub/a.jpg").create_dataset(
+            "keypoints", data=keypoints, chunks=(2, 2), compression="gzip", compression_opts=4, shuffle=True
+        )
         kp.attrs["uncertainty"] = 0.5
         f.create_group("b.jpg").create_dataset("keypoints", data=keypoints)
     before = {name: keypoints.astype(np.float32) + np.float32(0.5) for name in ("sub/a.jpg", "b.jpg")}
-    after = {**before, "sub/a.jpg": before["sub/a.jpg"] + np.array([[0.1, 0.05], [0.3, 0.7], [0, 0]], np.float32)}
+    after = {
+        **before,
+        "sub/a.jpg": before["sub/a.jpg"] + np.array([[0.1, 0.05], [0.3, 0.7], [0, 0]], np.float32),
+    }
     assert write_refined_features(features, tmp_path / "out.h5", before, after) == (2, 1)
     with h5py.File(tmp_path / "out.h5") as f:
         kp = f["sub/a.jpg/keypoints"]
@@ -115,8 +122,9 @@ def test_float16_keypoints_are_widened_keeping_their_layout(tmp_path):
 
 def test_min_match_score_filters(files):
     all_matches = sum(len(m) for *_, m in read_hloc(files.features, files.matches, files.pairs).pairs)
-    strong = sum(len(m) for *_, m in read_hloc(files.features, files.matches, files.pairs,
-                                                 min_match_score=0.99).pairs)
+    strong = sum(
+        len(m) for *_, m in read_hloc(files.features, files.matches, files.pairs, min_match_score=0.99).pairs
+    )
     assert 0 < strong < all_matches
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import shutil
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -27,10 +28,13 @@ def files(synthetic_scene_small, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def refined(files, default_model, tmp_path_factory):
-    digests = {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in (files.features, files.matches, files.pairs)}
+    digests = {
+        p: hashlib.sha256(p.read_bytes()).hexdigest() for p in (files.features, files.matches, files.pairs)
+    }
     output = tmp_path_factory.mktemp("out") / "refined_features.h5"
-    report = refine_hloc_features(files.features, files.matches, files.pairs, files.image_dir, output,
-                                  model=default_model, quiet=True)
+    report = refine_hloc_features(
+        files.features, files.matches, files.pairs, files.image_dir, output, model=default_model, quiet=True
+    )
     return output, report, digests
 
 
@@ -38,12 +42,14 @@ def h5_items(path):
     """name -> (dtype, shape, bytes, attrs) of every dataset; group name -> attrs of every group."""
     items = {}
     with h5py.File(path) as f:
+
         def visit(name, obj):
             attrs = {k: np.asarray(v).tobytes() for k, v in obj.attrs.items()}
             if isinstance(obj, h5py.Dataset):
                 items[name] = (obj.dtype, obj.shape, obj[()].tobytes(), attrs)
             else:
                 items[name] = attrs
+
         f.visititems(visit)
     return items
 
@@ -95,7 +101,9 @@ def test_same_as_refining_the_database(files, refined, default_model, tmp_path):
     output, _, _ = refined
     database = tmp_path / "hloc.db"
     id_by_name = build_database(files.features, files.matches, files.pairs, files.image_dir, database)
-    refine_database(database, files.image_dir, tmp_path / "refined.db", model=default_model, matches="raw", quiet=True)
+    refine_database(
+        database, files.image_dir, tmp_path / "refined.db", model=default_model, matches="raw", quiet=True
+    )
     shutil.copyfile(tmp_path / "refined.db", tmp_path / "copy.db")
     with pycolmap.Database.open(tmp_path / "copy.db") as db:
         direct = {name: db.read_keypoints(i) for name, i in id_by_name.items()}
@@ -106,17 +114,46 @@ def test_same_as_refining_the_database(files, refined, default_model, tmp_path):
 
 def test_cli(files, default_weights, tmp_path, capsys):
     output = tmp_path / "cli.h5"
-    code = cli_main(["refine-hloc", "--features", str(files.features), "--matches", str(files.matches),
-                     "--pairs", str(files.pairs), "--image-path", str(files.image_dir), "--output", str(output),
-                     "--weights", str(default_weights), "--quiet", "--max-edge", "0"])
+    code = cli_main(
+        [
+            "refine-hloc",
+            "--features",
+            str(files.features),
+            "--matches",
+            str(files.matches),
+            "--pairs",
+            str(files.pairs),
+            "--image-path",
+            str(files.image_dir),
+            "--output",
+            str(output),
+            "--weights",
+            str(default_weights),
+            "--quiet",
+            "--max-edge",
+            "0",
+        ]
+    )
     assert code == 0 and output.is_file()
     assert "refined" in capsys.readouterr().out
 
 
 def test_cli_error_names_the_file(files, tmp_path, capsys):
-    code = cli_main(["refine-hloc", "--features", str(tmp_path / "missing.h5"), "--matches", str(files.matches),
-                     "--pairs", str(files.pairs), "--image-path", str(files.image_dir),
-                     "--output", str(tmp_path / "o.h5")])
+    code = cli_main(
+        [
+            "refine-hloc",
+            "--features",
+            str(tmp_path / "missing.h5"),
+            "--matches",
+            str(files.matches),
+            "--pairs",
+            str(files.pairs),
+            "--image-path",
+            str(files.image_dir),
+            "--output",
+            str(tmp_path / "o.h5"),
+        ]
+    )
     assert code == 2
     assert "missing.h5: features file not found" in capsys.readouterr().err
     assert not (tmp_path / "o.h5").exists()
@@ -126,8 +163,9 @@ def refine_directly(files, features, model, tmp_path) -> dict[str, np.ndarray]:
     """name -> float32 COLMAP keypoints of the engine refining the imported database itself."""
     database = tmp_path / "direct.db"
     id_by_name = build_database(features, files.matches, files.pairs, files.image_dir, database)
-    refine_database(database, files.image_dir, tmp_path / "direct_refined.db", model=model, matches="raw",
-                    quiet=True)
+    refine_database(
+        database, files.image_dir, tmp_path / "direct_refined.db", model=model, matches="raw", quiet=True
+    )
     shutil.copyfile(tmp_path / "direct_refined.db", tmp_path / "direct_copy.db")
     with pycolmap.Database.open(tmp_path / "direct_copy.db") as db:
         return {name: db.read_keypoints(i)[:, :2] for name, i in id_by_name.items()}
@@ -143,12 +181,15 @@ def edited_features(files, tmp_path, edit) -> Path:
     return features
 
 
-def test_half_precision_keypoints_are_written_as_float32(synthetic_scene_small, default_model, tmp_path, caplog):
+def test_half_precision_keypoints_are_written_as_float32(
+    synthetic_scene_small, default_model, tmp_path, caplog
+):
     half = write_hloc_files(synthetic_scene_small, tmp_path / "half", as_half=True)
     output = tmp_path / "refined.h5"
     logger.setLevel("INFO")  # the package's default; an earlier --quiet CLI run in this process raised it
-    report = refine_hloc_features(half.features, half.matches, half.pairs, half.image_dir, output,
-                                  model=default_model, quiet=True)
+    report = refine_hloc_features(
+        half.features, half.matches, half.pairs, half.image_dir, output, model=default_model, quiet=True
+    )
     direct = refine_directly(half, half.features, default_model, tmp_path)
     before, after = h5_items(half.features), h5_items(output)
     changed = 0
@@ -156,14 +197,20 @@ def test_half_precision_keypoints_are_written_as_float32(synthetic_scene_small, 
         for name in half.names:
             old, new = a[name]["keypoints"][()], b[name]["keypoints"][()]
             assert old.dtype == np.float16 and new.dtype == np.float32
-            np.testing.assert_array_equal(new, direct[name] - np.float32(0.5))  # the engine's values, unrounded
+            np.testing.assert_array_equal(
+                new, direct[name] - np.float32(0.5)
+            )  # the engine's values, unrounded
             changed += int((new != old).any(axis=1).sum())
             assert after[f"{name}/keypoints"][3] == before[f"{name}/keypoints"][3]  # attributes kept
-            assert after[f"{name}/descriptors"] == before[f"{name}/descriptors"]  # other datasets stay float16
+            assert (
+                after[f"{name}/descriptors"] == before[f"{name}/descriptors"]
+            )  # other datasets stay float16
     assert report.keypoints_refined == changed > 100
     assert report.keypoints_refined + report.keypoints_unchanged == report.keypoints_total
-    assert f"{changed} refined keypoints written (as float32 in the 5 images whose keypoints were float16)" \
+    assert (
+        f"{changed} refined keypoints written (as float32 in the 5 images whose keypoints were float16)"
         in caplog.text
+    )
 
 
 def test_keypoints_past_the_border_are_left_unrefined(files, default_model, tmp_path):
@@ -173,7 +220,9 @@ def test_keypoints_past_the_border_are_left_unrefined(files, default_model, tmp_
         width, height = f[name]["image_size"][()]
     picked = np.flatnonzero(used[name])[:2]
 
-    def past_the_border(image, kps):  # as hloc's SIFT: once imported, 0.5 px below the image, 0.25 px left of it
+    def past_the_border(
+        image, kps
+    ):  # as hloc's SIFT: once imported, 0.5 px below the image, 0.25 px left of it
         if image == name:
             kps[picked[0], 1] = height
             kps[picked[1], 0] = -0.75
@@ -181,8 +230,9 @@ def test_keypoints_past_the_border_are_left_unrefined(files, default_model, tmp_
 
     features = edited_features(files, tmp_path, past_the_border)
     output = tmp_path / "refined.h5"
-    report = refine_hloc_features(features, files.matches, files.pairs, files.image_dir, output,
-                                  model=default_model, quiet=True)
+    report = refine_hloc_features(
+        features, files.matches, files.pairs, files.image_dir, output, model=default_model, quiet=True
+    )
     assert report.keypoints_outside == 2 and report.keypoints_refined > 100
     assert "2 matched keypoints outside their image left unrefined" in report.summary()
     with h5py.File(features) as a, h5py.File(output) as b:
@@ -201,8 +251,15 @@ def test_errors_name_the_features_file_not_a_temporary_one(files, default_model,
 
     features = edited_features(files, tmp_path, not_a_number)
     with pytest.raises(XRefineError) as err:
-        refine_hloc_features(features, files.matches, files.pairs, files.image_dir, tmp_path / "out.h5",
-                             model=default_model, quiet=True)
+        refine_hloc_features(
+            features,
+            files.matches,
+            files.pairs,
+            files.image_dir,
+            tmp_path / "out.h5",
+            model=default_model,
+            quiet=True,
+        )
     message = str(err.value)
     assert message.startswith(f"{features}: keypoint 3 of image {files.names[1]!r} is not a finite number")
     assert ".refine_hloc" not in message and "hloc.db" not in message
@@ -216,15 +273,31 @@ def test_reference_choices_need_no_reconstruction(files, tmp_path, capsys):
     assert "--tracks-from" not in help_text and "degree" in help_text
     assert not any(strategy in help_text for strategy in MODEL_STRATEGIES)
     with pytest.raises(SystemExit) as exit_code:
-        cli_main(["refine-hloc", "--features", str(files.features), "--matches", str(files.matches),
-                  "--pairs", str(files.pairs), "--image-path", str(files.image_dir),
-                  "--output", str(tmp_path / "o.h5"), "--reference", "lowest-error"])
+        cli_main(
+            [
+                "refine-hloc",
+                "--features",
+                str(files.features),
+                "--matches",
+                str(files.matches),
+                "--pairs",
+                str(files.pairs),
+                "--image-path",
+                str(files.image_dir),
+                "--output",
+                str(tmp_path / "o.h5"),
+                "--reference",
+                "lowest-error",
+            ]
+        )
     assert exit_code.value.code == 2
     assert "invalid choice: 'lowest-error'" in capsys.readouterr().err
     assert not (tmp_path / "o.h5").exists()
 
 
-@pytest.mark.parametrize("case", ["existing output", "output folder", "report folder missing", "existing report"])
+@pytest.mark.parametrize(
+    "case", ["existing output", "output folder", "report folder missing", "existing report"]
+)
 def test_outputs_are_refused_before_any_work(files, tmp_path, capsys, monkeypatch, case):
     """Like refine's: nothing is overwritten unasked, and a bad --report fails before the run, not after it."""
     output, report = tmp_path / "refined.h5", tmp_path / "report.json"
@@ -237,9 +310,24 @@ def test_outputs_are_refused_before_any_work(files, tmp_path, capsys, monkeypatc
     else:
         report.write_text("keep me")
     monkeypatch.setattr("xrefine_sfm.refine_hloc.build_database", lambda *a, **k: pytest.fail("work started"))
-    code = cli_main(["refine-hloc", "--features", str(files.features), "--matches", str(files.matches),
-                     "--pairs", str(files.pairs), "--image-path", str(files.image_dir), "--output", str(output),
-                     "--report", str(report), "--quiet"])
+    code = cli_main(
+        [
+            "refine-hloc",
+            "--features",
+            str(files.features),
+            "--matches",
+            str(files.matches),
+            "--pairs",
+            str(files.pairs),
+            "--image-path",
+            str(files.image_dir),
+            "--output",
+            str(output),
+            "--report",
+            str(report),
+            "--quiet",
+        ]
+    )
     assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("xrefine-sfm refine-hloc: error: ")

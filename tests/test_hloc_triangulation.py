@@ -29,27 +29,50 @@ def files(synthetic_scene_small, tmp_path_factory):
 def command(monkeypatch):
     """``command(*args) -> exit code`` of `xrefine-sfm triangulate-hloc` (registered here until cli.py has
     it)."""
-    monkeypatch.setitem(cli.SUBCOMMANDS, "triangulate-hloc",
-                        ("xrefine_sfm.hloc_triangulation", "Triangulate hloc's features and matches"))
+    monkeypatch.setitem(
+        cli.SUBCOMMANDS,
+        "triangulate-hloc",
+        ("xrefine_sfm.hloc_triangulation", "Triangulate hloc's features and matches"),
+    )
     return lambda *args: cli.main(["triangulate-hloc", *map(str, args)])
 
 
 def run(scene, files, sfm_dir, **kwargs):
-    return pipeline.main(sfm_dir, scene / "dslr_calibration_undistorted", files.image_dir, files.pairs,
-                         files.features, files.matches, **kwargs)
+    return pipeline.main(
+        sfm_dir,
+        scene / "dslr_calibration_undistorted",
+        files.image_dir,
+        files.pairs,
+        files.features,
+        files.matches,
+        **kwargs,
+    )
 
 
 def cli_args(scene, files, sfm_dir):
-    return ["--sfm-dir", sfm_dir, "--reference-model", scene / "dslr_calibration_undistorted", "--image-dir",
-            files.image_dir, "--pairs", files.pairs, "--features", files.features, "--matches", files.matches]
+    return [
+        "--sfm-dir",
+        sfm_dir,
+        "--reference-model",
+        scene / "dslr_calibration_undistorted",
+        "--image-dir",
+        files.image_dir,
+        "--pairs",
+        files.pairs,
+        "--features",
+        files.features,
+        "--matches",
+        files.matches,
+    ]
 
 
 def fingerprint(folder):
     return {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(folder.iterdir())}
 
 
-@pytest.mark.parametrize("variant", [{}, {"estimate_two_view_geometries": True},
-                                     {"skip_geometric_verification": True}])
+@pytest.mark.parametrize(
+    "variant", [{}, {"estimate_two_view_geometries": True}, {"skip_geometric_verification": True}]
+)
 def test_triangulates_with_known_poses(synthetic_scene_small, files, tmp_path, variant):
     rec = run(synthetic_scene_small, files, tmp_path / "sfm", **variant)
     assert rec.num_reg_images() == 5
@@ -78,8 +101,11 @@ def test_undefined_two_view_geometries_give_no_points(synthetic_scene_small, fil
     import_into_database(database, id_by_name, data)
     with pycolmap.Database.open(database) as db:
         for name0, name1, pair in data.pairs:
-            db.write_two_view_geometry(id_by_name[name0], id_by_name[name1],
-                                       pycolmap.TwoViewGeometry(inlier_matches=pair.astype(np.uint32)))
+            db.write_two_view_geometry(
+                id_by_name[name0],
+                id_by_name[name1],
+                pycolmap.TwoViewGeometry(inlier_matches=pair.astype(np.uint32)),
+            )
     undefined = tri.triangulate_model(model, database, files.image_dir, tmp_path / "undefined")
     assert undefined.num_points3D() == 0
     calibrated = run(synthetic_scene_small, files, tmp_path / "sfm", skip_geometric_verification=True)
@@ -102,8 +128,15 @@ def test_pair_outside_the_model_is_refused_before_any_work(synthetic_scene_small
     pairs = tmp_path / "pairs.txt"
     pairs.write_text(files.pairs.read_text() + f"{files.names[0]} other/IMG.JPG\n")
     with pytest.raises(XRefineError, match=r"pairs\.txt: the pair .* other/IMG\.JPG names an image that is"):
-        pipeline.main(tmp_path / "sfm", synthetic_scene_small / "dslr_calibration_undistorted",
-                      files.image_dir, pairs, files.features, files.matches, refine=True)
+        pipeline.main(
+            tmp_path / "sfm",
+            synthetic_scene_small / "dslr_calibration_undistorted",
+            files.image_dir,
+            pairs,
+            files.features,
+            files.matches,
+            refine=True,
+        )
     assert not (tmp_path / "sfm").exists()
 
 
@@ -120,8 +153,10 @@ def test_cli_summary_and_existing_model(synthetic_scene_small, files, tmp_path, 
     assert command(*args, "--quiet") == 2
     err = capsys.readouterr().err.strip().splitlines()
     previous = "database.db, cameras.bin, images.bin, points3D.bin, rigs.bin, frames.bin"
-    assert err == [f"xrefine-sfm triangulate-hloc: error: {sfm_dir}: holds a previous model ({previous}); "
-                   "pass --overwrite to replace it, or choose another --sfm-dir"]
+    assert err == [
+        f"xrefine-sfm triangulate-hloc: error: {sfm_dir}: holds a previous model ({previous}); "
+        "pass --overwrite to replace it, or choose another --sfm-dir"
+    ]
     assert fingerprint(sfm_dir) == before
     assert command(*args, "--quiet", "--overwrite", "--skip-geometric-verification") == 0
     assert fingerprint(sfm_dir).keys() == before.keys()
@@ -146,8 +181,16 @@ def test_cli_refuses_to_replace_its_features_input(synthetic_scene_small, files,
     sfm_dir.mkdir()
     features = sfm_dir / "refined_features.h5"
     features.write_bytes(files.features.read_bytes())
-    assert command(*cli_args(synthetic_scene_small, files, sfm_dir), "--features", features, "--refine",
-                   "--overwrite") == 2
+    assert (
+        command(
+            *cli_args(synthetic_scene_small, files, sfm_dir),
+            "--features",
+            features,
+            "--refine",
+            "--overwrite",
+        )
+        == 2
+    )
     assert f"{features}: is an input and an output of --sfm-dir" in capsys.readouterr().err
     assert features.read_bytes() == files.features.read_bytes()
 
@@ -156,9 +199,14 @@ def test_cli_help_explains_every_option(command, capsys):
     with pytest.raises(SystemExit):
         command("--help")
     text = " ".join(capsys.readouterr().out.split())
-    for option, words in [("--sfm-dir", "output folder"), ("--reference-model", "known poses"),
-                          ("--overwrite", "replace a previous model"), ("--quiet", "final summary"),
-                          ("--refine", "XRefine"), ("--weights", "weights for --refine"),
-                          ("--estimate-two-view-geometries", "RANSAC"),
-                          ("--min-match-score", "matching_scores0")]:
+    for option, words in [
+        ("--sfm-dir", "output folder"),
+        ("--reference-model", "known poses"),
+        ("--overwrite", "replace a previous model"),
+        ("--quiet", "final summary"),
+        ("--refine", "XRefine"),
+        ("--weights", "weights for --refine"),
+        ("--estimate-two-view-geometries", "RANSAC"),
+        ("--min-match-score", "matching_scores0"),
+    ]:
         assert option in text and words in text, option

@@ -45,9 +45,24 @@ def test_refine_leaves_them_unrefined_and_counts_them(grid_db, default_weights, 
         set_keypoints(grid_db.database, image_id, kps)
     before = read_db(grid_db.database).keypoints
     output, report = tmp_path / "out.db", tmp_path / "report.json"
-    code = cli_main(["refine", "--database", str(grid_db.database), "--image-path", str(grid_db.image_dir),
-                     "--output", str(output), "--weights", str(default_weights), "--report", str(report),
-                     "--quiet", "--matches", "raw"])
+    code = cli_main(
+        [
+            "refine",
+            "--database",
+            str(grid_db.database),
+            "--image-path",
+            str(grid_db.image_dir),
+            "--output",
+            str(output),
+            "--weights",
+            str(default_weights),
+            "--report",
+            str(report),
+            "--quiet",
+            "--matches",
+            "raw",
+        ]
+    )
     assert code == 0
     assert "3 matched keypoints outside their image left unrefined" in capsys.readouterr().out
     data = json.loads(report.read_text())
@@ -59,19 +74,28 @@ def test_refine_leaves_them_unrefined_and_counts_them(grid_db, default_weights, 
 
 def test_tracks_from_a_model_leave_them_out():
     """The --tracks-from path: an observation outside its image takes no part in its point's track."""
-    images = {1: ImageInfo(1, "a.png", 1, 100, 80), 2: ImageInfo(2, "b.png", 1, 100, 80),
-              3: ImageInfo(3, "c.png", 1, 100, 80)}
-    keypoints = {1: np.array([[10, 10], [20, 20]], np.float32),
-                 2: np.array([[11, 10], [100.5, 20]], np.float32),
-                 3: np.array([[12, 10], [21, 80.0]], np.float32)}
+    images = {
+        1: ImageInfo(1, "a.png", 1, 100, 80),
+        2: ImageInfo(2, "b.png", 1, 100, 80),
+        3: ImageInfo(3, "c.png", 1, 100, 80),
+    }
+    keypoints = {
+        1: np.array([[10, 10], [20, 20]], np.float32),
+        2: np.array([[11, 10], [100.5, 20]], np.float32),
+        3: np.array([[12, 10], [21, 80.0]], np.float32),
+    }
     contents = DatabaseContents(list(images.values()), keypoints)
     n = 6
     observations = ModelObservations(
-        image_id=np.array([1, 2, 3, 1, 2, 3]), keypoint=np.array([0, 0, 0, 1, 1, 1]),
-        point3D_id=np.array([7, 7, 7, 8, 8, 8]), error=np.zeros(n), pixels_per_metre=np.full(n, np.nan),
-        cos_incidence=np.full(n, np.nan))
-    tracks, _, outside = _build_tracks(contents, images, set(), RefineOptions(reference="lowest-error",
-                                                                              tracks_from="model"),
-                                       observations)
+        image_id=np.array([1, 2, 3, 1, 2, 3]),
+        keypoint=np.array([0, 0, 0, 1, 1, 1]),
+        point3D_id=np.array([7, 7, 7, 8, 8, 8]),
+        error=np.zeros(n),
+        pixels_per_metre=np.full(n, np.nan),
+        cos_incidence=np.full(n, np.nan),
+    )
+    tracks, _, outside = _build_tracks(
+        contents, images, set(), RefineOptions(reference="lowest-error", tracks_from="model"), observations
+    )
     assert outside == 2  # (100.5, 20) in image 2, (21, 80) on image 3's bottom edge
     assert tracks.num_tracks == 1 and tracks.image_id.tolist() == [1, 2, 3]  # point 8 keeps one observation

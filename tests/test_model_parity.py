@@ -18,8 +18,10 @@ ATOL_F64 = 1e-9
 
 @pytest.fixture(scope="module")
 def golden(reference_dir):
-    return (np.load(reference_dir / "golden" / "xrefine_golden_patch_level.npz"),
-            np.load(reference_dir / "golden" / "xrefine_golden_image_level.npz"))
+    return (
+        np.load(reference_dir / "golden" / "xrefine_golden_patch_level.npz"),
+        np.load(reference_dir / "golden" / "xrefine_golden_image_level.npz"),
+    )
 
 
 @pytest.fixture(scope="module", params=MODELS)
@@ -39,8 +41,11 @@ def test_variant_and_head_from_official_file(models):
 def test_patch_level(golden, models, precision):
     patch_golden, _ = golden
     key, model32, model64 = models
-    model, dtype, atol, suffix = ((model32, torch.float32, ATOL_F32, "") if precision == "f32"
-                                  else (model64, torch.float64, ATOL_F64, "_f64"))
+    model, dtype, atol, suffix = (
+        (model32, torch.float32, ATOL_F32, "")
+        if precision == "f32"
+        else (model64, torch.float64, ATOL_F64, "_f64")
+    )
     p1 = patches_to_tensor(patch_golden["patch1_u8"][:, None], dtype)
     p2 = patches_to_tensor(patch_golden["patch2_u8"][:, None], dtype)
     with torch.inference_mode():
@@ -62,12 +67,18 @@ def test_patch_level_intermediates(golden, models):
         e1, e2 = model.encode(p1), model.encode(p2)
         a1, a2 = model.exchange(e1, e2)
     s = model.config.score_size
-    np.testing.assert_allclose(e1.transpose(1, 2).reshape(n, 64, s, s).numpy(), patch_golden[f"{key}_dbg_enc1"],
-                               rtol=1e-5, atol=1e-4)
-    np.testing.assert_allclose(e2.transpose(1, 2).reshape(n, 64, s, s).numpy(), patch_golden[f"{key}_dbg_enc2"],
-                               rtol=1e-5, atol=1e-4)
-    np.testing.assert_allclose(a1.transpose(1, 2).numpy(), patch_golden[f"{key}_dbg_attn1"], rtol=1e-5, atol=1e-4)
-    np.testing.assert_allclose(a2.transpose(1, 2).numpy(), patch_golden[f"{key}_dbg_attn2"], rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(
+        e1.transpose(1, 2).reshape(n, 64, s, s).numpy(), patch_golden[f"{key}_dbg_enc1"], rtol=1e-5, atol=1e-4
+    )
+    np.testing.assert_allclose(
+        e2.transpose(1, 2).reshape(n, 64, s, s).numpy(), patch_golden[f"{key}_dbg_enc2"], rtol=1e-5, atol=1e-4
+    )
+    np.testing.assert_allclose(
+        a1.transpose(1, 2).numpy(), patch_golden[f"{key}_dbg_attn1"], rtol=1e-5, atol=1e-4
+    )
+    np.testing.assert_allclose(
+        a2.transpose(1, 2).numpy(), patch_golden[f"{key}_dbg_attn2"], rtol=1e-5, atol=1e-4
+    )
 
 
 @pytest.mark.parametrize("scene", ["noise", "smooth"])
@@ -121,7 +132,9 @@ def test_out_of_image_keypoints(golden, official_weights, key):
     model = load_weights(official_weights[key])
     a, b = image_to_tensor(image_golden["smooth_a"]), image_to_tensor(image_golden["smooth_b"])
     kp1, kp2 = image_golden["kp_oob_1"], image_golden["kp_oob_2"]
-    np.testing.assert_array_equal(extract_patches(image_golden["smooth_a"], kp1)[:, 0], image_golden["oob_patches1_u8"])
+    np.testing.assert_array_equal(
+        extract_patches(image_golden["smooth_a"], kp1)[:, 0], image_golden["oob_patches1_u8"]
+    )
     r1, r2 = refine_pair(model, a, b, kp1, kp2)
     np.testing.assert_allclose(r1, image_golden[f"oob_{key}_ref1"], atol=ATOL_F32)
     np.testing.assert_allclose(r2, image_golden[f"oob_{key}_ref2"], atol=ATOL_F32)
@@ -133,5 +146,7 @@ def test_patch_extraction_matches_official(golden, scene):
     for side, image in (("1", f"{scene}_a"), ("2", f"{scene}_b")):
         patches = extract_patches(image_golden[image], image_golden[f"kp_{scene}_{side}"])
         np.testing.assert_array_equal(patches[:, 0], image_golden[f"{scene}_patches{side}_u8"])
-        torch_patches = extract_patches(torch.from_numpy(image_golden[image])[None], image_golden[f"kp_{scene}_{side}"])
+        torch_patches = extract_patches(
+            torch.from_numpy(image_golden[image])[None], image_golden[f"kp_{scene}_{side}"]
+        )
         np.testing.assert_array_equal(torch_patches[:, 0].numpy(), image_golden[f"{scene}_patches{side}_u8"])

@@ -42,8 +42,9 @@ def test_pixel_quantised_keypoints_get_close_to_the_truth(grid_scene, default_mo
     """Corner detections with 1 px noise, quantised to pixel centres: measured 1.82 -> 0.34 px mean with the
     shipped network (the official one: 0.33), 99% of members closer."""
     out = tmp_path / "refined.db"
-    report = refine_database(grid_scene.database, grid_scene.image_dir, out,
-                             RefineOptions(quiet=True), default_model)
+    report = refine_database(
+        grid_scene.database, grid_scene.image_dir, out, RefineOptions(quiet=True), default_model
+    )
     tracks = reference_tracks(grid_scene, tmp_path)
     before = member_errors(grid_scene, tracks, grid_scene.keypoints)
     after = member_errors(grid_scene, tracks, read_db(out).keypoints)
@@ -63,8 +64,9 @@ def test_sift_keypoints_get_closer_to_the_truth(noisy_sift_scene, default_model,
     (Unperturbed SIFT on these clean renders is within 0.15 px, where the published rule, which aligns to the
     reference's pixel centre, ends at ~0.42 px: see the refine section of the README.)"""
     out = tmp_path / "refined.db"
-    refine_database(noisy_sift_scene.database, noisy_sift_scene.image_dir, out,
-                    RefineOptions(quiet=True), default_model)
+    refine_database(
+        noisy_sift_scene.database, noisy_sift_scene.image_dir, out, RefineOptions(quiet=True), default_model
+    )
     tracks = reference_tracks(noisy_sift_scene, tmp_path)
     before = member_errors(noisy_sift_scene, tracks, noisy_sift_scene.keypoints)
     after = member_errors(noisy_sift_scene, tracks, read_db(out).keypoints)
@@ -79,7 +81,9 @@ def test_only_member_positions_change(sift_scene, default_model, tmp_path, read_
     old, new = read_db(sift_scene.database), read_db(out)
     tracks = reference_tracks(sift_scene, tmp_path)
     assert old.images == new.images
-    members = set(zip(tracks.image_id[~tracks.is_reference].tolist(), tracks.keypoint[~tracks.is_reference].tolist()))
+    members = set(
+        zip(tracks.image_id[~tracks.is_reference].tolist(), tracks.keypoint[~tracks.is_reference].tolist())
+    )
     assert len(members) > 500
     for image_id, kps in old.keypoints.items():
         refined = new.keypoints[image_id]
@@ -98,25 +102,46 @@ def test_only_member_positions_change(sift_scene, default_model, tmp_path, read_
 def test_working_resolution_scales_keypoints_in_and_out(grid_scene, default_model, tmp_path, read_db):
     """At half resolution (max edge 200 for 400x300 views) the refinement still works in full-res pixels;
     max edge 0 and 1600 both mean full resolution here and give identical results."""
-    half = refine_database(grid_scene.database, grid_scene.image_dir, tmp_path / "half.db",
-                           RefineOptions(max_edge=200, quiet=True), default_model)
+    half = refine_database(
+        grid_scene.database,
+        grid_scene.image_dir,
+        tmp_path / "half.db",
+        RefineOptions(max_edge=200, quiet=True),
+        default_model,
+    )
     tracks = reference_tracks(grid_scene, tmp_path)
     before = member_errors(grid_scene, tracks, grid_scene.keypoints)
     after = member_errors(grid_scene, tracks, read_db(tmp_path / "half.db").keypoints)
     assert after.mean() < 0.6 * before.mean()
     assert half.shift_px_max < 2 * 3.5  # the network's range (~3.4 working px) doubled
-    full = refine_database(grid_scene.database, grid_scene.image_dir, tmp_path / "full.db",
-                           RefineOptions(max_edge=0, quiet=True), default_model)
-    default = refine_database(grid_scene.database, grid_scene.image_dir, tmp_path / "default.db",
-                              RefineOptions(quiet=True), default_model)
+    full = refine_database(
+        grid_scene.database,
+        grid_scene.image_dir,
+        tmp_path / "full.db",
+        RefineOptions(max_edge=0, quiet=True),
+        default_model,
+    )
+    default = refine_database(
+        grid_scene.database,
+        grid_scene.image_dir,
+        tmp_path / "default.db",
+        RefineOptions(quiet=True),
+        default_model,
+    )
     a, b = read_db(tmp_path / "full.db").keypoints, read_db(tmp_path / "default.db").keypoints
     assert all(np.array_equal(a[i], b[i]) for i in a) and full.shift_px_median == default.shift_px_median
 
 
 def test_raw_matches_build_the_tracks_of_the_raw_table(grid_scene, default_model, tmp_path):
-    raw = refine_database(grid_scene.database, grid_scene.image_dir, None,
-                          RefineOptions(matches="raw", dry_run=True, quiet=True))
-    verified = refine_database(grid_scene.database, grid_scene.image_dir, None, RefineOptions(dry_run=True, quiet=True))
+    raw = refine_database(
+        grid_scene.database,
+        grid_scene.image_dir,
+        None,
+        RefineOptions(matches="raw", dry_run=True, quiet=True),
+    )
+    verified = refine_database(
+        grid_scene.database, grid_scene.image_dir, None, RefineOptions(dry_run=True, quiet=True)
+    )
     expected = reference_tracks(grid_scene, tmp_path, matches="raw")
     assert raw.num_tracks == expected.num_tracks and raw.keypoints_in_tracks == len(expected)
     assert raw.keypoints_in_tracks > verified.keypoints_in_tracks  # the wrong matches join extra keypoints
@@ -126,17 +151,22 @@ def test_report_statistics(grid_scene, default_model, tmp_path, read_db):
     import json
 
     out = tmp_path / "refined.db"
-    report = refine_database(grid_scene.database, grid_scene.image_dir, out,
-                             RefineOptions(quiet=True), default_model)
+    report = refine_database(
+        grid_scene.database, grid_scene.image_dir, out, RefineOptions(quiet=True), default_model
+    )
     report.to_json(tmp_path / "report.json")
     data = json.loads((tmp_path / "report.json").read_text())
     tracks = reference_tracks(grid_scene, tmp_path)
     lengths = tracks.lengths
     assert data["num_tracks"] == tracks.num_tracks
     assert {int(k): v for k, v in data["track_length_histogram"].items()} == {
-        int(v): int((lengths == v).sum()) for v in np.unique(lengths)}
-    assert data["keypoints_refined"] + data["keypoints_unchanged"] == data["keypoints_total"] == sum(
-        len(k) for k in grid_scene.keypoints.values())
+        int(v): int((lengths == v).sum()) for v in np.unique(lengths)
+    }
+    assert (
+        data["keypoints_refined"] + data["keypoints_unchanged"]
+        == data["keypoints_total"]
+        == sum(len(k) for k in grid_scene.keypoints.values())
+    )
     assert sum(data["confidence_histogram"]["counts"]) == data["keypoints_refined"]
     old, new = grid_scene.keypoints, read_db(out).keypoints
     shifts = np.concatenate([np.hypot(*(new[i][:, :2] - old[i][:, :2]).T.astype(np.float64)) for i in old])

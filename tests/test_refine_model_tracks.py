@@ -17,8 +17,8 @@ import pytest
 from xrefine_sfm import XRefineError
 from xrefine_sfm.cli import main as cli_main
 from xrefine_sfm.database import read_database
-from xrefine_sfm.refine_model import main as refine_model
 from xrefine_sfm.model_tracks import read_observations
+from xrefine_sfm.refine_model import main as refine_model
 from xrefine_sfm.tracks import MODEL_STRATEGIES, Tracks
 from xrefine_sfm.triangulate import load_model, triangulate_model
 
@@ -65,12 +65,27 @@ def refined(scene_model: dict, default_weights: Path, tmp_path_factory) -> dict:
     """One refinement along the model's tracks into a new database and a new, re-triangulated model."""
     root = tmp_path_factory.mktemp("refined")
     before = folder_digest(scene_model["model"])
-    report, update = refine_model(scene_model["database"], scene_model["images"], scene_model["model"],
-                                  root / "refined_model", output=root / "refined.db", reference="lowest-error",
-                                  retriangulate=True, bundle_adjust=True, weights=default_weights,
-                                  quiet=True, threads=1)
-    return {"report": report, "update": update, "database": root / "refined.db", "model": root / "refined_model",
-            "digest_before": before, "root": root}
+    report, update = refine_model(
+        scene_model["database"],
+        scene_model["images"],
+        scene_model["model"],
+        root / "refined_model",
+        output=root / "refined.db",
+        reference="lowest-error",
+        retriangulate=True,
+        bundle_adjust=True,
+        weights=default_weights,
+        quiet=True,
+        threads=1,
+    )
+    return {
+        "report": report,
+        "update": update,
+        "database": root / "refined.db",
+        "model": root / "refined_model",
+        "digest_before": before,
+        "root": root,
+    }
 
 
 def test_tracks_are_the_models_points(scene_model, refined):
@@ -80,11 +95,16 @@ def test_tracks_are_the_models_points(scene_model, refined):
     assert report.tracks_from == str(scene_model["model"])
     assert report.num_tracks == len(tracked)
     assert report.keypoints_in_tracks == sum(len(ims) for ims in tracked.values())
-    assert report.track_length_histogram == {n: sum(len(ims) == n for ims in tracked.values())
-                                             for n in sorted({len(ims) for ims in tracked.values()})}
+    assert report.track_length_histogram == {
+        n: sum(len(ims) == n for ims in tracked.values())
+        for n in sorted({len(ims) for ims in tracked.values()})
+    }
     assert report.keypoints_refined > 0
     # Only observed keypoints move (the model's image ids are the database's: same scene, same ids).
-    raw, new = keypoints_of(scene_model["database"], refined["root"]), keypoints_of(refined["database"], refined["root"])
+    raw, new = (
+        keypoints_of(scene_model["database"], refined["root"]),
+        keypoints_of(refined["database"], refined["root"]),
+    )
     for image_id, kps in raw.items():
         moved = np.flatnonzero((new[image_id] != kps).any(axis=1))
         assert {(image_id, int(k)) for k in moved} <= nodes
@@ -100,10 +120,13 @@ def test_input_model_is_untouched_and_output_has_the_refined_points(scene_model,
     new = keypoints_of(refined["database"], refined["root"])
     for image in out.images.values():
         xy = np.array([p.xy for p in image.points2D])
-        np.testing.assert_allclose(xy, new[image.image_id][:len(xy), :2], atol=1e-4)
+        np.testing.assert_allclose(xy, new[image.image_id][: len(xy), :2], atol=1e-4)
         # poses fixed without --refine-poses
-        np.testing.assert_allclose(image.cam_from_world().matrix(),
-                                   source.images[image.image_id].cam_from_world().matrix(), atol=1e-12)
+        np.testing.assert_allclose(
+            image.cam_from_world().matrix(),
+            source.images[image.image_id].cam_from_world().matrix(),
+            atol=1e-12,
+        )
     assert refined["update"].retriangulated and refined["update"].bundle_adjusted
     assert np.isfinite(refined["update"].mean_reprojection_error_output)
 
@@ -113,26 +136,35 @@ def test_references_have_the_lowest_cost():
     tracks = Tracks.from_labels([1, 2, 3, 1, 2], [0, 0, 0, 5, 5], [7, 7, 7, 9, 9], [2, 2, 2, 1, 1])
     for strategy in MODEL_STRATEGIES:
         tracks.select_references(strategy, cost=np.array([0.3, 0.1, 0.2, 0.5, 0.5]))
-        chosen = {(int(i), int(k)) for i, k in zip(tracks.image_id[tracks.is_reference],
-                                                   tracks.keypoint[tracks.is_reference])}
+        chosen = {
+            (int(i), int(k))
+            for i, k in zip(tracks.image_id[tracks.is_reference], tracks.keypoint[tracks.is_reference])
+        }
         assert chosen == {(2, 0), (1, 5)}
         with pytest.raises(ValueError, match=f"the {strategy} reference needs a reconstruction's cost"):
             tracks.select_references(strategy)
 
 
-def test_view_geometry_of_the_observations_is_the_rendered_truth(scene_model, synthetic_scene_small, tmp_path):
+def test_view_geometry_of_the_observations_is_the_rendered_truth(
+    scene_model, synthetic_scene_small, tmp_path
+):
     """Pixels per metre (focal / depth) and the incidence angle on the surface, checked against the rendered
     mesh: depth where the keypoint's ray meets it, normal of the mesh plane through three nearby rays."""
     from xrefine_sfm.synthetic import SceneGroundTruth
 
-    contents = read_database(shutil.copyfile(scene_model["database"], tmp_path / "copy.db"), scene_model["database"])
+    contents = read_database(
+        shutil.copyfile(scene_model["database"], tmp_path / "copy.db"), scene_model["database"]
+    )
     obs = read_observations(scene_model["model"], contents)
     gt = SceneGroundTruth.load(synthetic_scene_small)
     names = {im.image_id: im.name for im in contents.images}
     ppm_ratio, cos_error = [], []
     for image_id in np.unique(obs.image_id):
         rows = np.flatnonzero(obs.image_id == image_id)
-        name, xy = names[int(image_id)], contents.keypoints[int(image_id)][obs.keypoint[rows], :2].astype(float)
+        name, xy = (
+            names[int(image_id)],
+            contents.keypoints[int(image_id)][obs.keypoint[rows], :2].astype(float),
+        )
         camera, (R, t) = gt.camera(name), gt.cam_from_world(name)
         hit, valid = gt.unproject(name, xy)
         along_x, valid_x = gt.unproject(name, xy + [2.0, 0.0])
@@ -157,9 +189,13 @@ def mismatching_database(source: Path, target: Path, change) -> str:
     shutil.copyfile(source, target)
     conn = sqlite3.connect(target)
     image_id, name = conn.execute("SELECT image_id, name FROM images ORDER BY image_id LIMIT 1").fetchone()
-    rows, cols, data = conn.execute("SELECT rows, cols, data FROM keypoints WHERE image_id = ?", (image_id,)).fetchone()
+    rows, cols, data = conn.execute(
+        "SELECT rows, cols, data FROM keypoints WHERE image_id = ?", (image_id,)
+    ).fetchone()
     kps = change(np.frombuffer(data, np.float32).reshape(rows, cols).copy())
-    conn.execute("UPDATE keypoints SET rows = ?, data = ? WHERE image_id = ?", (len(kps), kps.tobytes(), image_id))
+    conn.execute(
+        "UPDATE keypoints SET rows = ?, data = ? WHERE image_id = ?", (len(kps), kps.tobytes(), image_id)
+    )
     conn.commit()
     conn.close()
     return name
@@ -174,10 +210,19 @@ def test_shifted_keypoints_are_refused(scene_model, default_weights, tmp_path):
     name = mismatching_database(scene_model["database"], database, shift)
     before = database.read_bytes()
     with pytest.raises(XRefineError) as err:
-        refine_model(database, scene_model["images"], scene_model["model"], tmp_path / "out",
-                     weights=default_weights, quiet=True)
+        refine_model(
+            database,
+            scene_model["images"],
+            scene_model["model"],
+            tmp_path / "out",
+            weights=default_weights,
+            quiet=True,
+        )
     message = str(err.value)
-    assert message.startswith(f"{scene_model['model']}: image {name}: 2D point 0 is 0.01 px") and "\n" not in message
+    assert (
+        message.startswith(f"{scene_model['model']}: image {name}: 2D point 0 is 0.01 px")
+        and "\n" not in message
+    )
     assert "not made from this database" in message
     assert database.read_bytes() == before and not (tmp_path / "out").exists()
     assert not database.with_name("other.db.bak").exists()
@@ -190,15 +235,34 @@ def test_model_of_other_images_is_refused(scene_model, default_weights, tmp_path
     model = tmp_path / "renamed"
     model.mkdir()
     rec.write(model)
-    with pytest.raises(XRefineError, match=f"^{model}: image elsewhere.jpg of the model is not in the database$"):
-        refine_model(scene_model["database"], scene_model["images"], model, tmp_path / "out",
-                     output=tmp_path / "out.db", weights=default_weights, quiet=True)
+    with pytest.raises(
+        XRefineError, match=f"^{model}: image elsewhere.jpg of the model is not in the database$"
+    ):
+        refine_model(
+            scene_model["database"],
+            scene_model["images"],
+            model,
+            tmp_path / "out",
+            output=tmp_path / "out.db",
+            weights=default_weights,
+            quiet=True,
+        )
     assert not (tmp_path / "out.db").exists()
 
 
 def test_cli_free_poses_and_refusals(scene_model, default_weights, tmp_path, capsys):
-    common = ["refine", "--database", str(scene_model["database"]), "--image-path", str(scene_model["images"]),
-              "--output", str(tmp_path / "out.db"), "--weights", str(default_weights), "--quiet"]
+    common = [
+        "refine",
+        "--database",
+        str(scene_model["database"]),
+        "--image-path",
+        str(scene_model["images"]),
+        "--output",
+        str(tmp_path / "out.db"),
+        "--weights",
+        str(default_weights),
+        "--quiet",
+    ]
     for strategy in MODEL_STRATEGIES:
         assert cli_main(common + ["--reference", strategy]) == 2
         assert f"--reference {strategy}: needs a reconstruction (--tracks-from)" in capsys.readouterr().err
@@ -209,13 +273,30 @@ def test_cli_free_poses_and_refusals(scene_model, default_weights, tmp_path, cap
     assert "--output-model" in capsys.readouterr().err
     assert not (tmp_path / "out.db").exists()
     out_model = tmp_path / "free"
-    assert cli_main(common + ["--tracks-from", model, "--output-model", str(out_model), "--retriangulate",
-                              "--bundle-adjust", "--refine-poses", "--report", str(tmp_path / "report.json")]) == 0
+    assert (
+        cli_main(
+            common
+            + [
+                "--tracks-from",
+                model,
+                "--output-model",
+                str(out_model),
+                "--retriangulate",
+                "--bundle-adjust",
+                "--refine-poses",
+                "--report",
+                str(tmp_path / "report.json"),
+            ]
+        )
+        == 0
+    )
     assert "bundle-adjusted with free poses" in capsys.readouterr().out
     step = json.loads((tmp_path / "report.json").read_text())["model_update"]
     assert step["output_model"] == str(out_model) and step["poses_refined"] and step["retriangulated"]
     assert step["num_points3D"] == pycolmap.Reconstruction(out_model).num_points3D()
     out, source = pycolmap.Reconstruction(out_model), pycolmap.Reconstruction(scene_model["model"])
-    moved = [np.linalg.norm(out.images[i].projection_center() - source.images[i].projection_center())
-             for i in source.reg_image_ids()]
+    moved = [
+        np.linalg.norm(out.images[i].projection_center() - source.images[i].projection_center())
+        for i in source.reg_image_ids()
+    ]
     assert 0 < max(moved) < 0.05  # poses adjusted, by little: the keypoints moved by about a pixel at most

@@ -53,8 +53,13 @@ def test_modes_on_accurate_subpixel_keypoints(clean_sift_scene, default_model, t
     medians = {}
     for mode in REFERENCE_MODES:
         out = tmp_path / f"{mode}.db"
-        refine_database(clean_sift_scene.database, clean_sift_scene.image_dir, out,
-                        RefineOptions(reference_mode=mode, quiet=True), default_model)
+        refine_database(
+            clean_sift_scene.database,
+            clean_sift_scene.image_dir,
+            out,
+            RefineOptions(reference_mode=mode, quiet=True),
+            default_model,
+        )
         medians[mode] = np.median(track_errors(clean_sift_scene, tracks, read_db(out).keypoints))
     # Measured (shipped small second-only): before 0.08, official 0.37, resample 0.15, offset 0.17, snap 0.17
     # (the official network: 0.40, 0.20, 0.21, 0.21). The network's own floor (~0.15 px here) is above these
@@ -72,8 +77,13 @@ def test_resample_equals_official_on_pixel_quantised_keypoints(grid_scene, defau
     refined = {}
     for mode in ("official", "resample"):
         out = tmp_path / f"{mode}.db"
-        report = refine_database(grid_scene.database, grid_scene.image_dir, out,
-                                 RefineOptions(reference_mode=mode, quiet=True), default_model)
+        report = refine_database(
+            grid_scene.database,
+            grid_scene.image_dir,
+            out,
+            RefineOptions(reference_mode=mode, quiet=True),
+            default_model,
+        )
         refined[mode] = read_db(out).keypoints
     assert report.keypoints_refined > 400
     official, resample = refined["official"], refined["resample"]
@@ -94,8 +104,14 @@ def identical_pair(tmp_path_factory, sift_scene):
     xy = np.c_[rng.uniform(20, w - 20, 300), rng.uniform(20, h - 20, 300)].astype(np.float32)
     camera = pycolmap.Camera(camera_id=1, model="PINHOLE", width=w, height=h, params=[w, w, w / 2, h / 2])
     matches = np.repeat(np.arange(len(xy), dtype=np.uint32)[:, None], 2, axis=1)
-    create_database(root / "db.db", [camera], [(1, "a.png", 1), (2, "b.png", 1)], {1: xy, 2: xy.copy()},
-                    matches={(1, 2): matches}, verified={(1, 2): matches})
+    create_database(
+        root / "db.db",
+        [camera],
+        [(1, "a.png", 1), (2, "b.png", 1)],
+        {1: xy, 2: xy.copy()},
+        matches={(1, 2): matches},
+        verified={(1, 2): matches},
+    )
     return root, xy
 
 
@@ -108,8 +124,9 @@ def test_identical_images_keep_every_keypoint(identical_pair, default_model, tmp
     for (not 0.02 px)."""
     root, xy = identical_pair
     out = tmp_path / "out.db"
-    refine_database(root / "db.db", root / "images", out,
-                    RefineOptions(reference_mode=mode, quiet=True), default_model)
+    refine_database(
+        root / "db.db", root / "images", out, RefineOptions(reference_mode=mode, quiet=True), default_model
+    )
     new = read_db(out).keypoints
     ref, member = new[1][:, :2].astype(np.float64), new[2][:, :2].astype(np.float64)  # degree tie: image 1
     centres = np.floor(xy.astype(np.float64)) + 0.5
@@ -127,26 +144,60 @@ def test_identical_images_keep_every_keypoint(identical_pair, default_model, tmp
 
 def test_confidence_gating_keeps_exactly_the_unsure_members(sift_scene, default_model, tmp_path, read_db):
     tracks = scene_tracks(sift_scene, tmp_path)
-    free = refine_database(sift_scene.database, sift_scene.image_dir, tmp_path / "free.db",
-                           RefineOptions(quiet=True), default_model)
-    counts, edges = np.array(free.confidence_histogram["counts"]), np.array(free.confidence_histogram["edges"])
+    free = refine_database(
+        sift_scene.database,
+        sift_scene.image_dir,
+        tmp_path / "free.db",
+        RefineOptions(quiet=True),
+        default_model,
+    )
+    counts, edges = (
+        np.array(free.confidence_histogram["counts"]),
+        np.array(free.confidence_histogram["edges"]),
+    )
     threshold = float(edges[np.searchsorted(np.cumsum(counts), counts.sum() / 2) + 1])  # half or more below
-    gated = refine_database(sift_scene.database, sift_scene.image_dir, tmp_path / "gated.db",
-                            RefineOptions(min_confidence=threshold, quiet=True), default_model)
-    old, moved, kept = sift_scene.keypoints, read_db(tmp_path / "free.db").keypoints, read_db(tmp_path / "gated.db").keypoints
+    gated = refine_database(
+        sift_scene.database,
+        sift_scene.image_dir,
+        tmp_path / "gated.db",
+        RefineOptions(min_confidence=threshold, quiet=True),
+        default_model,
+    )
+    old, moved, kept = (
+        sift_scene.keypoints,
+        read_db(tmp_path / "free.db").keypoints,
+        read_db(tmp_path / "gated.db").keypoints,
+    )
     members = np.flatnonzero(~tracks.is_reference)
-    unchanged = np.array([np.array_equal(kept[tracks.image_id[n]][tracks.keypoint[n]],
-                                         old[tracks.image_id[n]][tracks.keypoint[n]]) for n in members])
-    same_as_free = np.array([np.array_equal(kept[tracks.image_id[n]][tracks.keypoint[n]],
-                                            moved[tracks.image_id[n]][tracks.keypoint[n]]) for n in members])
+    unchanged = np.array(
+        [
+            np.array_equal(
+                kept[tracks.image_id[n]][tracks.keypoint[n]], old[tracks.image_id[n]][tracks.keypoint[n]]
+            )
+            for n in members
+        ]
+    )
+    same_as_free = np.array(
+        [
+            np.array_equal(
+                kept[tracks.image_id[n]][tracks.keypoint[n]], moved[tracks.image_id[n]][tracks.keypoint[n]]
+            )
+            for n in members
+        ]
+    )
     assert 0.4 * len(members) < gated.keypoints_gated == unchanged.sum() < len(members)
     assert np.all(unchanged | same_as_free)  # a member is either kept exactly or refined as without the gate
     assert gated.keypoints_refined == free.keypoints_refined - gated.keypoints_gated
 
 
 def test_max_shift_bounds_every_move(sift_scene, default_model, tmp_path, read_db):
-    report = refine_database(sift_scene.database, sift_scene.image_dir, tmp_path / "bounded.db",
-                             RefineOptions(max_shift=0.5, quiet=True), default_model)
+    report = refine_database(
+        sift_scene.database,
+        sift_scene.image_dir,
+        tmp_path / "bounded.db",
+        RefineOptions(max_shift=0.5, quiet=True),
+        default_model,
+    )
     assert report.keypoints_gated > 0 and report.shift_px_max <= 0.5 + 1e-5
 
 
@@ -154,12 +205,23 @@ def test_gates_count_over_all_passes(sift_scene, default_model, tmp_path, read_d
     """With two passes a member kept in place by a gate in one pass may have moved in the other: gated are
     the members kept in every pass, exactly those still where the database had them."""
     tracks = scene_tracks(sift_scene, tmp_path)
-    report = refine_database(sift_scene.database, sift_scene.image_dir, tmp_path / "twice.db",
-                             RefineOptions(passes=2, max_shift=0.3, quiet=True), default_model)
+    report = refine_database(
+        sift_scene.database,
+        sift_scene.image_dir,
+        tmp_path / "twice.db",
+        RefineOptions(passes=2, max_shift=0.3, quiet=True),
+        default_model,
+    )
     old, new = sift_scene.keypoints, read_db(tmp_path / "twice.db").keypoints
     members = np.flatnonzero(~tracks.is_reference)
-    unchanged = np.array([np.array_equal(new[tracks.image_id[n]][tracks.keypoint[n]],
-                                         old[tracks.image_id[n]][tracks.keypoint[n]]) for n in members])
+    unchanged = np.array(
+        [
+            np.array_equal(
+                new[tracks.image_id[n]][tracks.keypoint[n]], old[tracks.image_id[n]][tracks.keypoint[n]]
+            )
+            for n in members
+        ]
+    )
     assert report.passes == 2 and "in 2 passes" in report.summary()
     assert 0 < report.keypoints_gated == unchanged.sum() < len(members)
     assert report.keypoints_refined == (~unchanged).sum()
@@ -170,10 +232,13 @@ def test_two_passes_equal_refining_the_refined_database_again(grid_scene, defaul
     once = tmp_path / "once.db"
     refine_database(grid_scene.database, grid_scene.image_dir, once, RefineOptions(quiet=True), default_model)
     again = tmp_path / "again.db"
-    refine_database(once, grid_scene.image_dir, again, RefineOptions(quiet=True, refine_again=True), default_model)
+    refine_database(
+        once, grid_scene.image_dir, again, RefineOptions(quiet=True, refine_again=True), default_model
+    )
     twice = tmp_path / "twice.db"
-    report = refine_database(grid_scene.database, grid_scene.image_dir, twice,
-                             RefineOptions(passes=2, quiet=True), default_model)
+    report = refine_database(
+        grid_scene.database, grid_scene.image_dir, twice, RefineOptions(passes=2, quiet=True), default_model
+    )
     a, b = read_db(again).keypoints, read_db(twice).keypoints
     assert all(np.array_equal(a[i], b[i]) for i in a)
     old = grid_scene.keypoints

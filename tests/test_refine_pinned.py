@@ -40,19 +40,42 @@ def pixels_sha256(scene) -> str:
     """sha256 of the decoded images, in image-id order (PNG bytes could differ for the same pixels)."""
     digest = hashlib.sha256()
     for image_id in sorted(scene.names):
-        digest.update(cv2.imread(str(scene.image_dir / scene.names[image_id]), cv2.IMREAD_UNCHANGED).tobytes())
+        digest.update(
+            cv2.imread(str(scene.image_dir / scene.names[image_id]), cv2.IMREAD_UNCHANGED).tobytes()
+        )
     return digest.hexdigest()
 
 
 def test_refined_keypoints_match_the_pinned_hash(grid_scene, default_weights: Path, read_db, tmp_path):
     assert keypoints_sha256(read_db(grid_scene.database).keypoints) == SCENE_KEYPOINTS_SHA256, "scene changed"
     assert pixels_sha256(grid_scene) == SCENE_PIXELS_SHA256, "scene images changed"
-    assert hashlib.sha256(default_weights.read_bytes()).hexdigest() == WEIGHTS_SHA256, "shipped weights changed"
+    assert hashlib.sha256(default_weights.read_bytes()).hexdigest() == WEIGHTS_SHA256, (
+        "shipped weights changed"
+    )
     out = tmp_path / "refined.db"
-    subprocess.run([sys.executable, "-m", "xrefine_sfm", "refine", "--database", str(grid_scene.database),
-                    "--image-path", str(grid_scene.image_dir), "--output", str(out), "--threads", "1",
-                    "--precision", "fp32", "--batch-size", "4096", "--quiet"],
-                   check=True, capture_output=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "xrefine_sfm",
+            "refine",
+            "--database",
+            str(grid_scene.database),
+            "--image-path",
+            str(grid_scene.image_dir),
+            "--output",
+            str(out),
+            "--threads",
+            "1",
+            "--precision",
+            "fp32",
+            "--batch-size",
+            "4096",
+            "--quiet",
+        ],
+        check=True,
+        capture_output=True,
+    )
     refined = read_db(out).keypoints
     sums = np.concatenate([refined[i] for i in sorted(refined)]).astype(np.float64).sum(axis=0)
     np.testing.assert_allclose(sums, REFINED_XY_SUMS, rtol=0, atol=0.01)  # fails on behaviour, not rounding

@@ -43,8 +43,9 @@ def test_in_place_keeps_a_backup_and_the_permissions(grid_db, default_model, rea
 
 
 def test_no_backup(grid_db, default_weights):
-    report = refine_database(grid_db.database, grid_db.image_dir, backup=False, quiet=True,
-                             weights=default_weights, batch_size=100)
+    report = refine_database(
+        grid_db.database, grid_db.image_dir, backup=False, quiet=True, weights=default_weights, batch_size=100
+    )
     assert report.keypoints_refined > 0 and report.backup is None
     assert files(grid_db.database.parent) == ["database.db"]
 
@@ -60,8 +61,9 @@ def test_output_leaves_the_input_untouched(grid_db, default_model, tmp_path, rea
     with pytest.raises(XRefineError, match="--output is the input database"):
         refine_database(db, grid_db.image_dir, db, RefineOptions(quiet=True), default_model)
     with pytest.raises(XRefineError, match="does not exist"):
-        refine_database(db, grid_db.image_dir, tmp_path / "no" / "out.db", RefineOptions(quiet=True),
-                        default_model)
+        refine_database(
+            db, grid_db.image_dir, tmp_path / "no" / "out.db", RefineOptions(quiet=True), default_model
+        )
 
 
 def test_dry_run_writes_nothing(grid_db, capsys):
@@ -69,7 +71,12 @@ def test_dry_run_writes_nothing(grid_db, capsys):
 
     db = grid_db.database
     before = (db.read_bytes(), db.stat().st_mtime_ns, files(db.parent))
-    assert main(["refine", "--database", str(db), "--image-path", str(grid_db.image_dir), "--dry-run", "--quiet"]) == 0
+    assert (
+        main(
+            ["refine", "--database", str(db), "--image-path", str(grid_db.image_dir), "--dry-run", "--quiet"]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     assert "tracks over 5 images" in printed and "dry run: nothing refined or written" in printed
     assert (db.read_bytes(), db.stat().st_mtime_ns, files(db.parent)) == before
@@ -77,16 +84,21 @@ def test_dry_run_writes_nothing(grid_db, capsys):
 
 def files(folder: Path) -> list[str]:
     """File names, without the empty -wal/-shm that SQLite leaves after a read-only reader of a WAL database."""
-    return sorted(p.name for p in folder.iterdir() if not (p.name.endswith("-shm") or (
-        p.name.endswith("-wal") and p.stat().st_size == 0)))
+    return sorted(
+        p.name
+        for p in folder.iterdir()
+        if not (p.name.endswith("-shm") or (p.name.endswith("-wal") and p.stat().st_size == 0))
+    )
 
 
 def test_an_open_reader_blocks_the_replacement_but_keeps_the_result(grid_db, default_model, read_db):
     """Another process with the database open would later apply its WAL to the replaced file."""
     db = grid_db.database
     original = db.read_bytes()
-    code = ("import sqlite3, sys, time; c = sqlite3.connect(sys.argv[1]); c.execute('SELECT 1 FROM images')"
-            ".fetchall(); print('open', flush=True); time.sleep(60)")
+    code = (
+        "import sqlite3, sys, time; c = sqlite3.connect(sys.argv[1]); c.execute('SELECT 1 FROM images')"
+        ".fetchall(); print('open', flush=True); time.sleep(60)"
+    )
     reader = subprocess.Popen([sys.executable, "-c", code, str(db)], stdout=subprocess.PIPE, text=True)
     try:
         assert reader.stdout.readline().strip() == "open"
@@ -104,10 +116,21 @@ def test_an_open_reader_blocks_the_replacement_but_keeps_the_result(grid_db, def
 def test_a_killed_run_leaves_the_old_or_the_new_database(grid_scene, default_weights, tmp_path, read_db):
     """SIGKILL at random moments of a run and right after the log says writing started: the database always
     opens and holds either the original or the completely refined keypoints (those of an uninterrupted run)."""
+
     def start(k: int):
         run = grid_scene.copy_to(tmp_path / f"run{k}")
-        command = [sys.executable, "-m", "xrefine_sfm", "refine", "--database", str(run.database),
-                   "--image-path", str(run.image_dir), "--weights", str(default_weights)]
+        command = [
+            sys.executable,
+            "-m",
+            "xrefine_sfm",
+            "refine",
+            "--database",
+            str(run.database),
+            "--image-path",
+            str(run.image_dir),
+            "--weights",
+            str(default_weights),
+        ]
         return run, subprocess.Popen(command, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
 
     began = time.perf_counter()
@@ -143,7 +166,8 @@ def test_a_database_without_matches_is_copied_unchanged(grid_scene, default_mode
     camera = pycolmap.Camera.create_from_model_id(1, pycolmap.CameraModelId.PINHOLE, 500.0, 400, 300)
     db = tmp_path / "unmatched.db"
     create_database(db, [camera], [(i, n, 1) for i, n in grid_scene.names.items()], grid_scene.keypoints)
-    report = refine_database(db, grid_scene.image_dir, tmp_path / "out.db", RefineOptions(quiet=True),
-                             default_model)
+    report = refine_database(
+        db, grid_scene.image_dir, tmp_path / "out.db", RefineOptions(quiet=True), default_model
+    )
     assert report.num_tracks == 0 and report.keypoints_refined == 0 and report.shift_px_median is None
     assert same_keypoints(read_db(tmp_path / "out.db").keypoints, grid_scene.keypoints)

@@ -30,8 +30,19 @@ from xrefine_sfm.weights import shipped_weights
 def refine(capsys, database: Path, image_dir: Path, *extra) -> tuple[int, list[str], str]:
     """`xrefine-sfm refine` in this process: exit code, stderr lines, stdout."""
     capsys.readouterr()
-    code = main(["refine", "--database", str(database), "--image-path", str(image_dir), "--threads", "1", "--quiet",
-                 *map(str, extra)])
+    code = main(
+        [
+            "refine",
+            "--database",
+            str(database),
+            "--image-path",
+            str(image_dir),
+            "--threads",
+            "1",
+            "--quiet",
+            *map(str, extra),
+        ]
+    )
     captured = capsys.readouterr()
     return code, captured.err.strip().splitlines(), captured.out
 
@@ -43,8 +54,9 @@ def refused(capsys, database: Path, image_dir: Path, *extra) -> str:
     code, err, _ = refine(capsys, database, image_dir, *extra)
     assert code == 2 and len(err) == 1 and err[0].startswith("xrefine-sfm refine: error: "), err
     assert (database.read_bytes(), database.stat().st_mtime_ns) == before
-    assert {p.name for p in set(database.parent.iterdir()) - siblings if not p.name.endswith(("-wal", "-shm"))} \
-        == set()
+    assert {
+        p.name for p in set(database.parent.iterdir()) - siblings if not p.name.endswith(("-wal", "-shm"))
+    } == set()
     return err[0]
 
 
@@ -90,8 +102,10 @@ def test_refining_twice_needs_refine_again_and_never_replaces_a_backup(capsys, g
     assert [r["run_id"] for r in recorded] == [1, 2] and runs(Path(f"{db}.bak")) == []
     weights = shipped_weights()[DEFAULT_WEIGHTS]
     assert all(r["weights_sha256"] == hashlib.sha256(weights.read_bytes()).hexdigest() for r in recorded)
-    assert all(r["keypoints_refined"] > 0 and r["keypoints_total"] == sum(map(len, grid_db.keypoints.values()))
-               for r in recorded)
+    assert all(
+        r["keypoints_refined"] > 0 and r["keypoints_total"] == sum(map(len, grid_db.keypoints.values()))
+        for r in recorded
+    )
     assert json.loads(recorded[1]["options"])["refine_again"] is True
     # COLMAP ignores the extra table: pycolmap opens the refined database and reads everything.
     dump = read_db(db)
@@ -130,11 +144,23 @@ def test_a_database_replaced_during_the_run_is_not_replaced_again(grid_db, tmp_p
     assert Path(str(error.value).rsplit(" at ", 1)[1]).is_file()
 
 
-@pytest.mark.parametrize("case", ["report folder", "report exists", "output exists", "output -wal",
-                                  "output -journal", "output is the input", "output folder", "model is a file"])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "report folder",
+        "report exists",
+        "output exists",
+        "output -wal",
+        "output -journal",
+        "output is the input",
+        "output folder",
+        "model is a file",
+    ],
+)
 def test_outputs_are_checked_before_any_work(capsys, grid_db, tmp_path, monkeypatch, case):
     def no_work(*_):
         raise AssertionError("the network was loaded before the outputs were checked")
+
     monkeypatch.setattr(refine_module, "load_model", no_work)
     text = tmp_path / "notes.txt"
     text.write_text("keep me")
@@ -148,7 +174,10 @@ def test_outputs_are_checked_before_any_work(capsys, grid_db, tmp_path, monkeypa
         "output -journal": (["--output", tmp_path / "out.db-journal"], "side file"),
         "output is the input": (["--output", tmp_path / "alias.db"], "--output is the input database"),
         "output folder": (["--output", tmp_path / "folder"], "is a folder"),
-        "model is a file": (["--output-model", text / "model", "--tracks-from", tmp_path / "folder"], "is a file"),
+        "model is a file": (
+            ["--output-model", text / "model", "--tracks-from", tmp_path / "folder"],
+            "is a file",
+        ),
     }[case]
     message = refused(capsys, grid_db.database, grid_db.image_dir, *extra)
     assert expected in message and f"error: {extra[1]}: " in message
@@ -181,14 +210,33 @@ def unprivileged(command: list[str]) -> subprocess.CompletedProcess:
     if os.geteuid() == 0:
         if shutil.which("setpriv") is None:
             pytest.skip("root without setpriv: cannot test read-only files")
-        command = ["setpriv", "--bounding-set=-dac_override,-dac_read_search", "--inh-caps=-all", "--", *command]
-    return subprocess.run(command, capture_output=True, text=True,
-                          env={**os.environ, "PYTHONWARNINGS": "ignore"})
+        command = [
+            "setpriv",
+            "--bounding-set=-dac_override,-dac_read_search",
+            "--inh-caps=-all",
+            "--",
+            *command,
+        ]
+    return subprocess.run(
+        command, capture_output=True, text=True, env={**os.environ, "PYTHONWARNINGS": "ignore"}
+    )
 
 
 def cli(database: Path, image_dir: Path, *extra) -> list[str]:
-    return [sys.executable, "-m", "xrefine_sfm", "refine", "--database", str(database), "--image-path",
-            str(image_dir), "--threads", "1", "--quiet", *map(str, extra)]
+    return [
+        sys.executable,
+        "-m",
+        "xrefine_sfm",
+        "refine",
+        "--database",
+        str(database),
+        "--image-path",
+        str(image_dir),
+        "--threads",
+        "1",
+        "--quiet",
+        *map(str, extra),
+    ]
 
 
 def test_read_only_databases(grid_db, tmp_path, read_db):
@@ -206,8 +254,10 @@ def test_read_only_databases(grid_db, tmp_path, read_db):
         os.chmod(folder, 0o755)
         result = unprivileged(cli(db, grid_db.image_dir))
         assert result.returncode == 2
-        assert result.stderr.strip() == (f"xrefine-sfm refine: error: {db}: the database file is read-only; pass "
-                                          "--output to write a refined copy elsewhere (or make it writable)")
+        assert result.stderr.strip() == (
+            f"xrefine-sfm refine: error: {db}: the database file is read-only; pass "
+            "--output to write a refined copy elsewhere (or make it writable)"
+        )
         assert db.read_bytes() == original and not Path(f"{db}.bak").exists()
         assert not [p for p in os.listdir(folder) if "xrefine" in p]
     finally:
@@ -216,8 +266,10 @@ def test_read_only_databases(grid_db, tmp_path, read_db):
 
 
 def hold_read_transaction(path: Path) -> subprocess.Popen:
-    code = ("import sqlite3, sys, time; c = sqlite3.connect(sys.argv[1], isolation_level=None); c.execute('BEGIN'); "
-            "c.execute('SELECT count(*) FROM images').fetchall(); print('held', flush=True); time.sleep(60)")
+    code = (
+        "import sqlite3, sys, time; c = sqlite3.connect(sys.argv[1], isolation_level=None); c.execute('BEGIN'); "
+        "c.execute('SELECT count(*) FROM images').fetchall(); print('held', flush=True); time.sleep(60)"
+    )
     proc = subprocess.Popen([sys.executable, "-c", code, str(path)], stdout=subprocess.PIPE, text=True)
     assert proc.stdout.readline().strip() == "held"
     return proc
@@ -235,7 +287,11 @@ def test_a_reader_in_another_process_blocks_the_replacement(capsys, grid_db, mon
     finally:
         reader.kill()
         reader.wait()
-    assert code == 2 and len(err) == 1 and "another process has the database open, so it is not replaced" in err[0]
+    assert (
+        code == 2
+        and len(err) == 1
+        and "another process has the database open, so it is not replaced" in err[0]
+    )
     assert db.read_bytes() == original and not Path(f"{db}.bak").exists()
     kept = Path(err[0].rsplit(" at ", 1)[1])
     assert kept.name == f"{db.name}.refined" and not same(keypoints_of(read_db, kept), grid_db.keypoints)
@@ -258,7 +314,9 @@ def test_stale_working_copies_of_ended_runs_are_removed(grid_db):
     ended.wait()
     running = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     try:
-        stale = [folder / f".{name}.{ended.pid}.ab_12{suffix}" for suffix in (".xrefine-tmp", ".xrefine-tmp-wal")]
+        stale = [
+            folder / f".{name}.{ended.pid}.ab_12{suffix}" for suffix in (".xrefine-tmp", ".xrefine-tmp-wal")
+        ]
         live = folder / f".{name}.{running.pid}.cd_34.xrefine-tmp"
         old = folder / f".{name}.ef56gh.xrefine-tmp"
         for path in (*stale, live, old):
@@ -270,8 +328,10 @@ def test_stale_working_copies_of_ended_runs_are_removed(grid_db):
     assert result.returncode == 0, result.stderr
     err = result.stderr.splitlines()
     assert not any(p.exists() for p in stale) and live.exists() and old.exists()
-    assert all(any(f"removed {p}, left by a run that ended (process {ended.pid})" in line for line in err)
-               for p in stale)
+    assert all(
+        any(f"removed {p}, left by a run that ended (process {ended.pid})" in line for line in err)
+        for p in stale
+    )
     assert any(str(old) in line and "older version" in line for line in err)
 
 
@@ -280,8 +340,10 @@ def test_a_damaged_keypoint_blob_is_named(capsys, grid_db, tmp_path):
         conn.execute("UPDATE keypoints SET data = substr(data, 1, 40) WHERE image_id = 2")
     rows = len(grid_db.keypoints[2])
     message = refused(capsys, grid_db.database, grid_db.image_dir, "--output", tmp_path / "out.db")
-    assert message.endswith(f"{grid_db.database}: the keypoints of image 'view_02.png' are damaged: {rows} x 2 "
-                            f"floats need {rows * 8} bytes, the stored blob has 40")
+    assert message.endswith(
+        f"{grid_db.database}: the keypoints of image 'view_02.png' are damaged: {rows} x 2 "
+        f"floats need {rows * 8} bytes, the stored blob has 40"
+    )
     assert not (tmp_path / "out.db").exists()
 
 

@@ -11,13 +11,15 @@ from xrefine_sfm.tracks import Tracks, edges_from_pairs
 def as_sets(tracks: Tracks) -> set[frozenset]:
     """Tracks as a set of sets of (image, keypoint), independent of any ordering."""
     nodes = list(zip(tracks.image_id.tolist(), tracks.keypoint.tolist()))
-    return {frozenset(nodes[tracks.offsets[t]:tracks.offsets[t + 1]]) for t in range(tracks.num_tracks)}
+    return {frozenset(nodes[tracks.offsets[t] : tracks.offsets[t + 1]]) for t in range(tracks.num_tracks)}
 
 
 def naive_tracks(edges: list[tuple[int, int, int, int, float]]) -> set[frozenset]:
     """PixSfM's rule written the obvious way: edges by (-weight, pair, input order), merge image-disjoint sets."""
-    order = sorted(range(len(edges)), key=lambda k: (-edges[k][4], min(edges[k][0], edges[k][2]),
-                                                     max(edges[k][0], edges[k][2]), k))
+    order = sorted(
+        range(len(edges)),
+        key=lambda k: (-edges[k][4], min(edges[k][0], edges[k][2]), max(edges[k][0], edges[k][2]), k),
+    )
     component: dict[tuple, frozenset] = {}
     for k in order:
         i, a, j, b, _ = edges[k]
@@ -80,7 +82,7 @@ def test_matches_naive_kruskal_and_never_repeats_an_image(seed):
     tracks = build(edges, weight)
     assert as_sets(tracks) == naive_tracks([(*e, w) for e, w in zip(edges.tolist(), weight.tolist())])
     for t in range(tracks.num_tracks):
-        images = tracks.image_id[tracks.offsets[t]:tracks.offsets[t + 1]]
+        images = tracks.image_id[tracks.offsets[t] : tracks.offsets[t + 1]]
         assert len(np.unique(images)) == len(images)
     assert np.all(np.diff(tracks.track) >= 0) and np.array_equal(np.bincount(tracks.track), tracks.lengths)
 
@@ -145,8 +147,9 @@ def test_self_matches_are_ignored_and_labels_build_tracks():
     edges = np.array([[1, 0, 1, 1], [1, 0, 2, 0]])
     assert as_sets(build(edges, np.ones(2))) == {frozenset({(1, 0), (2, 0)})}
     # From 3D-point labels (e.g. a reconstruction): any label values, any node order.
-    tracks = Tracks.from_labels(np.array([3, 1, 2, 1]), np.array([0, 4, 9, 5]), np.array([70, 70, 70, 12]),
-                                np.zeros(4, np.int64))
+    tracks = Tracks.from_labels(
+        np.array([3, 1, 2, 1]), np.array([0, 4, 9, 5]), np.array([70, 70, 70, 12]), np.zeros(4, np.int64)
+    )
     assert as_sets(tracks) == {frozenset({(1, 4), (2, 9), (3, 0)})}
 
 
@@ -198,7 +201,9 @@ def test_inference_chunks_stay_bounded_when_all_tracks_complete_at_the_last_imag
     order, slot, ready_after, track_ends = _processing_order(tracks, _nodes_by_image(tracks))
     assert ready_after[:-1].max() == 0 and ready_after[-1] == len(tracks) == sum(lengths)
     assert len(track_ends) == tracks.num_tracks  # each slot range [previous end, end) is one whole track
-    slot_track = [set(tracks.track[order[a:b]].tolist()) for a, b in zip(np.r_[0, track_ends[:-1]], track_ends)]
+    slot_track = [
+        set(tracks.track[order[a:b]].tolist()) for a, b in zip(np.r_[0, track_ends[:-1]], track_ends)
+    ]
     assert all(len(t) == 1 for t in slot_track) and len(set.union(*slot_track)) == tracks.num_tracks
     chunk, done, pieces = 40, 0, []
     while done < len(tracks):
@@ -208,5 +213,7 @@ def test_inference_chunks_stay_bounded_when_all_tracks_complete_at_the_last_imag
     assert pieces[0][0] == 0 and pieces[-1][1] == len(tracks)
     assert all(a[1] == b[0] for a, b in zip(pieces, pieces[1:]))
     assert all(set(p) <= set(track_ends.tolist()) | {0} for p in pieces)  # whole tracks
-    assert max(stop - start for start, stop in pieces) < chunk + 6 and len(pieces) >= len(tracks) // (chunk + 6)
+    assert max(stop - start for start, stop in pieces) < chunk + 6 and len(pieces) >= len(tracks) // (
+        chunk + 6
+    )
     assert _chunk_stop(track_ends, 0, chunk, 17) == 17  # never beyond what is ready

@@ -13,8 +13,9 @@ from xrefine_sfm.synthetic import generate_scene
 
 
 def test_help_lists_the_options():
-    result = subprocess.run([sys.executable, "-m", "xrefine_sfm", "synth", "--help"], capture_output=True, text=True,
-                            timeout=120)
+    result = subprocess.run(
+        [sys.executable, "-m", "xrefine_sfm", "synth", "--help"], capture_output=True, text=True, timeout=120
+    )
     assert result.returncode == 0
     for option in ("--output", "--preset", "--images", "--width", "--seed", "--quiet", "indoor", "outdoor"):
         assert option in result.stdout
@@ -43,9 +44,14 @@ def test_a_run_writes_a_scene_and_never_overwrites_one_silently(tmp_path, capsys
     assert len(list((out / "images" / "dslr_images_undistorted").glob("DSC_*.JPG"))) == 3
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"num_images": 1}, "num_images=1"), ({"width": 10}, "width=10"), ({"scan_step_deg": 0.0}, "scan_step_deg=0.0"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"num_images": 1}, "num_images=1"),
+        ({"width": 10}, "width=10"),
+        ({"scan_step_deg": 0.0}, "scan_step_deg=0.0"),
+    ],
+)
 def test_bad_sizes_are_refused(tmp_path, kwargs, message):
     with pytest.raises(XRefineError, match=message):
         generate_scene(tmp_path / "scene", **kwargs)

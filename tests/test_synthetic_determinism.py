@@ -8,6 +8,8 @@ import pytest
 
 from xrefine_sfm.synthetic import generate_scene
 
+pytestmark = pytest.mark.renders  # every test here renders or loads a rendered scene
+
 
 def _tiny(folder: Path, preset: str, seed: int) -> dict[str, bytes]:
     generate_scene(folder, preset=preset, num_images=2, width=120, seed=seed, quiet=True, scan_step_deg=1.0)
@@ -25,6 +27,8 @@ def test_the_same_seed_gives_identical_files(tmp_path, preset):
 def test_another_seed_gives_another_scene(tmp_path):
     first, second = _tiny(tmp_path / "a", "indoor", 3), _tiny(tmp_path / "b", "indoor", 4)
     assert first["ground_truth/mesh.ply"] != second["ground_truth/mesh.ply"]
-    assert first["dslr_calibration_undistorted/images.txt"] != second["dslr_calibration_undistorted/images.txt"]
+    assert (
+        first["dslr_calibration_undistorted/images.txt"] != second["dslr_calibration_undistorted/images.txt"]
+    )
     jpgs = [name for name in first if name.endswith(".JPG")]
     assert all(first[name] != second.get(name) for name in jpgs)

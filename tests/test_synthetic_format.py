@@ -11,8 +11,10 @@ import cv2
 import numpy as np
 import pycolmap
 
-PLY_HEADER = re.compile(rb"ply\nformat binary_little_endian 1\.0\nelement vertex (\d+)\n"
-                        rb"property float x\nproperty float y\nproperty float z\nend_header\n")
+PLY_HEADER = re.compile(
+    rb"ply\nformat binary_little_endian 1\.0\nelement vertex (\d+)\n"
+    rb"property float x\nproperty float y\nproperty float z\nend_header\n"
+)
 
 
 def _meta(scene: Path) -> dict:
@@ -25,7 +27,8 @@ def _mlp_entries(scene: Path) -> list[tuple[str, str, np.ndarray]]:
     assert text.count("<MeshGroup>") == 1 and "<MeshLabProject>" in text
     entries = []
     for label, filename, body in re.findall(
-            r'<MLMesh label="([^"]+)" filename="([^"]+)">\s*<MLMatrix44>\n(.*?)</MLMatrix44>', text, re.S):
+        r'<MLMesh label="([^"]+)" filename="([^"]+)">\s*<MLMatrix44>\n(.*?)</MLMatrix44>', text, re.S
+    ):
         rows = [line.split() for line in body.strip().splitlines()]
         assert [len(r) for r in rows] == [4, 4, 4, 4]
         assert [float(v) for v in rows[3]] == [0, 0, 0, 1]
@@ -63,7 +66,7 @@ def test_scans_are_binary_float_xyz_ply(synthetic_scene):
         header = PLY_HEADER.match(data)
         assert header is not None, path
         assert len(data) - header.end() == 12 * int(header.group(1))
-        points = np.frombuffer(data[header.end():], "<f4").reshape(-1, 3)
+        points = np.frombuffer(data[header.end() :], "<f4").reshape(-1, 3)
         assert len(points) > 1000 and np.isfinite(points).all()
 
 

@@ -21,7 +21,7 @@ def _scans_world(scene) -> list[tuple[np.ndarray, np.ndarray]]:
     for filename, body in re.findall(r'filename="([^"]+)">\s*<MLMatrix44>(.*?)</MLMatrix44>', text, re.S):
         matrix = np.array(body.split(), float).reshape(4, 4)
         data = (scene / "dslr_scan_eval" / filename).read_bytes()
-        local = np.frombuffer(data[data.index(b"end_header\n") + 11:], "<f4").reshape(-1, 3).astype(float)
+        local = np.frombuffer(data[data.index(b"end_header\n") + 11 :], "<f4").reshape(-1, 3).astype(float)
         clouds.append((matrix[:3, 3], local @ matrix[:3, :3].T + matrix[:3, 3]))
     return clouds
 
@@ -79,8 +79,13 @@ def test_scan_points_project_onto_the_depth_of_the_images_that_see_them(syntheti
         cam = points @ R.T + t
         fx, fy, cx, cy = camera.params
         xy = np.stack([fx * cam[:, 0] / cam[:, 2] + cx, fy * cam[:, 1] / cam[:, 2] + cy], 1)
-        inside = (cam[:, 2] > 0) & (xy[:, 0] >= 0.5) & (xy[:, 1] >= 0.5) & (xy[:, 0] <= camera.width - 0.5) & (
-            xy[:, 1] <= camera.height - 0.5)
+        inside = (
+            (cam[:, 2] > 0)
+            & (xy[:, 0] >= 0.5)
+            & (xy[:, 1] >= 0.5)
+            & (xy[:, 0] <= camera.width - 0.5)
+            & (xy[:, 1] <= camera.height - 0.5)
+        )
         z = cam[inside, 2]
         interpolated, corners = _interpolate_depth(depth, xy[inside])
         # Seen: on one of the surfaces around the projection (at silhouettes the 4 depths straddle two).
@@ -101,7 +106,7 @@ def test_depth_maps_hold_the_z_depth_of_the_mesh_at_pixel_centres(synthetic_scen
     for camera, R, t, depth in _views(synthetic_scene):
         assert depth.shape == (camera.height, camera.width) and depth.dtype == np.float32
         assert np.nanmin(depth) > 0.3  # no camera is inside or next to an object
-        v, u = np.mgrid[0:camera.height, 0:camera.width]
+        v, u = np.mgrid[0 : camera.height, 0 : camera.width]
         fx, fy, cx, cy = camera.params
         ray = np.stack([(u + 0.5 - cx) / fx, (v + 0.5 - cy) / fy, np.ones(u.shape)], -1).reshape(-1, 3)
         center = -R.T @ t

@@ -17,6 +17,8 @@ import pytest
 from xrefine_sfm import XRefineError
 from xrefine_sfm.synthetic import SceneGroundTruth
 
+pytestmark = pytest.mark.renders  # every test here renders or loads a rendered scene
+
 
 @pytest.fixture(scope="module", params=["indoor", "outdoor"])
 def gt(request) -> SceneGroundTruth:
@@ -108,8 +110,14 @@ def test_correspondences_are_valid_exactly_where_dst_sees_the_point(gt):
     points, on_surface = gt.unproject(src, xy)
     projected, depth = gt.project(dst, np.where(on_surface[:, None], points, 0))
     camera = gt.camera(dst)
-    in_frame = on_surface & (depth > 0) & (projected[:, 0] >= 0) & (projected[:, 1] >= 0) & (
-        projected[:, 0] < camera.width) & (projected[:, 1] < camera.height)
+    in_frame = (
+        on_surface
+        & (depth > 0)
+        & (projected[:, 0] >= 0)
+        & (projected[:, 1] >= 0)
+        & (projected[:, 0] < camera.width)
+        & (projected[:, 1] < camera.height)
+    )
     assert not np.any(valid & ~in_frame)
     dst_depth = gt.depth_map(dst)[projected[in_frame, 1].astype(int), projected[in_frame, 0].astype(int)]
     relative = (depth[in_frame] - dst_depth) / dst_depth
@@ -150,11 +158,13 @@ def test_unknown_image_names_are_reported(gt):
 def test_scan_points_are_the_scans_in_the_world_frame(gt):
     scan_dir = gt.scene_dir / "dslr_scan_eval"
     text = (scan_dir / "scan_alignment.mlp").read_text()
-    matrices = [np.array(body.split(), float).reshape(4, 4)
-                for body in re.findall(r"<MLMatrix44>(.*?)</MLMatrix44>", text, re.S)]
+    matrices = [
+        np.array(body.split(), float).reshape(4, 4)
+        for body in re.findall(r"<MLMatrix44>(.*?)</MLMatrix44>", text, re.S)
+    ]
     clouds = gt.scan_points()
     assert len(clouds) == len(matrices) > 0
     for k, (cloud, matrix) in enumerate(zip(clouds, matrices), start=1):
         data = (scan_dir / f"scan{k}.ply").read_bytes()
-        local = np.frombuffer(data[data.index(b"end_header\n") + 11:], "<f4").reshape(-1, 3).astype(float)
+        local = np.frombuffer(data[data.index(b"end_header\n") + 11 :], "<f4").reshape(-1, 3).astype(float)
         np.testing.assert_allclose(cloud, local @ matrix[:3, :3].T + matrix[:3, 3], rtol=0, atol=1e-12)

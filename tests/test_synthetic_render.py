@@ -29,7 +29,7 @@ def _ramp_scene():
 
 def _expected_texel_coordinates(pose: Pose) -> np.ndarray:
     """Atlas coordinates of the plane point under every pixel centre, by ray-plane intersection."""
-    v, u = np.mgrid[0:CAMERA.height, 0:CAMERA.width] + 0.5
+    v, u = np.mgrid[0 : CAMERA.height, 0 : CAMERA.width] + 0.5
     rays = np.stack([(u - CAMERA.cx) / CAMERA.fx, (v - CAMERA.cy) / CAMERA.fy, np.ones(u.shape)], -1) @ pose.R
     points = pose.center + rays * ((PLANE_Z - pose.center[2]) / rays[..., 2:])
     texels = np.stack([(points[..., 0] + 3.0) / TEXEL, (points[..., 1] + 3.0) / TEXEL], -1)
@@ -40,8 +40,10 @@ def _expected_texel_coordinates(pose: Pose) -> np.ndarray:
 @pytest.mark.parametrize("supersampling", [1, 3, 4])
 def test_pixels_show_the_texture_under_their_centres(supersampling):
     raycaster, shader = _ramp_scene()
-    poses = [Pose((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),  # fronto-parallel: the box filter is exact
-             Pose.look_at((0.3, -0.2, 0.1), (0.1, 0.1, PLANE_Z), roll=0.1)]  # tilted: second-order effects only
+    poses = [
+        Pose((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),  # fronto-parallel: the box filter is exact
+        Pose.look_at((0.3, -0.2, 0.1), (0.1, 0.1, PLANE_Z), roll=0.1),
+    ]  # tilted: second-order effects only
     for pose, tolerance in zip(poses, (1e-3, 5e-3)):
         image = render(raycaster, shader, CAMERA, pose, supersampling, sky=False) * 255.0
         expected = _expected_texel_coordinates(pose)
@@ -50,9 +52,13 @@ def test_pixels_show_the_texture_under_their_centres(supersampling):
 
 def test_depth_maps_are_z_depths_at_pixel_centres():
     raycaster, _ = _ramp_scene()
-    np.testing.assert_array_equal(depth_map(raycaster, CAMERA, Pose((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))), PLANE_Z)
+    np.testing.assert_array_equal(
+        depth_map(raycaster, CAMERA, Pose((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))), PLANE_Z
+    )
     pose = Pose.look_at((0.3, -0.2, 0.1), (0.1, 0.1, PLANE_Z), roll=0.1)
-    v, u = np.mgrid[0:CAMERA.height, 0:CAMERA.width] + 0.5
+    v, u = np.mgrid[0 : CAMERA.height, 0 : CAMERA.width] + 0.5
     rays = np.stack([(u - CAMERA.cx) / CAMERA.fx, (v - CAMERA.cy) / CAMERA.fy, np.ones(u.shape)], -1)
     world_dz = (rays @ pose.R)[..., 2]  # camera z = 1 along each ray
-    np.testing.assert_allclose(depth_map(raycaster, CAMERA, pose), (PLANE_Z - pose.center[2]) / world_dz, rtol=1e-6)
+    np.testing.assert_allclose(
+        depth_map(raycaster, CAMERA, pose), (PLANE_Z - pose.center[2]) / world_dz, rtol=1e-6
+    )

@@ -15,6 +15,8 @@ import pytest
 
 from xrefine_sfm.synthetic import SceneGroundTruth
 
+pytestmark = pytest.mark.renders  # every test here renders or loads a rendered scene
+
 
 @pytest.fixture(scope="module", params=["indoor", "outdoor"])
 def gt(request) -> SceneGroundTruth:

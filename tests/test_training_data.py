@@ -19,6 +19,7 @@ SHIFT = np.array([3.0, -2.0])
 
 def texture(h: int = 260, w: int = 340, seed: int = 0) -> np.ndarray:
     import cv2
+
     noise = np.random.default_rng(seed).uniform(0, 255, (h, w)).astype(np.float32)
     return np.clip(cv2.GaussianBlur(noise, (0, 0), 1.5) * 3 - 255, 0, 255).astype(np.uint8)
 
@@ -51,7 +52,9 @@ def test_translation_pair_images_and_targets(shifted_pair):
     # The rendered views themselves: view2[y, x] = view1[y + 2, x - 3] (pure geometry).
     np.testing.assert_array_equal(view.gray1, photo[:192, :256])
     np.testing.assert_array_equal(view.gray2[:190, 3:], view.gray1[2:192, :253])
-    s = build_samples(view, "second", np.random.default_rng(1), SampleCounts(random=300, sift=100, detected=200))
+    s = build_samples(
+        view, "second", np.random.default_rng(1), SampleCounts(random=300, sift=100, detected=200)
+    )
     assert len(s) > 300 and set(np.unique(s.kind)) >= {KINDS.index("photo-random"), KINDS.index("photo-sift")}
     # The member must land on the correspondence of the reference's pixel centre ...
     np.testing.assert_allclose(s.base2 + s.gt2, s.base1 + SHIFT, atol=1e-4)
@@ -65,9 +68,9 @@ def test_translation_pair_images_and_targets(shifted_pair):
     interior = ((s.base2 > 6) & (s.base2 < [250, 186]) & (s.base1 > 6) & (s.base1 < [250, 186])).all(1)
     for i in np.flatnonzero(interior)[:50]:
         x, y = np.floor(s.base2[i]).astype(int)
-        np.testing.assert_array_equal(s.patch2[i], view.gray2[y - 5:y + 6, x - 5:x + 6])
+        np.testing.assert_array_equal(s.patch2[i], view.gray2[y - 5 : y + 6, x - 5 : x + 6])
         x, y = np.floor(s.base1[i]).astype(int)
-        np.testing.assert_array_equal(s.patch1[i], view.gray1[y - 5:y + 6, x - 5:x + 6])
+        np.testing.assert_array_equal(s.patch1[i], view.gray1[y - 5 : y + 6, x - 5 : x + 6])
     # Where the member pixel is the reference pixel moved by the shift, both patches show the same texture.
     same = np.flatnonzero(np.all(np.abs(s.base2 - s.base1 - SHIFT) < 1e-4, axis=1) & interior)
     assert len(same) > 5
@@ -76,7 +79,9 @@ def test_translation_pair_images_and_targets(shifted_pair):
 
 def test_translation_pair_two_view_midpoint(shifted_pair):
     _, view = shifted_pair
-    s = build_samples(view, "two-view", np.random.default_rng(2), SampleCounts(random=300, sift=100, detected=100))
+    s = build_samples(
+        view, "two-view", np.random.default_rng(2), SampleCounts(random=300, sift=100, detected=100)
+    )
     assert len(s) > 200
     g1, g2 = s.base1 + s.gt1, s.base2 + s.gt2
     np.testing.assert_allclose(g2 - g1, np.broadcast_to(SHIFT, g1.shape), atol=1e-4)  # they correspond
@@ -91,7 +96,9 @@ def test_scene_targets_satisfy_the_epipolar_geometry(synthetic_scene_small):
     gt = SceneGroundTruth.load(synthetic_scene_small)
     src, dst, _ = max(overlapping_pairs(gt), key=lambda p: p[2])
     view = scene_view_pair(gt, src, dst, {}, {})
-    s = build_samples(view, "second", np.random.default_rng(3), SampleCounts(random=400, sift=200, detected=400))
+    s = build_samples(
+        view, "second", np.random.default_rng(3), SampleCounts(random=400, sift=200, detected=400)
+    )
     assert len(s) > 300 and s.pair.min() == 0
     # Independent epipolar geometry from the two camera poses: x2^T E x1 = 0 in normalised coordinates.
     (R1, t1), (R2, t2) = gt.cam_from_world(src), gt.cam_from_world(dst)
@@ -105,6 +112,7 @@ def test_scene_targets_satisfy_the_epipolar_geometry(synthetic_scene_small):
     x1, x2 = normalised(s.base1 + s.gt1, c1), normalised(s.base2 + s.gt2, c2)
     residual = np.abs(np.einsum("ni,ij,nj->n", x2, E, x1)) / np.linalg.norm((E @ x1.T)[:2], axis=0)
     assert np.median(residual) * c2.fx < 1e-3 and residual.max() * c2.fx < 0.05  # px from the epipolar line
+
     # The stored pose makes the Sampson loss vanish at the truth and not at the noisy members.
     def as_t(a):
         return torch.from_numpy(np.asarray(a, np.float64))
@@ -112,8 +120,10 @@ def test_scene_targets_satisfy_the_epipolar_geometry(synthetic_scene_small):
     args = (as_t(s.essential[s.pair]), as_t(s.intrinsics1[s.pair]), as_t(s.intrinsics2[s.pair]))
     assert sampson_loss(as_t(s.base1 + s.gt1), as_t(s.base2 + s.gt2), *args).item() < 1e-4
     noisy = s.kind == KINDS.index("scene-random")
-    assert sampson_loss(as_t(s.base1 + s.gt1)[noisy], as_t(s.base2)[noisy],
-                        *(a[noisy] for a in args)).item() > 0.2
+    assert (
+        sampson_loss(as_t(s.base1 + s.gt1)[noisy], as_t(s.base2)[noisy], *(a[noisy] for a in args)).item()
+        > 0.2
+    )
     # The Jacobian predicts the correspondence of a nearby point.
     d = np.array([0.3, -0.2])
     moved, valid = gt.correspondences(src, (s.base1 + d)[:200], dst)
@@ -123,7 +133,9 @@ def test_scene_targets_satisfy_the_epipolar_geometry(synthetic_scene_small):
 
 def detected_member_errors(gt, src: str, dst: str, view, rule: MemberRule) -> tuple[np.ndarray, np.ndarray]:
     """(members, distance of each member to the true match of its sub-pixel reference) of detected samples."""
-    s = build_samples(view, "second", np.random.default_rng(5), SampleCounts(random=0, sift=0, detected=600), rule)
+    s = build_samples(
+        view, "second", np.random.default_rng(5), SampleCounts(random=0, sift=0, detected=600), rule
+    )
     assert set(np.unique(s.kind)) == {KINDS.index("scene-detected")}
     reference, member = s.base1 + s.offset1, s.base2 + s.offset2
     truth, valid = gt.correspondences(src, reference, dst)
@@ -141,11 +153,14 @@ def test_detected_members_lie_within_the_detection_radius(synthetic_scene_small)
     error = {}
     for members in MEMBER_RULES:
         for radius in (2.5, 4.0):
-            *_, error[members, radius] = detected_member_errors(gt, src, dst, view, MemberRule(members, radius))
+            *_, error[members, radius] = detected_member_errors(
+                gt, src, dst, view, MemberRule(members, radius)
+            )
             assert error[members, radius].max() <= radius + 1e-4
         # The wider radius keeps every match of the narrower one (same draws) and adds those 2.5-4 px off.
-        np.testing.assert_array_equal(np.sort(error[members, 4.0][error[members, 4.0] <= 2.5]),
-                                      np.sort(error[members, 2.5]))
+        np.testing.assert_array_equal(
+            np.sort(error[members, 4.0][error[members, 4.0] <= 2.5]), np.sort(error[members, 2.5])
+        )
     # The nearest detection also pairs neighbouring features that no descriptor would match: many more errors
     # beyond 2.5 px than real matches have.
     far = {m: (error[m, 4.0] > 2.5).sum() for m in MEMBER_RULES}
@@ -171,7 +186,9 @@ def test_xfeat_detector_makes_the_detected_members_xfeat_matches(synthetic_scene
     similarity = desc1.astype(np.float64) @ desc2.T.astype(np.float64)
     for r, m in zip(reference, member):
         (i,), (j,) = np.flatnonzero(np.all(kp1 == r, axis=1)), np.flatnonzero(np.all(kp2 == m, axis=1))
-        assert similarity[i].argmax() == j and similarity[:, j].argmax() == i and similarity[i, j] >= 0.82 - 1e-6
+        assert (
+            similarity[i].argmax() == j and similarity[:, j].argmax() == i and similarity[i, j] >= 0.82 - 1e-6
+        )
     with pytest.raises(XRefineError, match="--detector superpoint: expected one of sift, xfeat"):
         MemberRule(detector="superpoint")
 
@@ -188,8 +205,13 @@ def test_member_noise_sets_how_far_noisy_members_start(synthetic_scene_small):
     src, dst, _ = max(overlapping_pairs(gt), key=lambda p: p[2])
     view = scene_view_pair(gt, src, dst, {}, {})
     for sigma in (1.5, 2.5):
-        s = build_samples(view, "second", np.random.default_rng(2), SampleCounts(random=600, sift=300, detected=0),
-                          MemberRule(noise=sigma))
+        s = build_samples(
+            view,
+            "second",
+            np.random.default_rng(2),
+            SampleCounts(random=600, sift=300, detected=0),
+            MemberRule(noise=sigma),
+        )
         member, truth = s.base2 + s.offset2, s.base2 + s.gt2_exact  # truth: the exact reference's match
         expected = truncnorm(-5.0 / sigma, 5.0 / sigma, scale=sigma).std()  # 1.47 and 2.20 px
         assert len(s) > 500 and abs((member - truth).std() - expected) < 0.05 * expected
@@ -252,14 +274,27 @@ def test_dihedral_transforms_move_patches_and_targets_together():
     rng = np.random.default_rng(0)
     offsets = rng.integers(-4, 5, (n, 2))
     patches = torch.zeros(n, 1, 11, 11)
-    patches[torch.arange(n), 0, torch.from_numpy(5 + offsets[:, 1]), torch.from_numpy(5 + offsets[:, 0])] = 1.0
+    patches[torch.arange(n), 0, torch.from_numpy(5 + offsets[:, 1]), torch.from_numpy(5 + offsets[:, 0])] = (
+        1.0
+    )
     J = torch.from_numpy(rng.normal(size=(n, 2, 2))).float()
     d1 = torch.from_numpy(rng.normal(size=(n, 2))).float()
     vec = torch.from_numpy(offsets).float()
-    batch = {"patch1": patches.clone(), "patch2": patches, "gt1": d1, "gt2": vec, "gt2_exact": vec,
-             "offset1": d1, "offset2": d1, "jacobian": J}
+    batch = {
+        "patch1": patches.clone(),
+        "patch2": patches,
+        "gt1": d1,
+        "gt2": vec,
+        "gt2_exact": vec,
+        "offset1": d1,
+        "offset2": d1,
+        "jacobian": J,
+    }
     out = random_dihedral(batch, np.random.default_rng(5))
-    rows, cols = out["patch2"][:, 0].flatten(1).argmax(1).div(11, rounding_mode="floor"), out["patch2"][:, 0].flatten(1).argmax(1) % 11
+    rows, cols = (
+        out["patch2"][:, 0].flatten(1).argmax(1).div(11, rounding_mode="floor"),
+        out["patch2"][:, 0].flatten(1).argmax(1) % 11,
+    )
     np.testing.assert_array_equal(out["gt2"].numpy(), np.stack([cols - 5, rows - 5], 1))
     # Consistency of the Jacobian: a step A d1 in transformed view 1 maps to A (J d1) in transformed view 2.
     A = out["gt1"]  # transformed d1 = A d1
@@ -286,8 +321,9 @@ def test_exact_reference_patch_is_centred_on_the_sub_pixel_reference():
     at the reference's pixel centre + the grid."""
     ramp = lambda x, y: 10 + (x - 0.5) + 2 * (y - 0.5)  # noqa: E731
     ys, xs = np.mgrid[0:80, 0:100] + 0.5
-    view = view_pair_from_homographies(ramp(xs, ys).astype(np.uint8), np.eye(3), translation([1.0, 1.0]),
-                                       size=(100, 80))
+    view = view_pair_from_homographies(
+        ramp(xs, ys).astype(np.uint8), np.eye(3), translation([1.0, 1.0]), size=(100, 80)
+    )
     s = build_samples(view, "second", np.random.default_rng(3), SampleCounts(random=400, sift=0, detected=0))
     kp1 = s.base1 + s.offset1
     interior = ((kp1 > 15) & (kp1 < [85, 65])).all(1)  # away from the warp's zero border

@@ -44,8 +44,15 @@ def one_thread():
 
 def test_a_few_steps_reduce_the_loss(tiny_set, tmp_path):
     data = tiny_set.subset(np.arange(64))
-    config = TrainConfig(steps=60, batch_size=64, lr=3e-3, warmup_steps=5, final_lr_fraction=1.0,
-                         checkpoint_every=1000, augment=False)
+    config = TrainConfig(
+        steps=60,
+        batch_size=64,
+        lr=3e-3,
+        warmup_steps=5,
+        final_lr_fraction=1.0,
+        checkpoint_every=1000,
+        augment=False,
+    )
     torch.manual_seed(config.seed)
     before_model = initialise(XRefineNet("small", "second"))  # the very start of train()
     batch = gather(data, np.arange(64))
@@ -78,7 +85,9 @@ def test_resume_continues_exactly(tiny_set, tmp_path):
     for pa, pb in zip(a["optimizer"]["state"].values(), b["optimizer"]["state"].values()):
         assert torch.equal(pa["exp_avg_sq"], pb["exp_avg_sq"])
     assert a["rng_state"] == b["rng_state"]
-    np.testing.assert_array_equal([r["train_loss"] for r in a["history"]], [r["train_loss"] for r in b["history"]])
+    np.testing.assert_array_equal(
+        [r["train_loss"] for r in a["history"]], [r["train_loss"] for r in b["history"]]
+    )
 
 
 def test_runs_are_not_mixed(tiny_set, tmp_path):
@@ -87,8 +96,14 @@ def test_runs_are_not_mixed(tiny_set, tmp_path):
     with pytest.raises(XRefineError, match=r"last\.ckpt: the run folder already holds a checkpoint"):
         train(config, tiny_set, tiny_set, tmp_path, quiet=True)
     with pytest.raises(XRefineError, match=r"cannot resume with different lr"):
-        train(TrainConfig(steps=4, batch_size=16, checkpoint_every=2, lr=5e-4), tiny_set, tiny_set, tmp_path,
-              resume=True, quiet=True)
+        train(
+            TrainConfig(steps=4, batch_size=16, checkpoint_every=2, lr=5e-4),
+            tiny_set,
+            tiny_set,
+            tmp_path,
+            resume=True,
+            quiet=True,
+        )
     with pytest.raises(XRefineError, match=r"last\.ckpt: no checkpoint to resume from"):
         train(config, tiny_set, tiny_set, tmp_path / "empty", resume=True, quiet=True)
     with pytest.raises(XRefineError, match=r"Sampson loss needs posed scenes"):
@@ -120,9 +135,17 @@ def test_resume_of_a_checkpoint_older_than_a_setting(tiny_set, tmp_path):
     ckpt = torch.load(tmp_path / "last.ckpt", weights_only=True)
     del ckpt["config"]["loss_eps"]
     torch.save(ckpt, tmp_path / "last.ckpt")
-    with pytest.raises(XRefineError, match=r"cannot resume with different loss_eps \(checkpoint has loss_eps=0.25\)"):
-        train(TrainConfig(**{**config.__dict__, "loss_eps": 1.0}), tiny_set, tiny_set, tmp_path, resume=True,
-              quiet=True)
+    with pytest.raises(
+        XRefineError, match=r"cannot resume with different loss_eps \(checkpoint has loss_eps=0.25\)"
+    ):
+        train(
+            TrainConfig(**{**config.__dict__, "loss_eps": 1.0}),
+            tiny_set,
+            tiny_set,
+            tmp_path,
+            resume=True,
+            quiet=True,
+        )
     assert train(config, tiny_set, tiny_set, tmp_path, resume=True, quiet=True).step == 4
 
 
@@ -131,12 +154,15 @@ def test_resampled_references_swap_patch_and_target_together(tiny_set):
 
     index = np.arange(64)
     plain = gather(tiny_set, index)
-    everything = training_batch(tiny_set, index, np.random.default_rng(0), dihedral=False, jitter=False,
-                                resampled=1.0)
+    everything = training_batch(
+        tiny_set, index, np.random.default_rng(0), dihedral=False, jitter=False, resampled=1.0
+    )
     assert torch.equal(everything["patch1"], plain["patch1_exact"])
     assert torch.equal(everything["gt2"], plain["gt2_exact"])
     assert not torch.equal(plain["patch1"], plain["patch1_exact"])  # the references are sub-pixel
-    half = training_batch(tiny_set, index, np.random.default_rng(0), dihedral=False, jitter=False, resampled=0.5)
+    half = training_batch(
+        tiny_set, index, np.random.default_rng(0), dihedral=False, jitter=False, resampled=0.5
+    )
     swapped = (half["patch1"] == plain["patch1_exact"]).flatten(1).all(1)
     assert 10 < swapped.sum() < 54
     assert torch.equal(half["gt2"][swapped], plain["gt2_exact"][swapped])
@@ -168,9 +194,17 @@ def test_validation_reports_the_resampled_reference_row(tiny_set):
 
 def test_init_weights_start_a_new_cycle_from_our_weights(tiny_set, tmp_path):
     """Step 0 of a run seeded with the shipped weights is those weights; training then moves on from them."""
-    config = TrainConfig(steps=3, batch_size=16, checkpoint_every=1000, lr=1e-4, warmup_steps=1,
-                         init_weights="xrefine_small_second")
-    first = train(TrainConfig(**{**config.__dict__, "steps": 1}), tiny_set, tiny_set, tmp_path / "a", quiet=True)
+    config = TrainConfig(
+        steps=3,
+        batch_size=16,
+        checkpoint_every=1000,
+        lr=1e-4,
+        warmup_steps=1,
+        init_weights="xrefine_small_second",
+    )
+    first = train(
+        TrainConfig(**{**config.__dict__, "steps": 1}), tiny_set, tiny_set, tmp_path / "a", quiet=True
+    )
     shipped = load_weights("xrefine_small_second")
     trained = XRefineNet("small", "second")
     trained.load_state_dict(torch.load(tmp_path / "a" / "last.ckpt", weights_only=True)["model"])
@@ -180,8 +214,15 @@ def test_init_weights_start_a_new_cycle_from_our_weights(tiny_set, tmp_path):
 
 def test_init_weights_may_come_from_the_other_head(tiny_set, tmp_path):
     """A two-view run can start from the second-only weights (same parameters); another variant is refused."""
-    config = TrainConfig(head="two-view", steps=1, batch_size=16, checkpoint_every=1000, lr=1e-4, warmup_steps=1,
-                         init_weights="xrefine_small_second")
+    config = TrainConfig(
+        head="two-view",
+        steps=1,
+        batch_size=16,
+        checkpoint_every=1000,
+        lr=1e-4,
+        warmup_steps=1,
+        init_weights="xrefine_small_second",
+    )
     train(config, tiny_set, tiny_set, tmp_path / "a", quiet=True)
     step0 = load_weights(tmp_path / "a" / "snapshots" / "step_000000.pt")
     second = load_weights("xrefine_small_second")
@@ -214,10 +255,33 @@ def test_cli_trains_two_view_on_a_rendered_cache(tmp_path):
     from xrefine_sfm.cli import main
 
     def args(steps: int, train_images: int = 2, *extra: str) -> list[str]:
-        return ["train", "--head", "two-view", "--run-dir", str(tmp_path / "run"), "--cache-dir",
-                str(tmp_path / "cache"), "--train-scenes", "1", "--val-scenes", "1", "--train-images",
-                str(train_images), "--val-images", "2", "--photo-pairs", "2", "--steps", str(steps),
-                "--batch-size", "64", "--checkpoint-every", "2", "--quiet", *extra]
+        return [
+            "train",
+            "--head",
+            "two-view",
+            "--run-dir",
+            str(tmp_path / "run"),
+            "--cache-dir",
+            str(tmp_path / "cache"),
+            "--train-scenes",
+            "1",
+            "--val-scenes",
+            "1",
+            "--train-images",
+            str(train_images),
+            "--val-images",
+            "2",
+            "--photo-pairs",
+            "2",
+            "--steps",
+            str(steps),
+            "--batch-size",
+            "64",
+            "--checkpoint-every",
+            "2",
+            "--quiet",
+            *extra,
+        ]
 
     assert main(args(4)) == 0
     meta = json.loads((tmp_path / "run" / "best.json").read_text())
@@ -233,12 +297,17 @@ def test_cli_trains_two_view_on_a_rendered_cache(tmp_path):
     config_path = tmp_path / "cache" / "samples" / "two-view" / "config.json"
     old = {k: v for k, v in json.loads(config_path.read_text()).items() if k != "shard_format"}
     config_path.write_text(json.dumps(old))  # as written before shards held the resampled reference patch
-    with pytest.raises(XRefineError, match=r"config.json: the cache's shards are of an older format \(1, this "
-                                           r"version writes 2\); delete .*two-view to rebuild"):
+    with pytest.raises(
+        XRefineError,
+        match=r"config.json: the cache's shards are of an older format \(1, this "
+        r"version writes 2\); delete .*two-view to rebuild",
+    ):
         from xrefine_sfm.training.cache import CacheConfig, check_config
+
         check_config(tmp_path / "cache", "two-view", CacheConfig())
 
 
+@pytest.mark.renders  # builds a training cache from a rendered scene
 def test_extra_caches_join_the_training_samples_under_their_own_settings(tmp_path):
     from xrefine_sfm.cli import main
     from xrefine_sfm.training.cache import CacheConfig, build_cache, load_split
@@ -251,14 +320,38 @@ def test_extra_caches_join_the_training_samples_under_their_own_settings(tmp_pat
     wide = CacheConfig(**small, members=MemberRule(radius=8.0, noise=3.0))
     wide_shards = build_cache(tmp_path / "wide", "second", wide)
     wide_shards["train"][-1].unlink()  # an interrupted build: completed under the recorded settings
-    counts = [len(load_split(main_shards, "train")), len(load_split(build_cache(tmp_path / "wide", "second", wide),
-                                                                      "train"))]
+    counts = [
+        len(load_split(main_shards, "train")),
+        len(load_split(build_cache(tmp_path / "wide", "second", wide), "train")),
+    ]
     wide_shards["train"][-1].unlink()
 
     def args(run: str, *extra: str) -> list[str]:
-        return ["train", "--run-dir", str(tmp_path / run), "--cache-dir", str(tmp_path / "main"), "--train-scenes",
-                "1", "--val-scenes", "1", "--train-images", "2", "--val-images", "2", "--photo-pairs", "2",
-                "--steps", "2", "--batch-size", "32", "--checkpoint-every", "2", "--quiet", *extra]
+        return [
+            "train",
+            "--run-dir",
+            str(tmp_path / run),
+            "--cache-dir",
+            str(tmp_path / "main"),
+            "--train-scenes",
+            "1",
+            "--val-scenes",
+            "1",
+            "--train-images",
+            "2",
+            "--val-images",
+            "2",
+            "--photo-pairs",
+            "2",
+            "--steps",
+            "2",
+            "--batch-size",
+            "32",
+            "--checkpoint-every",
+            "2",
+            "--quiet",
+            *extra,
+        ]
 
     assert main(args("run", "--extra-cache", str(tmp_path / "wide"))) == 0
     data = json.loads((tmp_path / "run" / "best.json").read_text())["provenance"]["data"]
@@ -303,8 +396,12 @@ def test_sampson_training_runs_on_posed_scene_samples(synthetic_scene_small, tmp
 
     gt = SceneGroundTruth.load(synthetic_scene_small)
     src, dst, _ = overlapping_pairs(gt)[0]
-    samples = build_samples(scene_view_pair(gt, src, dst, {}, {}), "two-view", np.random.default_rng(0),
-                            SampleCounts(random=200, sift=100, detected=100))
+    samples = build_samples(
+        scene_view_pair(gt, src, dst, {}, {}),
+        "two-view",
+        np.random.default_rng(0),
+        SampleCounts(random=200, sift=100, detected=100),
+    )
     config = TrainConfig(head="two-view", loss="sampson", steps=4, batch_size=64, checkpoint_every=2)
     state = train(config, samples, samples, tmp_path, quiet=True)
     losses = [row["train_loss"] for row in state.history[1:]]
@@ -315,8 +412,18 @@ def test_device_is_checked_before_any_work(tmp_path, capsys):
     from xrefine_sfm.cli import main
 
     def train_on(device: str) -> int:
-        return main(["train", "--run-dir", str(tmp_path / "run"), "--cache-dir", str(tmp_path / "cache"),
-                     "--device", device, "--quiet"])
+        return main(
+            [
+                "train",
+                "--run-dir",
+                str(tmp_path / "run"),
+                "--cache-dir",
+                str(tmp_path / "cache"),
+                "--device",
+                device,
+                "--quiet",
+            ]
+        )
 
     assert train_on("gpu") == 2
     assert "--device 'gpu': use cpu, cuda, cuda:N or auto" in capsys.readouterr().err
@@ -334,7 +441,9 @@ def test_parallel_cache_build_writes_the_shards_one_process_writes(tmp_path):
     config = CacheConfig(train_scenes=1, val_scenes=1, train_images=2, val_images=2, photo_pairs=60)
     serial = build_cache(tmp_path / "serial", "second", config)
     (tmp_path / "parallel").mkdir()
-    (tmp_path / "parallel" / "scenes").symlink_to(tmp_path / "serial" / "scenes")  # same renders, built shards anew
+    (tmp_path / "parallel" / "scenes").symlink_to(
+        tmp_path / "serial" / "scenes"
+    )  # same renders, built shards anew
     parallel = build_cache(tmp_path / "parallel", "second", config, workers=2)
     assert [p.name for p in parallel["train"]] == ["indoor_1000_640.npz", "photos_000.npz", "photos_001.npz"]
     for split in ("train", "val"):
@@ -342,7 +451,9 @@ def test_parallel_cache_build_writes_the_shards_one_process_writes(tmp_path):
             first, second = SampleSet.load(a), SampleSet.load(b)
             assert len(first) > 0
             for name in (*PER_SAMPLE, "essential"):
-                np.testing.assert_array_equal(getattr(first, name), getattr(second, name), err_msg=f"{b}: {name}")
+                np.testing.assert_array_equal(
+                    getattr(first, name), getattr(second, name), err_msg=f"{b}: {name}"
+                )
 
 
 def test_far_detections_weight_repeats_only_far_detected_members(tiny_set):

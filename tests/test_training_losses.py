@@ -14,7 +14,9 @@ def test_endpoint_loss_hand_values():
     pred = torch.tensor([[3.0, 4.0], [1.0, 1.0]])
     target = torch.tensor([[0.0, 0.0], [1.0, 1.0]])
     # distances 5 and 0: (sqrt(25 + 0.0625) - 0.25 + 0) / 2
-    assert endpoint_loss(pred, target, eps=0.25).item() == pytest.approx((math.sqrt(25.0625) - 0.25) / 2, rel=1e-6)
+    assert endpoint_loss(pred, target, eps=0.25).item() == pytest.approx(
+        (math.sqrt(25.0625) - 0.25) / 2, rel=1e-6
+    )
     assert charbonnier(torch.tensor(0.0)).item() == 0.0
     # Far from zero it grows like the distance itself (robust), near zero like d^2 / (2 eps).
     assert charbonnier(torch.tensor(100.0), eps=0.25).item() == pytest.approx(99.75, abs=1e-3)
@@ -44,7 +46,7 @@ def test_sampson_loss_threshold_and_blindness_along_the_line():
     p2 = torch.tensor([[25.0, 31.0], [25.0, 30.5], [25.0, 40.0], [27.0, 30.0]])
     # d = (dy / f)^2 / 2 and tau = 1.5 / f, so d / tau^2 = dy^2 / (2 * 1.5^2).
     expected = [1 / 4.5, 0.25 / 4.5, 1.0, 0.0]
-    per_match = [sampson_loss(p1[i:i + 1], p2[i:i + 1], E4[:1], K4[:1], K4[:1]).item() for i in range(4)]
+    per_match = [sampson_loss(p1[i : i + 1], p2[i : i + 1], E4[:1], K4[:1], K4[:1]).item() for i in range(4)]
     assert per_match == pytest.approx(expected, abs=1e-6)
     assert sampson_loss(p1, p2, E4, K4, K4).item() == pytest.approx(sum(expected) / 4, rel=1e-6)
 

@@ -27,7 +27,7 @@ def ground_truth_database(scene_dir, path, noise_px: float = 0.0, seed: int = 0)
     keypoints = {n: [grid.copy()] for n in names}
     pending = []
     for a_i, a in enumerate(names):
-        for b in names[a_i + 1:]:
+        for b in names[a_i + 1 :]:
             xy_b, valid = gt.correspondences(a, grid, b)
             src = np.flatnonzero(valid)
             start = sum(len(k) for k in keypoints[b])
@@ -46,18 +46,26 @@ def test_ground_truth_correspondences_triangulate_onto_the_scan(synthetic_scene_
     db = tmp_path / "gt.db"
     ground_truth_database(synthetic_scene_small, db)
     before = db.read_bytes()
-    summary = tri.main(synthetic_scene_small / "dslr_calibration_undistorted", db,
-                       synthetic_scene_small / "images", tmp_path / "tri", verification="known-pose")
+    summary = tri.main(
+        synthetic_scene_small / "dslr_calibration_undistorted",
+        db,
+        synthetic_scene_small / "images",
+        tmp_path / "tri",
+        verification="known-pose",
+    )
     assert summary.num_points3D > 1000 and summary.mean_reprojection_error < 0.05
-    result = evaluate(load_reconstruction(tmp_path / "tri" / "reconstruction.ply"),
-                      load_scans(synthetic_scene_small / "dslr_scan_eval" / "scan_alignment.mlp"))
+    result = evaluate(
+        load_reconstruction(tmp_path / "tri" / "reconstruction.ply"),
+        load_scans(synthetic_scene_small / "dslr_scan_eval" / "scan_alignment.mlp"),
+    )
     assert result.accuracies[0] >= 0.99  # at 1 cm
     # The input model is read, not changed; the output is a real binary model with the same poses.
     rec = pycolmap.Reconstruction(tmp_path / "tri")
     ref = pycolmap.Reconstruction(synthetic_scene_small / "dslr_calibration_undistorted")
     for image_id, image in ref.images.items():
-        np.testing.assert_allclose(rec.image(image_id).cam_from_world().matrix(),
-                                   image.cam_from_world().matrix(), atol=1e-12)
+        np.testing.assert_allclose(
+            rec.image(image_id).cam_from_world().matrix(), image.cam_from_world().matrix(), atol=1e-12
+        )
     assert ref.num_points3D() == 0
     assert db.read_bytes() == before  # the user's database is only read
 
@@ -111,20 +119,32 @@ def three_view_scene(folder, database_names=NAMES, model_names=NAMES):
     camera_line = f"1 PINHOLE {WIDTH} {HEIGHT} {FOCAL} {FOCAL} {principal[0]} {principal[1]}\n"
     (model_dir / "cameras.txt").write_text(camera_line)
     centres = [np.array([0.5 * k, 0, 0]) for k in range(len(model_names))]
-    (model_dir / "images.txt").write_text("".join(f"{k + 1} 1 0 0 0 {-c[0]} 0 0 1 {name}\n\n"
-                                                  for k, (c, name) in enumerate(zip(centres, model_names))))
+    (model_dir / "images.txt").write_text(
+        "".join(
+            f"{k + 1} 1 0 0 0 {-c[0]} 0 0 1 {name}\n\n"
+            for k, (c, name) in enumerate(zip(centres, model_names))
+        )
+    )
     (model_dir / "points3D.txt").write_text("")
     rng = np.random.default_rng(0)
     points = np.c_[rng.uniform(-1, 2, 200), rng.uniform(-1, 1, 200), rng.uniform(4, 6, 200)]
-    keypoints = {k + 1: (FOCAL * (points - c)[:, :2] / points[:, 2:] + principal).astype(np.float32)
-                 for k, c in enumerate(centres)}
+    keypoints = {
+        k + 1: (FOCAL * (points - c)[:, :2] / points[:, 2:] + principal).astype(np.float32)
+        for k, c in enumerate(centres)
+    }
     keypoints.update({k + 1: keypoints[1] for k in range(len(centres), len(database_names))})
     from xrefine_sfm.database import create_database
+
     camera = pycolmap.Camera.create_from_model_id(1, pycolmap.CameraModelId.PINHOLE, FOCAL, WIDTH, HEIGHT)
     database = folder / "database.db"
     one_to_one = np.c_[np.arange(200), np.arange(200)]
-    create_database(database, [camera], [(k + 1, n, 1) for k, n in enumerate(database_names)], keypoints,
-                    matches={(i, j): one_to_one for i in keypoints for j in keypoints if i < j})
+    create_database(
+        database,
+        [camera],
+        [(k + 1, n, 1) for k, n in enumerate(database_names)],
+        keypoints,
+        matches={(i, j): one_to_one for i in keypoints for j in keypoints if i < j},
+    )
     return model_dir, database, image_dir
 
 
@@ -133,9 +153,24 @@ def run_cli(model_dir, database, image_dir, output, *extra):
     import subprocess
     import sys
     from pathlib import Path
-    command = [sys.executable, "-m", "xrefine_sfm", "triangulate", "--reference-model", str(model_dir),
-               "--database", str(database), "--image-path", str(image_dir), "--output", str(output),
-               "--verification", "none", *extra]
+
+    command = [
+        sys.executable,
+        "-m",
+        "xrefine_sfm",
+        "triangulate",
+        "--reference-model",
+        str(model_dir),
+        "--database",
+        str(database),
+        "--image-path",
+        str(image_dir),
+        "--output",
+        str(output),
+        "--verification",
+        "none",
+        *extra,
+    ]
     return subprocess.run(command, capture_output=True, text=True, timeout=300, cwd=Path(__file__).parents[1])
 
 
@@ -160,10 +195,12 @@ def test_output_that_is_a_file_is_refused_untouched(tmp_path):
 def test_no_image_name_in_common_is_an_error_and_writes_nothing(tmp_path):
     model_dir, database, image_dir = three_view_scene(tmp_path, database_names=[f"x/{n}" for n in NAMES])
     done = run_cli(model_dir, database, image_dir, tmp_path / "out")
-    assert error_line(done) == (f"xrefine-sfm triangulate: error: {database}: none of its 3 image names is "
-                                "in the "
-                                f"reference model {model_dir} (database: 'x/a.png', 'x/b.png', ...; model: "
-                                "'a.png', 'b.png', ...)")
+    assert error_line(done) == (
+        f"xrefine-sfm triangulate: error: {database}: none of its 3 image names is "
+        "in the "
+        f"reference model {model_dir} (database: 'x/a.png', 'x/b.png', ...; model: "
+        "'a.png', 'b.png', ...)"
+    )
     assert not (tmp_path / "out").exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging folder left behind
 
@@ -172,8 +209,10 @@ def test_some_names_in_common_warns_with_the_counts(tmp_path):
     model_dir, database, image_dir = three_view_scene(tmp_path, database_names=(*NAMES, "d.png"))
     done = run_cli(model_dir, database, image_dir, tmp_path / "out")
     assert done.returncode == 0, done.stderr
-    assert (f"{database}: 3 of its 4 image names are in the reference model (model images without "
-            "keypoints: 0; database images ignored: 1)") in done.stderr
+    assert (
+        f"{database}: 3 of its 4 image names are in the reference model (model images without "
+        "keypoints: 0; database images ignored: 1)"
+    ) in done.stderr
     assert pycolmap.Reconstruction(tmp_path / "out").num_points3D() == 200
 
 

@@ -46,7 +46,9 @@ def test_wrong_shapes_and_missing_keys(tmp_path):
     with pytest.raises(XRefineError) as err:
         load_weights(path)
     message = str(err.value)
-    assert str(path) in message and "score_map_head.conv.bias" in message and "encoder.conv1a.weight" in message
+    assert (
+        str(path) in message and "score_map_head.conv.bias" in message and "encoder.conv1a.weight" in message
+    )
     assert "\n" not in message
 
 
@@ -94,6 +96,7 @@ def test_checkpoint_with_code_is_refused(tmp_path):
 
 def test_shipped_weights_load_and_stay_small():
     from xrefine_sfm.weights import shipped_weights
+
     shipped = shipped_weights()
     assert set(shipped) >= {"xrefine_small_second", "xrefine_small_twoview"}
     for name, head in (("xrefine_small_second", "second"), ("xrefine_small_twoview", "two-view")):

@@ -45,8 +45,14 @@ class DatabaseUpdate:
     database (read under the lock, before the copy).
     """
 
-    def __init__(self, database: Path, output: Path | None = None, backup: bool = True, scratch: bool = False,
-                 overwrite: bool = False):
+    def __init__(
+        self,
+        database: Path,
+        output: Path | None = None,
+        backup: bool = True,
+        scratch: bool = False,
+        overwrite: bool = False,
+    ):
         self.database = Path(database)
         self.output = Path(output) if output is not None else None
         self.backup = backup and self.output is None
@@ -54,7 +60,9 @@ class DatabaseUpdate:
         self.in_place = self.output is None and not scratch
         self.work_path: Path | None = None
         self.backup_path: Path | None = None
-        self.kept_path: Path | None = None  # where the refined copy stayed when the database could not be replaced
+        self.kept_path: Path | None = (
+            None  # where the refined copy stayed when the database could not be replaced
+        )
         self.runs: list[dict] = []
         self._lock: sqlite3.Connection | None = None
         self._wal = False
@@ -71,7 +79,7 @@ class DatabaseUpdate:
         """The file that ``commit`` replaces: ``output``, or the database itself (not a symlink to it)."""
         return self.output if self.output is not None else Path(os.path.realpath(self.database))
 
-    def __enter__(self) -> "DatabaseUpdate":
+    def __enter__(self) -> DatabaseUpdate:
         if not self.scratch:
             remove_stale_copies(self.target)
         before = _identity(self.database)
@@ -81,8 +89,10 @@ class DatabaseUpdate:
             self._wal = is_wal(self.database)
             self._identity = _identity(self.database)
             if self._identity != before:
-                raise XRefineError(f"{self.database}: was replaced while being opened (by another refinement "
-                                   "finishing?); run again")
+                raise XRefineError(
+                    f"{self.database}: was replaced while being opened (by another refinement "
+                    "finishing?); run again"
+                )
             self.work_path = _new_work_path(None if self.scratch else self.target.parent, self.target.name)
             _set_new_file_mode(self.work_path)
             if self.in_place:
@@ -142,8 +152,10 @@ class DatabaseUpdate:
     def _check_not_replaced(self) -> None:
         """Under our lock nobody changes the file, but another run finishing can rename a new one onto it."""
         if _identity(self.database) != self._identity:
-            self._keep("was replaced by another process during this run (another refinement?), so it is not "
-                       "replaced again")
+            self._keep(
+                "was replaced by another process during this run (another refinement?), so it is not "
+                "replaced again"
+            )
 
     def _lock_exclusively(self) -> bool:
         """Trade the write lock for an exclusive one (no reader either); False when a reader holds the file."""
@@ -184,16 +196,23 @@ class DatabaseUpdate:
 def check_output(output: Path, database: Path, overwrite: bool) -> None:
     """Refuse an ``--output`` that would lose data or that SQLite would delete, before any work."""
     if output.name.endswith(SIDE_SUFFIXES):
-        raise XRefineError(f"{output}: SQLite treats names ending in {', '.join(SIDE_SUFFIXES)} as a database's "
-                           "side file (and deletes or replays it); choose another name for the output")
+        raise XRefineError(
+            f"{output}: SQLite treats names ending in {', '.join(SIDE_SUFFIXES)} as a database's "
+            "side file (and deletes or replays it); choose another name for the output"
+        )
     if output.is_dir():
-        raise XRefineError(f"{output}: is a folder; --output names the refined database file "
-                           f"(e.g. {output / database.name})")
+        raise XRefineError(
+            f"{output}: is a folder; --output names the refined database file (e.g. {output / database.name})"
+        )
     if output.exists() and database.exists() and os.path.samefile(output, database):
-        raise XRefineError(f"{output}: --output is the input database; leave --output out to refine it in place "
-                           "(a backup is kept)")
+        raise XRefineError(
+            f"{output}: --output is the input database; leave --output out to refine it in place "
+            "(a backup is kept)"
+        )
     if (output.exists() or output.is_symlink()) and not overwrite:
-        raise XRefineError(f"{output}: already exists; pass --overwrite to replace it, or choose another name")
+        raise XRefineError(
+            f"{output}: already exists; pass --overwrite to replace it, or choose another name"
+        )
     if not output.parent.is_dir():
         raise XRefineError(f"{output}: the output folder {output.parent} does not exist")
     _check_writable_folder(output.parent, output)
@@ -203,15 +222,18 @@ def check_in_place(database: Path) -> None:
     """Refuse to refine a database in place that cannot be replaced: a read-only file or folder."""
     real = Path(os.path.realpath(database))
     if not os.access(real, os.W_OK):
-        raise XRefineError(f"{database}: the database file is read-only; pass --output to write a refined copy "
-                           "elsewhere (or make it writable)")
+        raise XRefineError(
+            f"{database}: the database file is read-only; pass --output to write a refined copy "
+            "elsewhere (or make it writable)"
+        )
     _check_writable_folder(real.parent, database)
 
 
 def _check_writable_folder(folder: Path, label: Path) -> None:
     if not os.access(folder, os.W_OK | os.X_OK):
-        raise XRefineError(f"{label}: cannot write in the folder {folder} (no permission); pass --output to write "
-                           "elsewhere")
+        raise XRefineError(
+            f"{label}: cannot write in the folder {folder} (no permission); pass --output to write elsewhere"
+        )
 
 
 def remove_stale_copies(target: Path) -> None:
@@ -221,8 +243,11 @@ def remove_stale_copies(target: Path) -> None:
     for path in sorted(target.parent.glob(f"{glob.escape(prefix)}.*{TMP_SUFFIX}*")):
         match = _WORK_NAME.search(path.name, len(prefix))
         if match is None:
-            logger.warning("%s: a working copy left by an older version; delete it unless a refinement of %s is "
-                           "running", path, target)
+            logger.warning(
+                "%s: a working copy left by an older version; delete it unless a refinement of %s is running",
+                path,
+                target,
+            )
         elif not _process_alive(int(match.group(1))):
             path.unlink(missing_ok=True)
             logger.warning("removed %s, left by a run that ended (process %s)", path, match.group(1))
@@ -252,9 +277,11 @@ def _new_work_path(folder: Path | None, name: str) -> Path:
     try:
         fd, path = tempfile.mkstemp(prefix=f".{name}.{os.getpid()}.", suffix=TMP_SUFFIX, dir=folder)
     except OSError as err:
-        raise XRefineError(f"{folder / name if folder else name}: cannot create a working copy in "
-                           f"{folder or 'the temp folder'} ({err.strerror}); pass --output to write "
-                           "elsewhere") from None
+        raise XRefineError(
+            f"{folder / name if folder else name}: cannot create a working copy in "
+            f"{folder or 'the temp folder'} ({err.strerror}); pass --output to write "
+            "elsewhere"
+        ) from None
     os.close(fd)
     return Path(path)
 
@@ -278,8 +305,9 @@ def _backup(source: Path) -> Path:
         return _place(staging, Path(f"{source}{BACKUP_SUFFIX}"), replace=False, number=True)
 
 
-def _place(source: Path, destination: Path, replace: bool, number: bool = False, keep_source: bool = False
-           ) -> Path:
+def _place(
+    source: Path, destination: Path, replace: bool, number: bool = False, keep_source: bool = False
+) -> Path:
     """Give ``source`` the name ``destination`` atomically; without ``replace`` never over an existing file
     (``number``: then the first free ``destination.1``, ``.2``...). ``keep_source``: add the name (a hard link)."""
     if replace:

@@ -19,11 +19,23 @@ from . import XRefineError, __version__, logger
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "demo": (".demo", "Render the default synthetic scene and compare raw vs refined triangulation"),
     "synth": (".synthetic.generate", "Render a synthetic ETH3D-format scene with exact ground truth"),
-    "refine": (".refine_cli", "Refine a COLMAP database's keypoints along its feature tracks (n-view XRefine)"),
-    "refine-hloc": (".refine_hloc", "Refine hloc features.h5 keypoints along its matches into a new features file"),
-    "triangulate": (".triangulate", "Triangulate a database's matches with the known poses of a reference model"),
-    "triangulate-hloc": (".hloc_triangulation", "Triangulate hloc features.h5/matches.h5 with known poses, as "
-                         "hloc.triangulation does (works on pycolmap 4.2)"),
+    "refine": (
+        ".refine_cli",
+        "Refine a COLMAP database's keypoints along its feature tracks (n-view XRefine)",
+    ),
+    "refine-hloc": (
+        ".refine_hloc",
+        "Refine hloc features.h5 keypoints along its matches into a new features file",
+    ),
+    "triangulate": (
+        ".triangulate",
+        "Triangulate a database's matches with the known poses of a reference model",
+    ),
+    "triangulate-hloc": (
+        ".hloc_triangulation",
+        "Triangulate hloc features.h5/matches.h5 with known poses, as "
+        "hloc.triangulation does (works on pycolmap 4.2)",
+    ),
     "eth3d": (".eth3d.cli", "Run the ETH3D triangulation benchmark (raw vs refined keypoints)"),
     "eval-eth3d": ("eval_eth3d.cli", "Score a point cloud against ETH3D laser scans (accuracy/completeness)"),
     "train": (".training.cli", "Train XRefine weights from scratch on synthetic scenes and photo warps"),
@@ -37,8 +49,14 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
         default = action.default
-        if (action.required or default is None or default is False or default == argparse.SUPPRESS
-                or "default" in text or not action.option_strings):
+        if (
+            action.required
+            or default is None
+            or default is False
+            or default == argparse.SUPPRESS
+            or "default" in text
+            or not action.option_strings
+        ):
             return text
         return f"{text} (default: %(default)s)"
 

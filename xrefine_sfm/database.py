@@ -31,9 +31,11 @@ MATCH_SOURCES = {
 LOCK_TIMEOUT_S = 2.0  # how long to wait for another process's lock before reporting it
 # Each refinement that wrote a database, recorded in it: a refined database is recognised (see refine.py).
 RUNS_TABLE = "xrefine_runs"
-RUNS_SCHEMA = ("run_id INTEGER PRIMARY KEY, time TEXT NOT NULL, version TEXT NOT NULL, options TEXT NOT NULL, "
-               "weights TEXT, weights_sha256 TEXT, images INTEGER, tracks INTEGER, keypoints_total INTEGER, "
-               "keypoints_refined INTEGER NOT NULL")
+RUNS_SCHEMA = (
+    "run_id INTEGER PRIMARY KEY, time TEXT NOT NULL, version TEXT NOT NULL, options TEXT NOT NULL, "
+    "weights TEXT, weights_sha256 TEXT, images INTEGER, tracks INTEGER, keypoints_total INTEGER, "
+    "keypoints_refined INTEGER NOT NULL"
+)
 # The table whose blobs each match source reads (rows x 2 uint32; keypoints are rows x cols float32).
 MATCH_TABLES = {"verified": "two_view_geometries", "raw": "matches"}
 # Keypoints farther outside their image than this fraction of its long edge mean a wrong camera size or
@@ -88,15 +90,17 @@ def open_checked(path: Path, writable: bool) -> sqlite3.Connection:
     missing = [t for t in REQUIRED_TABLES if t not in tables]
     if missing:
         conn.close()
-        raise XRefineError(f"{path}: not a COLMAP database (no table{'s' if len(missing) > 1 else ''} "
-                           f"{', '.join(missing)})")
+        raise XRefineError(
+            f"{path}: not a COLMAP database (no table{'s' if len(missing) > 1 else ''} {', '.join(missing)})"
+        )
     return conn
 
 
 def _connect(path: Path, mode: str) -> sqlite3.Connection:
     """A connection to ``path`` inside a started transaction (the write lock for ``mode=rw``)."""
-    conn = sqlite3.connect(f"{path.resolve().as_uri()}?mode={mode}", uri=True, timeout=LOCK_TIMEOUT_S,
-                           isolation_level=None)
+    conn = sqlite3.connect(
+        f"{path.resolve().as_uri()}?mode={mode}", uri=True, timeout=LOCK_TIMEOUT_S, isolation_level=None
+    )
     try:
         conn.execute("BEGIN IMMEDIATE" if mode == "rw" else "BEGIN")
         conn.execute("SELECT count(*) FROM sqlite_master").fetchone()  # takes the read lock now
@@ -109,8 +113,10 @@ def _connect(path: Path, mode: str) -> sqlite3.Connection:
 def _open_error(path: Path, err: sqlite3.Error) -> XRefineError:
     if isinstance(err, sqlite3.OperationalError):
         if "locked" in str(err) or "busy" in str(err):
-            return XRefineError(f"{path}: the database is locked by another process that is writing to it; "
-                                "wait for it to finish (or close COLMAP) and retry")
+            return XRefineError(
+                f"{path}: the database is locked by another process that is writing to it; "
+                "wait for it to finish (or close COLMAP) and retry"
+            )
         if "readonly" in str(err):
             return XRefineError(f"{path}: the database is read-only; pass --output to write a refined copy")
         return XRefineError(f"{path}: cannot read the database: {err}")
@@ -127,7 +133,12 @@ def is_wal(path: Path) -> bool:
 
 def read_runs(conn: sqlite3.Connection) -> list[dict]:
     """The refinements recorded in the database behind ``conn`` (oldest first); none for a fresh database."""
-    if conn.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?", (RUNS_TABLE,)).fetchone() is None:
+    if (
+        conn.execute(
+            "SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?", (RUNS_TABLE,)
+        ).fetchone()
+        is None
+    ):
         return []
     cursor = conn.execute(f"SELECT * FROM {RUNS_TABLE} ORDER BY run_id")
     names = [d[0] for d in cursor.description]
@@ -141,8 +152,9 @@ def finish_copy(path: Path, run: dict, wal: bool) -> None:
     try:
         conn.execute(f"CREATE TABLE IF NOT EXISTS {RUNS_TABLE} ({RUNS_SCHEMA})")
         columns = ", ".join(run)
-        conn.execute(f"INSERT INTO {RUNS_TABLE} ({columns}) VALUES ({', '.join('?' * len(run))})",
-                     tuple(run.values()))
+        conn.execute(
+            f"INSERT INTO {RUNS_TABLE} ({columns}) VALUES ({', '.join('?' * len(run))})", tuple(run.values())
+        )
         conn.execute(f"PRAGMA journal_mode={'WAL' if wal else 'DELETE'}")
     finally:
         conn.close()
@@ -178,22 +190,30 @@ def check_blobs(path: Path, label: Path, match_table: str) -> None:
     with a C++ check on it); read with ``sqlite3`` before pycolmap opens the copy ``path``."""
     conn = sqlite3.connect(f"{Path(path).resolve().as_uri()}?mode=ro", uri=True)
     try:
-        bad = conn.execute("SELECT k.image_id, i.name, k.rows, k.cols, length(k.data) FROM keypoints k "
-                           "LEFT JOIN images i ON i.image_id = k.image_id WHERE k.rows > 0 AND "
-                           "(k.data IS NULL OR length(k.data) != k.rows * k.cols * 4) LIMIT 1").fetchone()
+        bad = conn.execute(
+            "SELECT k.image_id, i.name, k.rows, k.cols, length(k.data) FROM keypoints k "
+            "LEFT JOIN images i ON i.image_id = k.image_id WHERE k.rows > 0 AND "
+            "(k.data IS NULL OR length(k.data) != k.rows * k.cols * 4) LIMIT 1"
+        ).fetchone()
         if bad is not None:
             image_id, name, rows, cols, size = bad
-            raise XRefineError(f"{label}: the keypoints of image {name or image_id!r} are damaged: {rows} x {cols} "
-                               f"floats need {rows * cols * 4} bytes, the stored blob has {size or 0}")
-        bad = conn.execute(f"SELECT pair_id, rows, cols, length(data) FROM {match_table} WHERE rows > 0 AND "
-                           "(data IS NULL OR length(data) != rows * cols * 4) LIMIT 1").fetchone()
+            raise XRefineError(
+                f"{label}: the keypoints of image {name or image_id!r} are damaged: {rows} x {cols} "
+                f"floats need {rows * cols * 4} bytes, the stored blob has {size or 0}"
+            )
+        bad = conn.execute(
+            f"SELECT pair_id, rows, cols, length(data) FROM {match_table} WHERE rows > 0 AND "
+            "(data IS NULL OR length(data) != rows * cols * 4) LIMIT 1"
+        ).fetchone()
     finally:
         conn.close()
     if bad is not None:
         pair_id, rows, cols, size = bad
         i, j = pycolmap.pair_id_to_image_pair(pair_id)
-        raise XRefineError(f"{label}: the {match_table} of images {i} and {j} are damaged: {rows} x {cols} "
-                           f"indices need {rows * cols * 4} bytes, the stored blob has {size or 0}")
+        raise XRefineError(
+            f"{label}: the {match_table} of images {i} and {j} are damaged: {rows} x {cols} "
+            f"indices need {rows * cols * 4} bytes, the stored blob has {size or 0}"
+        )
 
 
 def _read(path: Path, label: Path, matches: str) -> DatabaseContents:
@@ -203,23 +223,32 @@ def _read(path: Path, label: Path, matches: str) -> DatabaseContents:
         for im in sorted(db.read_all_images(), key=lambda im: im.image_id):
             camera = cameras.get(im.camera_id)
             if camera is None:
-                raise XRefineError(f"{label}: image {im.name!r} refers to camera {im.camera_id}, "
-                                   "which the database lacks")
+                raise XRefineError(
+                    f"{label}: image {im.name!r} refers to camera {im.camera_id}, which the database lacks"
+                )
             images.append(ImageInfo(im.image_id, im.name, im.camera_id, camera.width, camera.height))
         keypoints = {im.image_id: _keypoint_array(db.read_keypoints(im.image_id)) for im in images}
         if matches == "verified":
             pair_ids, geometries = db.read_two_view_geometries()
-            undefined = sum(g.config == pycolmap.TwoViewGeometryConfiguration.UNDEFINED and len(g.inlier_matches) > 0
-                            for g in geometries)
+            undefined = sum(
+                g.config == pycolmap.TwoViewGeometryConfiguration.UNDEFINED and len(g.inlier_matches) > 0
+                for g in geometries
+            )
             if undefined:
-                logger.warning("%s: %d two-view geometries have no configuration (written by an outdated "
-                               "tool); they are refined, but COLMAP 4.2 skips them when triangulating",
-                               label, undefined)
+                logger.warning(
+                    "%s: %d two-view geometries have no configuration (written by an outdated "
+                    "tool); they are refined, but COLMAP 4.2 skips them when triangulating",
+                    label,
+                    undefined,
+                )
             pair_matches = [g.inlier_matches for g in geometries]
         else:
             pair_ids, pair_matches = db.read_all_matches()
-    pairs = [(*pycolmap.pair_id_to_image_pair(pid), np.asarray(m, np.int64).reshape(-1, 2))
-             for pid, m in zip(pair_ids, pair_matches) if len(m)]
+    pairs = [
+        (*pycolmap.pair_id_to_image_pair(pid), np.asarray(m, np.int64).reshape(-1, 2))
+        for pid, m in zip(pair_ids, pair_matches)
+        if len(m)
+    ]
     return DatabaseContents(images=images, keypoints=keypoints, pairs=pairs)
 
 
@@ -239,25 +268,35 @@ def validate(contents: DatabaseContents, label: Path) -> None:
         bad = ~np.isfinite(kps[:, :2]).all(axis=1)
         if bad.any():
             k = int(np.flatnonzero(bad)[0])
-            raise XRefineError(f"{label}: keypoint {k} of image {im.name!r} is not a finite number "
-                               f"({kps[k, 0]}, {kps[k, 1]})")
+            raise XRefineError(
+                f"{label}: keypoint {k} of image {im.name!r} is not a finite number "
+                f"({kps[k, 0]}, {kps[k, 1]})"
+            )
         margin = FAR_OUTSIDE * max(im.width, im.height)
-        outside = ((kps[:, 0] < -margin) | (kps[:, 0] > im.width + margin) | (kps[:, 1] < -margin)
-                   | (kps[:, 1] > im.height + margin))
+        outside = (
+            (kps[:, 0] < -margin)
+            | (kps[:, 0] > im.width + margin)
+            | (kps[:, 1] < -margin)
+            | (kps[:, 1] > im.height + margin)
+        )
         if outside.any():
             k = int(np.flatnonzero(outside)[0])
-            raise XRefineError(f"{label}: keypoint {k} of image {im.name!r} at ({kps[k, 0]:.2f}, {kps[k, 1]:.2f}) "
-                               f"is far outside the {im.width}x{im.height} image (COLMAP keypoints run from 0 to "
-                               "the width/height; is the camera's size that of the image the keypoints come "
-                               "from?)")
+            raise XRefineError(
+                f"{label}: keypoint {k} of image {im.name!r} at ({kps[k, 0]:.2f}, {kps[k, 1]:.2f}) "
+                f"is far outside the {im.width}x{im.height} image (COLMAP keypoints run from 0 to "
+                "the width/height; is the camera's size that of the image the keypoints come "
+                "from?)"
+            )
     counts = {im.image_id: len(contents.keypoints[im.image_id]) for im in contents.images}
     for i, j, m in contents.pairs:
         for image_id, column in ((i, 0), (j, 1)):
             if image_id not in counts:
                 raise XRefineError(f"{label}: matches refer to image id {image_id}, which the database lacks")
             if len(m) and (m[:, column].max() >= counts[image_id] or m[:, column].min() < 0):
-                raise XRefineError(f"{label}: matches of images {i} and {j} refer to keypoint "
-                                   f"{int(m[:, column].max())} of image {image_id}, which has {counts[image_id]}")
+                raise XRefineError(
+                    f"{label}: matches of images {i} and {j} refer to keypoint "
+                    f"{int(m[:, column].max())} of image {image_id}, which has {counts[image_id]}"
+                )
 
 
 def write_keypoints(path: Path, keypoints: dict[int, np.ndarray]) -> None:
@@ -268,10 +307,15 @@ def write_keypoints(path: Path, keypoints: dict[int, np.ndarray]) -> None:
                 db.update_keypoints(image_id, np.ascontiguousarray(kps, np.float32))
 
 
-def create_database(path: Path, cameras: list[pycolmap.Camera], images: list[tuple[int, str, int]],
-                    keypoints: dict[int, np.ndarray], matches: dict[tuple[int, int], np.ndarray] | None = None,
-                    verified: dict[tuple[int, int], np.ndarray] | None = None,
-                    descriptors: dict[int, np.ndarray] | None = None) -> None:
+def create_database(
+    path: Path,
+    cameras: list[pycolmap.Camera],
+    images: list[tuple[int, str, int]],
+    keypoints: dict[int, np.ndarray],
+    matches: dict[tuple[int, int], np.ndarray] | None = None,
+    verified: dict[tuple[int, int], np.ndarray] | None = None,
+    descriptors: dict[int, np.ndarray] | None = None,
+) -> None:
     """A new COLMAP database from arrays: ``images`` as (image id, name, camera id); one trivial rig per
     camera and one frame per image (pycolmap 4.2 needs both before the images); ``verified`` matches are
     written as CALIBRATED two-view geometries (an UNDEFINED configuration is skipped by COLMAP);
@@ -288,19 +332,32 @@ def create_database(path: Path, cameras: list[pycolmap.Camera], images: list[tup
         for image_id, name, camera_id in images:
             frame = pycolmap.Frame()
             frame.frame_id, frame.rig_id = image_id, camera_id
-            frame.add_data_id(pycolmap.data_t(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id), image_id))
+            frame.add_data_id(
+                pycolmap.data_t(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id), image_id)
+            )
             db.write_frame(frame, use_frame_id=True)
-            db.write_image(pycolmap.Image(name=name, camera_id=camera_id, image_id=image_id, frame_id=image_id),
-                           use_image_id=True)
+            db.write_image(
+                pycolmap.Image(name=name, camera_id=camera_id, image_id=image_id, frame_id=image_id),
+                use_image_id=True,
+            )
         with pycolmap.DatabaseTransaction(db):
             for image_id, kps in keypoints.items():
                 db.write_keypoints(image_id, np.ascontiguousarray(kps, np.float32))
             for image_id, desc in (descriptors or {}).items():
-                db.write_descriptors(image_id, pycolmap.FeatureDescriptors(
-                    pycolmap.FeatureExtractorType.SIFT, np.ascontiguousarray(desc, np.uint8)))
+                db.write_descriptors(
+                    image_id,
+                    pycolmap.FeatureDescriptors(
+                        pycolmap.FeatureExtractorType.SIFT, np.ascontiguousarray(desc, np.uint8)
+                    ),
+                )
             for (i, j), m in (matches or {}).items():
                 db.write_matches(i, j, np.ascontiguousarray(m, np.uint32))
             for (i, j), m in (verified or {}).items():
-                db.write_two_view_geometry(i, j, pycolmap.TwoViewGeometry(
-                    inlier_matches=np.ascontiguousarray(m, np.uint32),
-                    config=pycolmap.TwoViewGeometryConfiguration.CALIBRATED))
+                db.write_two_view_geometry(
+                    i,
+                    j,
+                    pycolmap.TwoViewGeometry(
+                        inlier_matches=np.ascontiguousarray(m, np.uint32),
+                        config=pycolmap.TwoViewGeometryConfiguration.CALIBRATED,
+                    ),
+                )

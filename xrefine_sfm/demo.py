@@ -15,8 +15,8 @@ from . import logger
 from .eth3d.cli import main as run_benchmark
 from .eth3d.report import explanation
 from .eth3d.runner import RunConfig
-from .synthetic import generate_scene
 from .refine import DEFAULT_WEIGHTS
+from .synthetic import generate_scene
 from .weights import shipped_weights
 
 SCENE = {"preset": "indoor", "num_images": 12, "width": 1200, "seed": 0}
@@ -49,8 +49,13 @@ def ensure_scene(cache_dir: Path, quiet: bool) -> Path:
     return Path(generate_scene(scene_dir, quiet=quiet, overwrite=True, **SCENE))
 
 
-def main(cache_dir: Path | None = None, output_dir: Path = Path("outputs/demo"), weights: str | None = None,
-         overwrite: bool = False, quiet: bool = False) -> str:
+def main(
+    cache_dir: Path | None = None,
+    output_dir: Path = Path("outputs/demo"),
+    weights: str | None = None,
+    overwrite: bool = False,
+    quiet: bool = False,
+) -> str:
     """Returns the markdown table it printed."""
     cache_dir = Path(cache_dir) if cache_dir else default_cache_dir()
     scene_dir = ensure_scene(cache_dir, quiet)
@@ -68,12 +73,17 @@ def main(cache_dir: Path | None = None, output_dir: Path = Path("outputs/demo"),
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--cache-dir", type=Path, default=None,
-                        help="where the rendered demo scene is kept (default: $XDG_CACHE_HOME/xrefine-sfm "
-                             "or ~/.cache/xrefine-sfm)")
+    parser.add_argument(
+        "--cache-dir",
+        type=Path,
+        default=None,
+        help="where the rendered demo scene is kept (default: $XDG_CACHE_HOME/xrefine-sfm "
+        "or ~/.cache/xrefine-sfm)",
+    )
     parser.add_argument("--output", type=Path, default=Path("outputs/demo"), help="results folder")
-    parser.add_argument("--weights", default=None,
-                        help="XRefine weights (default: the shipped second-only model)")
+    parser.add_argument(
+        "--weights", default=None, help="XRefine weights (default: the shipped second-only model)"
+    )
     parser.add_argument("--overwrite", action="store_true", help="recompute every step (the scene is kept)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 

@@ -37,8 +37,10 @@ def find_pair(matches: h5py.File, name0: str, name1: str) -> tuple[str, bool] | 
     """(group name, stored reversed) of a pair as hloc looks it up: current name in both orders, then the
     legacy name in both orders; None when the file has none of them."""
     for separator in ("/", "_"):
-        for key, reverse in ((names_to_pair(name0, name1, separator), False),
-                             (names_to_pair(name1, name0, separator), True)):
+        for key, reverse in (
+            (names_to_pair(name0, name1, separator), False),
+            (names_to_pair(name1, name0, separator), True),
+        ):
             if key in matches and isinstance(matches[key], h5py.Group):
                 return key, reverse
     return None
@@ -88,11 +90,15 @@ def read_keypoints(features: h5py.File, name: str) -> np.ndarray:
     """[N, 2] keypoints of ``name`` in hloc's convention, in the file's dtype."""
     group = features.get(name)
     if not isinstance(group, h5py.Group) or not isinstance(group.get("keypoints"), h5py.Dataset):
-        raise XRefineError(f"{features.filename}: no keypoints for image {name!r} (missing group {name}/keypoints)")
+        raise XRefineError(
+            f"{features.filename}: no keypoints for image {name!r} (missing group {name}/keypoints)"
+        )
     keypoints = group["keypoints"][()]
     if keypoints.ndim != 2 or keypoints.shape[1] != 2 or keypoints.dtype.kind != "f":
-        raise XRefineError(f"{features.filename}: {name}/keypoints is {keypoints.dtype} of shape "
-                           f"{keypoints.shape}, expected N x 2 floats")
+        raise XRefineError(
+            f"{features.filename}: {name}/keypoints is {keypoints.dtype} of shape "
+            f"{keypoints.shape}, expected N x 2 floats"
+        )
     return keypoints
 
 
@@ -114,14 +120,17 @@ def image_size(features: h5py.File, name: str, image_dir: Path) -> tuple[int, in
     return image.shape[1], image.shape[0]
 
 
-def read_matches(matches: h5py.File, name0: str, name1: str, num0: int, num1: int,
-                 min_match_score: float | None = None) -> np.ndarray:
+def read_matches(
+    matches: h5py.File, name0: str, name1: str, num0: int, num1: int, min_match_score: float | None = None
+) -> np.ndarray:
     """[M, 2] int64 matches (index in image 0, index in image 1) of a pair, optionally score-filtered."""
     found = find_pair(matches, name0, name1)
     if found is None:
-        raise XRefineError(f"{matches.filename}: no group for the pair {name0} {name1} (looked for "
-                           f"{names_to_pair(name0, name1)!r}, the reversed and the legacy '_' names); "
-                           "were the matches made with another pairs file?")
+        raise XRefineError(
+            f"{matches.filename}: no group for the pair {name0} {name1} (looked for "
+            f"{names_to_pair(name0, name1)!r}, the reversed and the legacy '_' names); "
+            "were the matches made with another pairs file?"
+        )
     key, reverse = found
     group = matches[key]
     if not isinstance(group.get("matches0"), h5py.Dataset):
@@ -129,8 +138,10 @@ def read_matches(matches: h5py.File, name0: str, name1: str, num0: int, num1: in
     matches0 = group["matches0"][()].astype(np.int64).ravel()
     first, second = (num1, num0) if reverse else (num0, num1)
     if len(matches0) != first or matches0.max(initial=-1) >= second:
-        raise XRefineError(f"{matches.filename}: {key}/matches0 has {len(matches0)} entries up to "
-                           f"{matches0.max(initial=-1)}, but the images have {first} and {second} keypoints")
+        raise XRefineError(
+            f"{matches.filename}: {key}/matches0 has {len(matches0)} entries up to "
+            f"{matches0.max(initial=-1)}, but the images have {first} and {second} keypoints"
+        )
     index = np.flatnonzero(matches0 > -1)
     if min_match_score is not None and isinstance(group.get("matching_scores0"), h5py.Dataset):
         scores = group["matching_scores0"][()].ravel()
@@ -144,8 +155,10 @@ def check_pairs(path: Path, pairs: list[tuple[str, str]], names: list[str]) -> N
     known = set(names)
     outside = [p for p in pairs if p[0] not in known or p[1] not in known]
     if outside:
-        raise XRefineError(f"{path}: the pair {outside[0][0]} {outside[0][1]} names an image that is not in "
-                           "the reconstruction")
+        raise XRefineError(
+            f"{path}: the pair {outside[0][0]} {outside[0][1]} names an image that is not in "
+            "the reconstruction"
+        )
 
 
 @dataclass
@@ -156,8 +169,13 @@ class HlocData:
     pairs: list[tuple[str, str, np.ndarray]]  # (name0, name1, matches [M, 2])
 
 
-def read_hloc(features: Path, matches: Path, pairs: Path, names: list[str] | None = None,
-              min_match_score: float | None = None) -> HlocData:
+def read_hloc(
+    features: Path,
+    matches: Path,
+    pairs: Path,
+    names: list[str] | None = None,
+    min_match_score: float | None = None,
+) -> HlocData:
     """Keypoints of ``names`` (default: the images of the pairs file) and the matches of every pair."""
     pair_list = read_pairs(pairs)
     if names is None:
@@ -166,8 +184,10 @@ def read_hloc(features: Path, matches: Path, pairs: Path, names: list[str] | Non
     with open_h5(features, "features") as feats:
         keypoints = {name: read_keypoints(feats, name) for name in names}
     with open_h5(matches, "matches") as hmatches:
-        found = [(a, b, read_matches(hmatches, a, b, len(keypoints[a]), len(keypoints[b]), min_match_score))
-                 for a, b in pair_list]
+        found = [
+            (a, b, read_matches(hmatches, a, b, len(keypoints[a]), len(keypoints[b]), min_match_score))
+            for a, b in pair_list
+        ]
     return HlocData(keypoints, found)
 
 

@@ -48,19 +48,33 @@ def check_sfm_dir(sfm_dir: Path, inputs: list[Path], refine: bool, overwrite: bo
     outputs = [sfm_dir / name for name in (DATABASE, *MODEL_FILES, *((REFINED_FEATURES,) if refine else ()))]
     for path in inputs:
         if path.exists() and any(out.exists() and out.samefile(path) for out in outputs):
-            raise XRefineError(f"{path}: is an input and an output of --sfm-dir; the inputs are never "
-                               "modified")
+            raise XRefineError(
+                f"{path}: is an input and an output of --sfm-dir; the inputs are never modified"
+            )
     existing = [out.name for out in outputs if out.exists()]
     if existing and not overwrite:
-        raise XRefineError(f"{sfm_dir}: holds a previous model ({', '.join(existing)}); pass --overwrite to "
-                           "replace it, or choose another --sfm-dir")
+        raise XRefineError(
+            f"{sfm_dir}: holds a previous model ({', '.join(existing)}); pass --overwrite to "
+            "replace it, or choose another --sfm-dir"
+        )
 
 
-def main(sfm_dir: Path, reference_model: Path, image_dir: Path, pairs: Path, features: Path, matches: Path,
-         skip_geometric_verification: bool = False, estimate_two_view_geometries: bool = False,
-         min_match_score: float | None = None, verbose: bool = False, refine: bool = False,
-         weights: str | Path | None = None, overwrite: bool = False, **refine_options
-         ) -> pycolmap.Reconstruction:
+def main(
+    sfm_dir: Path,
+    reference_model: Path,
+    image_dir: Path,
+    pairs: Path,
+    features: Path,
+    matches: Path,
+    skip_geometric_verification: bool = False,
+    estimate_two_view_geometries: bool = False,
+    min_match_score: float | None = None,
+    verbose: bool = False,
+    refine: bool = False,
+    weights: str | Path | None = None,
+    overwrite: bool = False,
+    **refine_options,
+) -> pycolmap.Reconstruction:
     """Triangulate ``features``/``matches`` with the poses of ``reference_model`` into ``sfm_dir``.
 
     Writes ``sfm_dir/database.db``, the model (.bin) and, with ``refine``, ``refined_features.h5``;
@@ -88,23 +102,49 @@ def main(sfm_dir: Path, reference_model: Path, image_dir: Path, pairs: Path, fea
         if refine:
             logger.info("1/%d: refining the keypoints of %s along the matches of %s", steps, features, pairs)
             refined = staging / REFINED_FEATURES
-            refine_hloc_features(features, matches, pairs, image_dir, refined, min_match_score,
-                                 weights=weights, quiet=not verbose, **refine_options)
+            refine_hloc_features(
+                features,
+                matches,
+                pairs,
+                image_dir,
+                refined,
+                min_match_score,
+                weights=weights,
+                quiet=not verbose,
+                **refine_options,
+            )
             features = refined
         database = staging / DATABASE
         tri.create_database_from_model(model, database)
         data = read_hloc(features, matches, pairs, sorted(id_by_name), min_match_score)
         num_pairs = import_into_database(database, id_by_name, data)
-        logger.info("%d/%d: imported the keypoints of %d images and the matches of %d pairs; verifying "
-                    "them (%s)", steps - 1, steps, len(data.keypoints), num_pairs, verification_name(
-                        skip_geometric_verification, estimate_two_view_geometries))
-        verify(database, model, staging, features, sorted(id_by_name), skip_geometric_verification,
-               estimate_two_view_geometries)
+        logger.info(
+            "%d/%d: imported the keypoints of %d images and the matches of %d pairs; verifying them (%s)",
+            steps - 1,
+            steps,
+            len(data.keypoints),
+            num_pairs,
+            verification_name(skip_geometric_verification, estimate_two_view_geometries),
+        )
+        verify(
+            database,
+            model,
+            staging,
+            features,
+            sorted(id_by_name),
+            skip_geometric_verification,
+            estimate_two_view_geometries,
+        )
         num_verified = tri.count_verified_pairs(database)
         if num_verified == 0:
             logger.warning("no image pair passed verification: the reconstruction will have no points")
-        logger.info("%d/%d: triangulating %d verified pairs with the poses of %d images", steps, steps,
-                    num_verified, model.num_reg_images())
+        logger.info(
+            "%d/%d: triangulating %d verified pairs with the poses of %d images",
+            steps,
+            steps,
+            num_verified,
+            model.num_reg_images(),
+        )
         reconstruction = tri.triangulate_model(model, database, image_dir, staging)
         for name in (DATABASE, *MODEL_FILES, *((REFINED_FEATURES,) if refine else ())):
             if (staging / name).exists():
@@ -116,8 +156,15 @@ def verification_name(skip: bool, ransac: bool) -> str:
     return "none" if skip else "RANSAC" if ransac else "known poses"
 
 
-def verify(database: Path, model: pycolmap.Reconstruction, work_dir: Path, features: Path, names: list[str],
-           skip: bool, ransac: bool) -> None:
+def verify(
+    database: Path,
+    model: pycolmap.Reconstruction,
+    work_dir: Path,
+    features: Path,
+    names: list[str],
+    skip: bool,
+    ransac: bool,
+) -> None:
     """hloc's three verifications: none, RANSAC (``estimate_two_view_geometries``) or the known poses."""
     if skip:
         tri.verify_none(database)
@@ -128,43 +175,91 @@ def verify(database: Path, model: pycolmap.Reconstruction, work_dir: Path, featu
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--sfm-dir", type=Path, required=True,
-                        help="output folder: database.db, the model (.bin) and, with --refine, "
-                             "refined_features.h5; created if missing")
-    parser.add_argument("--reference-model", type=Path, required=True,
-                        help="COLMAP model (text or binary) with the known poses and intrinsics; its 3D "
-                             "points are ignored")
-    parser.add_argument("--image-dir", type=Path, required=True,
-                        help="image folder, names as in the model (for --refine and the points' colours)")
-    parser.add_argument("--pairs", type=Path, required=True,
-                        help="pairs file ('name0 name1' per line): the pairs whose matches are imported")
+    parser.add_argument(
+        "--sfm-dir",
+        type=Path,
+        required=True,
+        help="output folder: database.db, the model (.bin) and, with --refine, "
+        "refined_features.h5; created if missing",
+    )
+    parser.add_argument(
+        "--reference-model",
+        type=Path,
+        required=True,
+        help="COLMAP model (text or binary) with the known poses and intrinsics; its 3D points are ignored",
+    )
+    parser.add_argument(
+        "--image-dir",
+        type=Path,
+        required=True,
+        help="image folder, names as in the model (for --refine and the points' colours)",
+    )
+    parser.add_argument(
+        "--pairs",
+        type=Path,
+        required=True,
+        help="pairs file ('name0 name1' per line): the pairs whose matches are imported",
+    )
     parser.add_argument("--features", type=Path, required=True, help="hloc features.h5 (only read)")
     parser.add_argument("--matches", type=Path, required=True, help="hloc matches.h5 (only read)")
-    parser.add_argument("--skip-geometric-verification", action="store_true",
-                        help="triangulate the raw matches (no verification)")
-    parser.add_argument("--estimate-two-view-geometries", action="store_true",
-                        help="verify with RANSAC (essential matrix, 4 px) instead of the known poses "
-                             "(epipolar distance up to 4 px times the keypoints' uncertainty attribute)")
-    parser.add_argument("--min-match-score", type=float,
-                        help="ignore matches whose matching_scores0 is below this; unset: use all")
-    parser.add_argument("--refine", action="store_true",
-                        help="refine the keypoints with XRefine first (as refine-hloc; for its other "
-                             "options, run refine-hloc and pass its output as --features)")
-    parser.add_argument("--weights",
-                        help="weights for --refine: shipped name (default: xrefine_small_second), an "
-                             "official *_adjust_only_second_keypoint.pth checkpoint or our .pt format")
-    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"),
-                        help="where --refine's network runs (auto: cuda when available)")
-    parser.add_argument("--overwrite", action="store_true",
-                        help="replace a previous model in --sfm-dir (without it, one is refused)")
+    parser.add_argument(
+        "--skip-geometric-verification",
+        action="store_true",
+        help="triangulate the raw matches (no verification)",
+    )
+    parser.add_argument(
+        "--estimate-two-view-geometries",
+        action="store_true",
+        help="verify with RANSAC (essential matrix, 4 px) instead of the known poses "
+        "(epipolar distance up to 4 px times the keypoints' uncertainty attribute)",
+    )
+    parser.add_argument(
+        "--min-match-score",
+        type=float,
+        help="ignore matches whose matching_scores0 is below this; unset: use all",
+    )
+    parser.add_argument(
+        "--refine",
+        action="store_true",
+        help="refine the keypoints with XRefine first (as refine-hloc; for its other "
+        "options, run refine-hloc and pass its output as --features)",
+    )
+    parser.add_argument(
+        "--weights",
+        help="weights for --refine: shipped name (default: xrefine_small_second), an "
+        "official *_adjust_only_second_keypoint.pth checkpoint or our .pt format",
+    )
+    parser.add_argument(
+        "--device",
+        default="cpu",
+        choices=("cpu", "cuda", "auto"),
+        help="where --refine's network runs (auto: cuda when available)",
+    )
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace a previous model in --sfm-dir (without it, one is refused)",
+    )
     parser.add_argument("--quiet", action="store_true", help="only warnings and the final summary")
 
 
 def run(args: argparse.Namespace) -> int:
-    reconstruction = main(args.sfm_dir, args.reference_model, args.image_dir, args.pairs, args.features,
-                          args.matches, args.skip_geometric_verification, args.estimate_two_view_geometries,
-                          args.min_match_score, verbose=not args.quiet, refine=args.refine,
-                          weights=args.weights, overwrite=args.overwrite, device=args.device)
+    reconstruction = main(
+        args.sfm_dir,
+        args.reference_model,
+        args.image_dir,
+        args.pairs,
+        args.features,
+        args.matches,
+        args.skip_geometric_verification,
+        args.estimate_two_view_geometries,
+        args.min_match_score,
+        verbose=not args.quiet,
+        refine=args.refine,
+        weights=args.weights,
+        overwrite=args.overwrite,
+        device=args.device,
+    )
     summary = tri.TriangulationSummary.of(reconstruction, tri.count_verified_pairs(args.sfm_dir / DATABASE))
     print(json.dumps(asdict(summary), indent=2))
     print(f"written to {args.sfm_dir}")

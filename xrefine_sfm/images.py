@@ -37,8 +37,9 @@ def load_image(path: Path, size: tuple[int, int], work_size: tuple[int, int]) ->
         raise XRefineError(f"{path}: cannot decode the image (truncated, corrupt or not an image)")
     height, width = image.shape[:2]
     if (width, height) != tuple(size):
-        raise XRefineError(f"{path}: the image is {width}x{height} but its camera in the database says "
-                           f"{size[0]}x{size[1]}")
+        raise XRefineError(
+            f"{path}: the image is {width}x{height} but its camera in the database says {size[0]}x{size[1]}"
+        )
     image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
     if tuple(work_size) != (width, height):
         image = cv2.resize(image, tuple(work_size), interpolation=cv2.INTER_AREA)

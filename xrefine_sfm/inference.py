@@ -35,7 +35,7 @@ def cpu_has_native_bf16() -> bool:
 
 
 def resolve_device(name: str) -> torch.device:
-    """"cpu", "cuda[:N]" or "auto" (cuda when torch sees one) as a torch device, refusing a missing GPU."""
+    """ "cpu", "cuda[:N]" or "auto" (cuda when torch sees one) as a torch device, refusing a missing GPU."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
@@ -62,7 +62,6 @@ class InferenceOptions:
     def resolve_device(self) -> torch.device:
         return resolve_device(self.device)
 
-
     def resolved_precision(self, device: torch.device) -> str:
         """``precision`` with ``auto`` decided for this device: "fp32", "bf16" or "fp16"."""
         if self.precision not in PRECISIONS:
@@ -82,7 +81,7 @@ class InferenceOptions:
             return self.batch_size
         if device.type == "cuda":
             return DEFAULT_BATCH_SIZE_CUDA
-        return max(1, CPU_TOKENS_PER_BATCH // model.config.score_size ** 2)
+        return max(1, CPU_TOKENS_PER_BATCH // model.config.score_size**2)
 
 
 def prepare(model: XRefineNet, options: InferenceOptions) -> tuple[XRefineNet, torch.device, torch.dtype]:
@@ -94,9 +93,13 @@ def prepare(model: XRefineNet, options: InferenceOptions) -> tuple[XRefineNet, t
 
 
 @torch.inference_mode()
-def refine_tracks(model: XRefineNet, reference_patches: np.ndarray, member_patches: np.ndarray,
-                  member_track: np.ndarray, options: InferenceOptions | None = None
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def refine_tracks(
+    model: XRefineNet,
+    reference_patches: np.ndarray,
+    member_patches: np.ndarray,
+    member_track: np.ndarray,
+    options: InferenceOptions | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Deltas [M, 2] (float32, pixels from each member's pixel centre) and confidences [M] in [0, 1].
 
     ``reference_patches`` [T, C, 11, 11], ``member_patches`` [M, C, 11, 11] (uint8 or float in [0, 1]),
@@ -117,7 +120,9 @@ def refine_tracks(model: XRefineNet, reference_patches: np.ndarray, member_patch
         out = model.refine_members(
             patches_to_tensor(reference_patches[tracks], dtype).to(device),
             patches_to_tensor(member_patches[start:stop], dtype).to(device),
-            torch.from_numpy(local.reshape(-1)).to(device), compute_dtype)
+            torch.from_numpy(local.reshape(-1)).to(device),
+            compute_dtype,
+        )
         deltas[start:stop] = out.delta.float().cpu().numpy()
         confidence[start:stop] = out.confidence.float().cpu().numpy()
     return deltas, confidence
@@ -132,9 +137,14 @@ def image_to_tensor(image: np.ndarray, normalized: bool = True) -> torch.Tensor:
 
 
 @torch.inference_mode()
-def refine_pair(model: XRefineNet, image1: torch.Tensor, image2: torch.Tensor,
-                keypoints1: np.ndarray, keypoints2: np.ndarray, options: InferenceOptions | None = None
-                ) -> tuple[np.ndarray, np.ndarray]:
+def refine_pair(
+    model: XRefineNet,
+    image1: torch.Tensor,
+    image2: torch.Tensor,
+    keypoints1: np.ndarray,
+    keypoints2: np.ndarray,
+    options: InferenceOptions | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """The official two-view computation: refined (keypoints1, keypoints2), same dtype as the input.
 
     Images are ``[C, H, W]`` tensors in the range the model expects. Each keypoint is snapped to its pixel
@@ -148,14 +158,17 @@ def refine_pair(model: XRefineNet, image1: torch.Tensor, image2: torch.Tensor,
     batch_size = options.resolved_batch_size(device, model)
     d1, d2 = [], []
     for start in range(0, len(kp1), batch_size):
-        a, b = model(p1[start:start + batch_size].to(device), p2[start:start + batch_size].to(device))
+        a, b = model(p1[start : start + batch_size].to(device), p2[start : start + batch_size].to(device))
         d1.append(a.cpu().double().numpy())
         d2.append(b.cpu().double().numpy())
     delta1 = np.concatenate(d1) if d1 else np.zeros((0, 2))
     delta2 = np.concatenate(d2) if d2 else np.zeros((0, 2))
     out_dtype = kp1.dtype if np.issubdtype(kp1.dtype, np.floating) else np.float64
     # Add in the keypoints' precision, as the published model does.
-    r2 = (patch_base(kp2).astype(out_dtype) + delta2.astype(out_dtype))
-    r1 = kp1.astype(out_dtype, copy=True) if model.head == "second" else (
-        patch_base(kp1).astype(out_dtype) + delta1.astype(out_dtype))
+    r2 = patch_base(kp2).astype(out_dtype) + delta2.astype(out_dtype)
+    r1 = (
+        kp1.astype(out_dtype, copy=True)
+        if model.head == "second"
+        else (patch_base(kp1).astype(out_dtype) + delta1.astype(out_dtype))
+    )
     return r1, r2

@@ -17,15 +17,24 @@ RATIO_THRESHOLD = 0.8
 
 
 @torch.inference_mode()
-def match_mutual_nn(desc0: np.ndarray, desc1: np.ndarray, ratio: float | None = RATIO_THRESHOLD,
-                    min_similarity: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+def match_mutual_nn(
+    desc0: np.ndarray,
+    desc1: np.ndarray,
+    ratio: float | None = RATIO_THRESHOLD,
+    min_similarity: float | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Matches [M, 2] (uint32 indices into desc0, desc1) and their similarity scores [M]."""
     if len(desc0) == 0 or len(desc1) == 0:
         return np.zeros((0, 2), np.uint32), np.zeros(0, np.float32)
-    for desc in (desc0, desc1):  # raw SIFT rows (norm ~512) would make every squared distance 0 and pass any ratio
+    for desc in (
+        desc0,
+        desc1,
+    ):  # raw SIFT rows (norm ~512) would make every squared distance 0 and pass any ratio
         norms = np.linalg.norm(desc, axis=1)
         if not np.allclose(norms, 1.0, atol=1e-3):
-            raise ValueError(f"descriptors must be L2-normalised (row norms {norms.min():.3g}-{norms.max():.3g})")
+            raise ValueError(
+                f"descriptors must be L2-normalised (row norms {norms.min():.3g}-{norms.max():.3g})"
+            )
     d0, d1 = torch.from_numpy(desc0).float(), torch.from_numpy(desc1).float()
     sim = d0 @ d1.T
     k = 2 if (ratio is not None and len(desc1) > 1) else 1
@@ -34,7 +43,7 @@ def match_mutual_nn(desc0: np.ndarray, desc1: np.ndarray, ratio: float | None = 
     keep = torch.ones(len(desc0), dtype=torch.bool)
     if k == 2:
         dist = (2 - 2 * top_sim).clamp_min(0)
-        keep &= dist[:, 0] <= ratio ** 2 * dist[:, 1]
+        keep &= dist[:, 0] <= ratio**2 * dist[:, 1]
     if min_similarity is not None:
         keep &= top_sim[:, 0] >= min_similarity
     nn10 = sim.argmax(dim=0)
@@ -47,4 +56,3 @@ def match_mutual_nn(desc0: np.ndarray, desc1: np.ndarray, ratio: float | None = 
 def exhaustive_pairs(names: list[str]) -> list[tuple[str, str]]:
     """Every unordered pair of the sorted image list, as the ETH3D triangulation protocol uses."""
     return list(itertools.combinations(names, 2))
-

@@ -126,7 +126,7 @@ class CrossAttentionBlock(nn.Module):
         w, b = self.multihead_attn.in_proj_weight, self.multihead_attn.in_proj_bias
         d = FEATURE_DIM
         q = self.learned_positional_encoding_query[0] @ w[:d].T
-        k = self.learned_positional_encoding_kv[0] @ w[d:2 * d].T
+        k = self.learned_positional_encoding_kv[0] @ w[d : 2 * d].T
         return torch.cat([q, k, torch.zeros_like(q)], dim=-1) + b
 
     def project(self, x: torch.Tensor, parts: str = "qkv") -> torch.Tensor:
@@ -139,7 +139,7 @@ class CrossAttentionBlock(nn.Module):
 
     def attend(self, x: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """Attention output for raw queries ``x`` [N, T, 64] with projected q [N,h,T,16] and k/v [N,h,T,16]."""
-        scores = torch.matmul(q, k.transpose(-1, -2)) * HEAD_DIM ** -0.5
+        scores = torch.matmul(q, k.transpose(-1, -2)) * HEAD_DIM**-0.5
         mixed = torch.matmul(softmax_last(scores), v)  # [N, h, T, 16]
         mixed = mixed.transpose(1, 2).reshape(x.shape)
         return self.multihead_attn.out_proj(mixed) + x
@@ -202,15 +202,18 @@ class XRefineNet(nn.Module):
         # False: patches are 0..255 and are divided by 255 inside the network (the official option of that name).
         self.inputs_normalized = inputs_normalized
         self.metadata: dict = {}  # filled by the weight loaders: source file, provenance
-        num_tokens = self.config.score_size ** 2
+        num_tokens = self.config.score_size**2
         # channels_last weights make oneDNN's convolutions on 11x11 inputs ~25% faster on CPU; same numbers.
         self.encoder = Encoder(self.config.conv1b_padding).to(memory_format=torch.channels_last)
         self.score_map_head = ScoreMapHead()
         self.cross_attn_patch_blocks = nn.ModuleList(
-            CrossAttentionBlock(num_tokens) for _ in range(self.config.num_attention_blocks))
+            CrossAttentionBlock(num_tokens) for _ in range(self.config.num_attention_blocks)
+        )
         s = self.config.score_size
         ys, xs = torch.meshgrid(torch.arange(s), torch.arange(s), indexing="ij")
-        self.register_buffer("grid_xy", torch.stack([xs.flatten(), ys.flatten()], -1).float(), persistent=False)
+        self.register_buffer(
+            "grid_xy", torch.stack([xs.flatten(), ys.flatten()], -1).float(), persistent=False
+        )
 
     # --- building blocks -------------------------------------------------------------------------------
     def encode(self, patches: torch.Tensor, compute_dtype: torch.dtype | None = None) -> torch.Tensor:
@@ -235,7 +238,9 @@ class XRefineNet(nn.Module):
     def score_tokens(self, tokens: torch.Tensor) -> RefinementOutput:
         """Score map -> soft-argmax -> delta in pixels from the patch centre."""
         s = self.config.score_size
-        feature_map = tokens.reshape(tokens.shape[0], s, s, FEATURE_DIM).permute(0, 3, 1, 2)  # channels_last view
+        feature_map = tokens.reshape(tokens.shape[0], s, s, FEATURE_DIM).permute(
+            0, 3, 1, 2
+        )  # channels_last view
         scores = self.score_map_head(feature_map).flatten(1)  # [N, S*S]
         exp = torch.exp(scores - scores.max(dim=-1, keepdim=True).values)
         weights = exp / (exp.sum(dim=-1, keepdim=True) + SOFTARGMAX_EPS)
@@ -264,8 +269,13 @@ class XRefineNet(nn.Module):
         return delta1.reshape(*lead, 2), delta2.reshape(*lead, 2)
 
     # --- n-view path -----------------------------------------------------------------------------------
-    def refine_members(self, reference_patches: torch.Tensor, member_patches: torch.Tensor,
-                       member_track: torch.Tensor, compute_dtype: torch.dtype | None = None) -> RefinementOutput:
+    def refine_members(
+        self,
+        reference_patches: torch.Tensor,
+        member_patches: torch.Tensor,
+        member_track: torch.Tensor,
+        compute_dtype: torch.dtype | None = None,
+    ) -> RefinementOutput:
         """Deltas of every track member towards its track's reference (the reference stays fixed).
 
         ``reference_patches`` [T, C, 11, 11] holds one patch per track, ``member_patches`` [M, C, 11, 11] the

@@ -36,8 +36,12 @@ class ModelObservations:
     keypoint: np.ndarray  # [N] int64 keypoint index (= the model's point2D index)
     point3D_id: np.ndarray  # [N] int64
     error: np.ndarray  # [N] float64 reprojection error in pixels
-    pixels_per_metre: np.ndarray  # [N] float64 focal length / depth of the point, full-resolution pixels (or NaN)
-    cos_incidence: np.ndarray  # [N] float64 |cos| of the angle between viewing ray and surface normal (or NaN)
+    pixels_per_metre: (
+        np.ndarray
+    )  # [N] float64 focal length / depth of the point, full-resolution pixels (or NaN)
+    cos_incidence: (
+        np.ndarray
+    )  # [N] float64 |cos| of the angle between viewing ray and surface normal (or NaN)
 
     @property
     def image_ids(self) -> set[int]:
@@ -49,10 +53,13 @@ class ModelObservations:
     def tracks(self, skipped: set[int], min_length: int) -> tuple[Tracks, ModelObservations]:
         """Tracks of the points over the images not in ``skipped``, and the observations in node order."""
         kept = self.subset(~np.isin(self.image_id, list(skipped)))
-        tracks = Tracks.from_labels(kept.image_id, kept.keypoint, kept.point3D_id,
-                                    np.zeros(len(kept.image_id), np.int64), min_length)
+        tracks = Tracks.from_labels(
+            kept.image_id, kept.keypoint, kept.point3D_id, np.zeros(len(kept.image_id), np.int64), min_length
+        )
         tracks.degree = tracks.lengths[tracks.track] - 1  # every observation corresponds to all the others
-        stride = int(kept.keypoint.max(initial=0)) + 1  # (image, keypoint) -> one integer; the pairs are unique
+        stride = (
+            int(kept.keypoint.max(initial=0)) + 1
+        )  # (image, keypoint) -> one integer; the pairs are unique
         key = kept.image_id * stride + kept.keypoint
         order = np.argsort(key)
         node = order[np.searchsorted(key[order], tracks.image_id * stride + tracks.keypoint)]
@@ -70,8 +77,9 @@ class ModelObservations:
         raise ValueError(f"{strategy!r} is not a model reference strategy")
 
 
-def read_observations(model_dir: Path, contents: DatabaseContents, view_geometry: bool = True
-                      ) -> ModelObservations:
+def read_observations(
+    model_dir: Path, contents: DatabaseContents, view_geometry: bool = True
+) -> ModelObservations:
     """The observations of ``model_dir``'s 3D points, checked against the database's keypoints.
 
     Every 2D point of every registered image must be the database keypoint with the same index (within
@@ -92,13 +100,17 @@ def read_observations(model_dir: Path, contents: DatabaseContents, view_geometry
         keypoints = contents.keypoints.get(db_id[image.name], np.zeros((0, 2), np.float32))
         xy = np.array([p.xy for p in image.points2D], np.float64).reshape(-1, 2)
         if len(xy) > len(keypoints):
-            raise XRefineError(f"{model_dir}: image {image.name} has {len(xy)} 2D points but the database "
-                               f"{len(keypoints)} keypoints: the model was not made from this database")
-        distance = np.abs(xy - keypoints[:len(xy), :2].astype(np.float64)).max(axis=1, initial=0.0)
+            raise XRefineError(
+                f"{model_dir}: image {image.name} has {len(xy)} 2D points but the database "
+                f"{len(keypoints)} keypoints: the model was not made from this database"
+            )
+        distance = np.abs(xy - keypoints[: len(xy), :2].astype(np.float64)).max(axis=1, initial=0.0)
         if (distance > MATCH_TOLERANCE_PX).any():
             first = int(np.argmax(distance > MATCH_TOLERANCE_PX))
-            raise XRefineError(f"{model_dir}: image {image.name}: 2D point {first} is {distance[first]:.3g} px from "
-                               "the database keypoint with that index: the model was not made from this database")
+            raise XRefineError(
+                f"{model_dir}: image {image.name}: 2D point {first} is {distance[first]:.3g} px from "
+                "the database keypoint with that index: the model was not made from this database"
+            )
         observed = np.array([k for k, p in enumerate(image.points2D) if p.has_point3D()], np.int64)
         point_ids = np.array([image.points2D[k].point3D_id for k in observed], np.int64)
         columns[0].append(np.full(len(observed), db_id[image.name], np.int64))
@@ -108,20 +120,38 @@ def read_observations(model_dir: Path, contents: DatabaseContents, view_geometry
     image_id, keypoint, point3D_id, error = (np.concatenate(c) if c else np.zeros(0) for c in columns)
     unique = _lowest_error_per_point_and_image(image_id.astype(np.int64), point3D_id.astype(np.int64), error)
     if len(unique) < len(image_id):
-        logger.warning("%s: %d observations repeat a 3D point in one image; the lowest-error one is kept",
-                       model_dir, len(image_id) - len(unique))
-    logger.info("%s: %d observations of %d 3D points in %d images", model_dir, len(unique),
-                len(np.unique(point3D_id)), len(np.unique(image_id)))
+        logger.warning(
+            "%s: %d observations repeat a 3D point in one image; the lowest-error one is kept",
+            model_dir,
+            len(image_id) - len(unique),
+        )
+    logger.info(
+        "%s: %d observations of %d 3D points in %d images",
+        model_dir,
+        len(unique),
+        len(np.unique(point3D_id)),
+        len(np.unique(image_id)),
+    )
     image_id, point3D_id = image_id[unique].astype(np.int64), point3D_id[unique].astype(np.int64)
     by_db_id = {db_id[im.name]: im for im in model.images.values() if im.name in db_id}
-    resolution, incidence = (_view_geometry(model, by_db_id, image_id, point3D_id) if view_geometry
-                             else (np.full(len(image_id), np.nan), np.full(len(image_id), np.nan)))
-    return ModelObservations(image_id, keypoint[unique].astype(np.int64), point3D_id,
-                             error[unique].astype(np.float64), resolution, incidence)
+    resolution, incidence = (
+        _view_geometry(model, by_db_id, image_id, point3D_id)
+        if view_geometry
+        else (np.full(len(image_id), np.nan), np.full(len(image_id), np.nan))
+    )
+    return ModelObservations(
+        image_id,
+        keypoint[unique].astype(np.int64),
+        point3D_id,
+        error[unique].astype(np.float64),
+        resolution,
+        incidence,
+    )
 
 
-def _reprojection_errors(model: pycolmap.Reconstruction, image: pycolmap.Image, xy: np.ndarray,
-                         point_ids: np.ndarray) -> np.ndarray:
+def _reprojection_errors(
+    model: pycolmap.Reconstruction, image: pycolmap.Image, xy: np.ndarray, point_ids: np.ndarray
+) -> np.ndarray:
     """[K] pixel distance between ``xy`` and the projections of the 3D points ``point_ids`` into ``image``."""
     if not len(point_ids):
         return np.zeros(0)
@@ -132,8 +162,12 @@ def _reprojection_errors(model: pycolmap.Reconstruction, image: pycolmap.Image, 
     return np.where(cam[:, 2] > 0, error, np.inf)  # behind the camera: never a good reference
 
 
-def _view_geometry(model: pycolmap.Reconstruction, images: dict[int, pycolmap.Image], image_id: np.ndarray,
-                   point3D_id: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _view_geometry(
+    model: pycolmap.Reconstruction,
+    images: dict[int, pycolmap.Image],
+    image_id: np.ndarray,
+    point3D_id: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
     """Per observation (``images`` by database id): focal length / depth (pixels per metre at the point) and
     |cos| of the angle between the viewing ray and the surface normal, estimated as the normal of the plane
     through the point's ``NORMAL_NEIGHBOURS`` nearest 3D points (unoriented, so the sign does not matter)."""
@@ -142,7 +176,9 @@ def _view_geometry(model: pycolmap.Reconstruction, images: dict[int, pycolmap.Im
     import open3d as o3d
 
     ids = np.array(sorted(model.points3D), np.int64)
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.array([model.points3D[int(i)].xyz for i in ids])))
+    cloud = o3d.geometry.PointCloud(
+        o3d.utility.Vector3dVector(np.array([model.points3D[int(i)].xyz for i in ids]))
+    )
     cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(NORMAL_NEIGHBOURS))
     row = np.searchsorted(ids, point3D_id)
     xyz, normal = np.asarray(cloud.points)[row], np.asarray(cloud.normals)[row]
@@ -156,8 +192,9 @@ def _view_geometry(model: pycolmap.Reconstruction, images: dict[int, pycolmap.Im
     return np.where(depth > 0, focal / np.maximum(depth, 1e-12), 0.0), cos
 
 
-def _lowest_error_per_point_and_image(image_id: np.ndarray, point3D_id: np.ndarray, error: np.ndarray
-                                      ) -> np.ndarray:
+def _lowest_error_per_point_and_image(
+    image_id: np.ndarray, point3D_id: np.ndarray, error: np.ndarray
+) -> np.ndarray:
     """Indices keeping one observation per (3D point, image): the one with the lowest error."""
     order = np.lexsort((error, image_id, point3D_id))
     pair = np.c_[point3D_id[order], image_id[order]]

@@ -41,7 +41,7 @@ class PatchStore:
     def close(self) -> None:
         self._file.close()
 
-    def __enter__(self) -> "PatchStore":
+    def __enter__(self) -> PatchStore:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -52,5 +52,6 @@ class PatchStore:
         begin = start * self.itemsize
         aligned = begin - begin % mmap.ALLOCATIONGRANULARITY
         mapping = mmap.mmap(self._file.fileno(), stop * self.itemsize - aligned, offset=aligned)
-        return np.frombuffer(mapping, np.uint8, count=(stop - start) * self.itemsize,
-                             offset=begin - aligned).reshape(stop - start, *self.shape)
+        return np.frombuffer(
+            mapping, np.uint8, count=(stop - start) * self.itemsize, offset=begin - aligned
+        ).reshape(stop - start, *self.shape)

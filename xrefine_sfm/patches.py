@@ -31,7 +31,9 @@ def patch_base(keypoints: np.ndarray) -> np.ndarray:
     return np.floor(np.asarray(keypoints, dtype=np.float64)) + 0.5
 
 
-def extract_patches(image: np.ndarray | torch.Tensor, keypoints: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
+def extract_patches(
+    image: np.ndarray | torch.Tensor, keypoints: np.ndarray | torch.Tensor
+) -> np.ndarray | torch.Tensor:
     """Cut ``[N, C, 11, 11]`` patches from ``image`` ([H, W], [H, W, C] numpy or [C, H, W] torch).
 
     Numpy images are channel-last (as cv2 and imageio read them, RGB order expected); torch images are

@@ -46,13 +46,13 @@ DEFAULT_WEIGHTS = "xrefine_small_second"  # shipped in xrefine_sfm/weights/ (see
 # How a track's reference and the network's offsets become keypoints (see place_members).
 REFERENCE_MODES = {
     "resample": "the reference patch is cut by bilinear sampling centred exactly on the sub-pixel reference, "
-                "so members are aligned to the reference itself; the reference stays where it is",
+    "so members are aligned to the reference itself; the reference stays where it is",
     "offset": "members are aligned to the centre of the reference's pixel, then moved by the reference's "
-              "offset from that centre; the reference stays where it is",
+    "offset from that centre; the reference stays where it is",
     "snap": "the reference is moved to the centre of its pixel, which is what the network aligns members to; "
-            "the track stays consistent, the reference moves by up to 0.5 px per axis",
+    "the track stays consistent, the reference moves by up to 0.5 px per axis",
     "official": "as the published model: members aligned to the centre of the reference's pixel, the reference "
-                "left at its sub-pixel position (inconsistent by up to 0.5 px per axis)",
+    "left at its sub-pixel position (inconsistent by up to 0.5 px per axis)",
 }
 DEFAULT_REFERENCE_MODE = "resample"
 DECODE_WORKERS = 2  # images decoded ahead of the network (OpenCV releases the GIL while decoding)
@@ -69,7 +69,9 @@ class RefineOptions:
     reference: str = "degree"  # see tracks.REFERENCE_STRATEGIES
     reference_mode: str = DEFAULT_REFERENCE_MODE  # see REFERENCE_MODES
     min_confidence: float = 0.0  # members the network is less sure about keep their position
-    max_shift: float | None = None  # members that would move farther (working-resolution px) keep their position
+    max_shift: float | None = (
+        None  # members that would move farther (working-resolution px) keep their position
+    )
     passes: int = 1  # refinement passes; each later one re-cuts member patches at the refined positions
     matches: str = "verified"  # see database.MATCH_SOURCES
     min_track_length: int = 2
@@ -86,10 +88,13 @@ class RefineOptions:
         if self.max_edge < 0 or 0 < self.max_edge < 16:
             raise XRefineError(f"--max-edge {self.max_edge}: use 0 (full resolution) or at least 16 pixels")
         if self.min_track_length < 2:
-            raise XRefineError(f"--min-track-length {self.min_track_length}: a track needs at least 2 keypoints")
+            raise XRefineError(
+                f"--min-track-length {self.min_track_length}: a track needs at least 2 keypoints"
+            )
         if self.reference_mode not in REFERENCE_MODES:
-            raise XRefineError(f"unknown reference mode {self.reference_mode!r}; choose from "
-                               f"{', '.join(REFERENCE_MODES)}")
+            raise XRefineError(
+                f"unknown reference mode {self.reference_mode!r}; choose from {', '.join(REFERENCE_MODES)}"
+            )
         if not 0.0 <= self.min_confidence <= 1.0:
             raise XRefineError(f"--min-confidence {self.min_confidence}: must be between 0 and 1")
         if not 1 <= self.passes <= 5:
@@ -97,21 +102,31 @@ class RefineOptions:
         if self.max_shift is not None and self.max_shift <= 0:
             raise XRefineError(f"--max-shift {self.max_shift}: must be positive")
         if self.reference not in REFERENCE_STRATEGIES:
-            raise XRefineError(f"unknown reference strategy {self.reference!r}; choose from "
-                               f"{', '.join(REFERENCE_STRATEGIES)}")
+            raise XRefineError(
+                f"unknown reference strategy {self.reference!r}; choose from "
+                f"{', '.join(REFERENCE_STRATEGIES)}"
+            )
         if self.reference in MODEL_STRATEGIES and self.tracks_from is None:
             raise XRefineError(f"--reference {self.reference}: needs a reconstruction (--tracks-from)")
         if self.matches not in MATCH_SOURCES:
-            raise XRefineError(f"unknown match source {self.matches!r}; choose from {', '.join(MATCH_SOURCES)}")
+            raise XRefineError(
+                f"unknown match source {self.matches!r}; choose from {', '.join(MATCH_SOURCES)}"
+            )
         if self.inference.batch_size is not None and self.inference.batch_size < 1:
             raise XRefineError(f"--batch-size {self.inference.batch_size}: must be positive")
         if self.inference.threads is not None and self.inference.threads < 1:
-            raise XRefineError(f"--threads {self.inference.threads}: must be at least 1 (leave it out for "
-                               "torch's choice)")
+            raise XRefineError(
+                f"--threads {self.inference.threads}: must be at least 1 (leave it out for torch's choice)"
+            )
 
 
-def place_members(reference_xy: np.ndarray, member_xy: np.ndarray, delta: np.ndarray, confidence: np.ndarray,
-                  options: RefineOptions) -> tuple[np.ndarray, np.ndarray]:
+def place_members(
+    reference_xy: np.ndarray,
+    member_xy: np.ndarray,
+    delta: np.ndarray,
+    confidence: np.ndarray,
+    options: RefineOptions,
+) -> tuple[np.ndarray, np.ndarray]:
     """New member positions [M, 2] (working pixels) and which members to move [M] bool.
 
     Every rule for turning the network's output into keypoints lives here. The network's offset is always
@@ -142,8 +157,9 @@ def reference_patches_resampled(pixels: np.ndarray, xy: np.ndarray) -> np.ndarra
     """
     patches = extract_patches_bilinear(pixels, xy)
     if patches.shape[1] == 3:
-        patches = (RGB_TO_GRAY[0] * patches[:, 0] + RGB_TO_GRAY[1] * patches[:, 1]
-                   + RGB_TO_GRAY[2] * patches[:, 2])[:, None]
+        patches = (
+            RGB_TO_GRAY[0] * patches[:, 0] + RGB_TO_GRAY[1] * patches[:, 1] + RGB_TO_GRAY[2] * patches[:, 2]
+        )[:, None]
     return patches.astype(np.float16)
 
 
@@ -154,20 +170,30 @@ def load_model(options: RefineOptions) -> XRefineNet:
         shipped = shipped_weights()
         if DEFAULT_WEIGHTS not in shipped:
             names = f"shipped: {', '.join(shipped)}" if shipped else "no weights ship with this version"
-            raise XRefineError("no weights given: pass --weights with the path of an official "
-                               "*_adjust_only_second_keypoint.pth checkpoint or of weights in our .pt format "
-                               f"({names})")
+            raise XRefineError(
+                "no weights given: pass --weights with the path of an official "
+                "*_adjust_only_second_keypoint.pth checkpoint or of weights in our .pt format "
+                f"({names})"
+            )
         spec = DEFAULT_WEIGHTS
     model = load_weights(spec, options.head)
     if model.head != "second":
-        logger.warning("%s has the two-view head; refining towards a fixed reference is what the second-only "
-                       "(*_adjust_only_second_keypoint) weights were trained for", spec)
+        logger.warning(
+            "%s has the two-view head; refining towards a fixed reference is what the second-only "
+            "(*_adjust_only_second_keypoint) weights were trained for",
+            spec,
+        )
     return model
 
 
-def refine_database(database: str | Path, image_path: str | Path, output: str | Path | None = None,
-                    options: RefineOptions | None = None, model: XRefineNet | None = None,
-                    **option_changes) -> RefinementReport:
+def refine_database(
+    database: str | Path,
+    image_path: str | Path,
+    output: str | Path | None = None,
+    options: RefineOptions | None = None,
+    model: XRefineNet | None = None,
+    **option_changes,
+) -> RefinementReport:
     """Refine the tracked keypoints of ``database`` (in place, or into ``output``) and report what changed.
 
     ``option_changes`` override fields of ``options`` or of its ``InferenceOptions``
@@ -183,7 +209,9 @@ def refine_database(database: str | Path, image_path: str | Path, output: str | 
     output = Path(output) if output is not None else None
     if not image_path.is_dir():
         raise XRefineError(f"{image_path}: image folder not found")
-    update = DatabaseUpdate(database, output, options.backup, options.dry_run, options.overwrite)  # checks targets
+    update = DatabaseUpdate(
+        database, output, options.backup, options.dry_run, options.overwrite
+    )  # checks targets
     if model is None and not options.dry_run:
         model = load_model(options)  # before any heavy work: a wrong path should fail at once
     try:
@@ -193,13 +221,23 @@ def refine_database(database: str | Path, image_path: str | Path, output: str | 
         raise XRefineError(str(err)) from None
     device = str(torch_device)
     report = RefinementReport(
-        database=str(database), output=str(output) if output else None, image_path=str(image_path),
+        database=str(database),
+        output=str(output) if output else None,
+        image_path=str(image_path),
         weights=None if model is None else str(model.metadata.get("source", options.weights)),
-        dry_run=options.dry_run, reference=options.reference, reference_mode=options.reference_mode,
-        min_confidence=options.min_confidence, max_shift=options.max_shift, matches=options.matches,
-        max_edge=options.max_edge, min_track_length=options.min_track_length, passes=options.passes,
-        device=device, precision=precision,
-        tracks_from=str(options.tracks_from) if options.tracks_from is not None else None)
+        dry_run=options.dry_run,
+        reference=options.reference,
+        reference_mode=options.reference_mode,
+        min_confidence=options.min_confidence,
+        max_shift=options.max_shift,
+        matches=options.matches,
+        max_edge=options.max_edge,
+        min_track_length=options.min_track_length,
+        passes=options.passes,
+        device=device,
+        precision=precision,
+        tracks_from=str(options.tracks_from) if options.tracks_from is not None else None,
+    )
     with update:
         report.previous_runs = len(update.runs)
         if not options.dry_run and not options.refine_again:
@@ -211,14 +249,21 @@ def refine_database(database: str | Path, image_path: str | Path, output: str | 
         report.num_pairs = len(contents.pairs)
         report.keypoints_total = sum(len(k) for k in contents.keypoints.values())
         with report.timed("tracks"):
-            observations = (read_observations(Path(options.tracks_from), contents,
-                                              view_geometry=options.reference in GEOMETRY_STRATEGIES)
-                            if options.tracks_from is not None else None)
+            observations = (
+                read_observations(
+                    Path(options.tracks_from),
+                    contents,
+                    view_geometry=options.reference in GEOMETRY_STRATEGIES,
+                )
+                if options.tracks_from is not None
+                else None
+            )
         skipped = _check_images(contents, image_path, options.skip_missing, observations)
         report.images_skipped = [images[i].name for i in sorted(skipped)]
         with report.timed("tracks"):
-            tracks, scales, report.keypoints_outside = _build_tracks(contents, images, skipped, options,
-                                                                     observations)
+            tracks, scales, report.keypoints_outside = _build_tracks(
+                contents, images, skipped, options, observations
+            )
         report.num_tracks = tracks.num_tracks
         report.track_length_histogram = tracks.length_histogram()
         report.keypoints_in_tracks = len(tracks)
@@ -228,8 +273,9 @@ def refine_database(database: str | Path, image_path: str | Path, output: str | 
         current = contents
         kept = np.ones(len(tracks), bool)  # by the gates in every pass, so still where the database had them
         for _ in range(options.passes):  # a later pass re-cuts the member patches at the refined positions
-            moved, new_xy, confidence, gated = _refine(tracks, current, images, image_path, scales, model, options,
-                                                       report)
+            moved, new_xy, confidence, gated = _refine(
+                tracks, current, images, image_path, scales, model, options, report
+            )
             kept &= gated
             if options.passes > 1:  # one pass writes its result directly below
                 refined, _ = _updated_keypoints(tracks, current, moved, new_xy)
@@ -260,19 +306,27 @@ def _refuse_refined(database: Path, runs: list[dict]) -> None:
     refined = [run for run in runs if run["keypoints_refined"]]
     if refined:
         last = refined[-1]
-        raise XRefineError(f"{database}: already refined by xrefine-sfm {last['version']} at {last['time']} "
-                           f"({last['keypoints_refined']} keypoints; {len(refined)} run(s) recorded in its "
-                           f"{RUNS_TABLE} table); pass --refine-again to refine the refined keypoints once more")
+        raise XRefineError(
+            f"{database}: already refined by xrefine-sfm {last['version']} at {last['time']} "
+            f"({last['keypoints_refined']} keypoints; {len(refined)} run(s) recorded in its "
+            f"{RUNS_TABLE} table); pass --refine-again to refine the refined keypoints once more"
+        )
 
 
 def _run_record(report: RefinementReport, options: RefineOptions) -> dict:
     """The row of the ``xrefine_runs`` table that records this run in the database it writes."""
     weights = Path(report.weights) if report.weights else None
-    return {"time": datetime.now(timezone.utc).isoformat(timespec="seconds"), "version": __version__,
-            "options": json.dumps(asdict(options), default=str, sort_keys=True), "weights": report.weights,
-            "weights_sha256": _sha256(weights) if weights is not None and weights.is_file() else None,
-            "images": report.num_images, "tracks": report.num_tracks, "keypoints_total": report.keypoints_total,
-            "keypoints_refined": report.keypoints_refined}
+    return {
+        "time": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "version": __version__,
+        "options": json.dumps(asdict(options), default=str, sort_keys=True),
+        "weights": report.weights,
+        "weights_sha256": _sha256(weights) if weights is not None and weights.is_file() else None,
+        "images": report.num_images,
+        "tracks": report.num_tracks,
+        "keypoints_total": report.keypoints_total,
+        "keypoints_refined": report.keypoints_refined,
+    }
 
 
 def _sha256(path: Path) -> str:
@@ -299,9 +353,13 @@ def _changed_nodes(tracks: Tracks, before: DatabaseContents, after: DatabaseCont
     return nodes[np.any(_node_xy(tracks, before, nodes) != _node_xy(tracks, after, nodes), axis=1)]
 
 
-def _build_tracks(contents: DatabaseContents, images: dict[int, ImageInfo], skipped: set[int],
-                  options: RefineOptions, observations: ModelObservations | None = None
-                  ) -> tuple[Tracks, np.ndarray, int]:
+def _build_tracks(
+    contents: DatabaseContents,
+    images: dict[int, ImageInfo],
+    skipped: set[int],
+    options: RefineOptions,
+    observations: ModelObservations | None = None,
+) -> tuple[Tracks, np.ndarray, int]:
     """Tracks over the images that are not skipped (from the database's matches, or from a model's 3D points
     when ``observations`` are given), references selected; each node's working scale; and how many matched
     keypoints were left out of the tracks because their patch cannot be cut (``_outside_keypoints``)."""
@@ -311,14 +369,22 @@ def _build_tracks(contents: DatabaseContents, images: dict[int, ImageInfo], skip
         image0, keypoint0, image1, keypoint1, weight = edges_from_pairs(pairs)
         out0, out1 = outside(image0, keypoint0), outside(image1, keypoint1)
         keep = ~(out0 | out1)
-        tracks = Tracks.from_edges(image0[keep], keypoint0[keep], image1[keep], keypoint1[keep], weight[keep],
-                                   min_length=options.min_track_length)
-        left_out = _log_outside(contents, images, np.r_[image0[out0], image1[out1]],
-                                np.r_[keypoint0[out0], keypoint1[out1]])
+        tracks = Tracks.from_edges(
+            image0[keep],
+            keypoint0[keep],
+            image1[keep],
+            keypoint1[keep],
+            weight[keep],
+            min_length=options.min_track_length,
+        )
+        left_out = _log_outside(
+            contents, images, np.r_[image0[out0], image1[out1]], np.r_[keypoint0[out0], keypoint1[out1]]
+        )
         node_observations, source = None, f"{len(pairs)} image pairs ({options.matches} matches)"
     else:
-        out = outside(observations.image_id, observations.keypoint) & ~np.isin(observations.image_id,
-                                                                                list(skipped))
+        out = outside(observations.image_id, observations.keypoint) & ~np.isin(
+            observations.image_id, list(skipped)
+        )
         left_out = _log_outside(contents, images, observations.image_id[out], observations.keypoint[out])
         tracks, node_observations = observations.subset(~out).tracks(skipped, options.min_track_length)
         source = f"the 3D points of {options.tracks_from}"
@@ -326,16 +392,25 @@ def _build_tracks(contents: DatabaseContents, images: dict[int, ImageInfo], skip
     detection_scales = _detection_scales(tracks, contents, scales)
     if options.reference == "scale" and np.isnan(detection_scales).any():
         logger.warning("some keypoints have no scale (2 columns): references are chosen by degree")
-    cost = (node_observations.reference_cost(options.reference, scales.mean(axis=1))
-            if options.reference in MODEL_STRATEGIES else None)
+    cost = (
+        node_observations.reference_cost(options.reference, scales.mean(axis=1))
+        if options.reference in MODEL_STRATEGIES
+        else None
+    )
     tracks.select_references(options.reference, detection_scales, cost)
     logger.info("%d tracks with %d keypoints from %s", tracks.num_tracks, len(tracks), source)
     if tracks.num_tracks == 0 and observations is not None:
-        logger.warning("no tracks: nothing to refine (no 3D point of %s has %d observations)", options.tracks_from,
-                       options.min_track_length)
+        logger.warning(
+            "no tracks: nothing to refine (no 3D point of %s has %d observations)",
+            options.tracks_from,
+            options.min_track_length,
+        )
     elif tracks.num_tracks == 0:
-        logger.warning("no tracks: nothing to refine (no %s matches%s)", options.matches,
-                       "; --matches raw uses the unverified ones" if options.matches == "verified" else "")
+        logger.warning(
+            "no tracks: nothing to refine (no %s matches%s)",
+            options.matches,
+            "; --matches raw uses the unverified ones" if options.matches == "verified" else "",
+        )
     return tracks, scales, left_out
 
 
@@ -358,8 +433,9 @@ def _outside_keypoints(contents: DatabaseContents, images: dict[int, ImageInfo],
     return lambda image_id, keypoint: flat[starts[np.searchsorted(ids, image_id)] + keypoint]
 
 
-def _log_outside(contents: DatabaseContents, images: dict[int, ImageInfo], image_id: np.ndarray,
-                 keypoint: np.ndarray) -> int:
+def _log_outside(
+    contents: DatabaseContents, images: dict[int, ImageInfo], image_id: np.ndarray, keypoint: np.ndarray
+) -> int:
     """Log once how many distinct matched keypoints were left unrefined as outside their image (one example
     named); returns the count."""
     nodes = np.unique(np.stack([image_id, keypoint], axis=1), axis=0) if len(image_id) else np.zeros((0, 2))
@@ -367,26 +443,45 @@ def _log_outside(contents: DatabaseContents, images: dict[int, ImageInfo], image
         first, k = (int(v) for v in nodes[0])
         x, y = contents.keypoints[first][k, :2]
         im = images[first]
-        logger.info("%d matched keypoints lie outside their image (e.g. keypoint %d of %r at (%.2f, %.2f) in "
-                    "the %dx%d image): their patch cannot be cut, they are left unrefined", len(nodes), k,
-                    im.name, x, y, im.width, im.height)
+        logger.info(
+            "%d matched keypoints lie outside their image (e.g. keypoint %d of %r at (%.2f, %.2f) in "
+            "the %dx%d image): their patch cannot be cut, they are left unrefined",
+            len(nodes),
+            k,
+            im.name,
+            x,
+            y,
+            im.width,
+            im.height,
+        )
     return len(nodes)
 
 
-def _check_images(contents: DatabaseContents, image_path: Path, skip_missing: bool,
-                  observations: ModelObservations | None = None) -> set[int]:
+def _check_images(
+    contents: DatabaseContents,
+    image_path: Path,
+    skip_missing: bool,
+    observations: ModelObservations | None = None,
+) -> set[int]:
     """Ids of the matched (or, with ``observations``, observing) images whose files are missing (an error
     unless ``skip_missing``)."""
-    matched = (sorted(observations.image_ids) if observations is not None
-               else sorted({i for i, _, _ in contents.pairs} | {j for _, j, _ in contents.pairs}))
+    matched = (
+        sorted(observations.image_ids)
+        if observations is not None
+        else sorted({i for i, _, _ in contents.pairs} | {j for _, j, _ in contents.pairs})
+    )
     names = {im.image_id: im.name for im in contents.images}
     missing = set(missing_images(image_path, [names[i] for i in matched]))
     if missing and not skip_missing:
         first = ", ".join(sorted(missing)[:3])
-        raise XRefineError(f"{image_path}: {len(missing)} of {len(matched)} matched images are missing "
-                           f"(e.g. {first}); pass --skip-missing to refine the others")
+        raise XRefineError(
+            f"{image_path}: {len(missing)} of {len(matched)} matched images are missing "
+            f"(e.g. {first}); pass --skip-missing to refine the others"
+        )
     if missing:
-        logger.warning("%s: skipping %d missing images (their keypoints stay unchanged)", image_path, len(missing))
+        logger.warning(
+            "%s: skipping %d missing images (their keypoints stay unchanged)", image_path, len(missing)
+        )
     return {i for i in matched if names[i] in missing}
 
 
@@ -399,9 +494,11 @@ def _per_node(tracks: Tracks, images: dict[int, ImageInfo], value) -> np.ndarray
 
 def _working_scales(tracks: Tracks, images: dict[int, ImageInfo], max_edge: int) -> np.ndarray:
     """[N, 2] per-node (w_work / w, h_work / h) of the node's image."""
+
     def scale(im: ImageInfo) -> tuple[float, float]:
         w, h = working_size(im.width, im.height, max_edge)
         return w / im.width, h / im.height
+
     return _per_node(tracks, images, scale)
 
 
@@ -427,9 +524,16 @@ def _nodes_by_image(tracks: Tracks) -> list[tuple[int, np.ndarray]]:
     return [(int(i), nodes) for i, nodes in zip(ids, np.split(order, starts[1:]))]
 
 
-def _refine(tracks: Tracks, contents: DatabaseContents, images: dict[int, ImageInfo], image_path: Path,
-            scales: np.ndarray, model: XRefineNet, options: RefineOptions, report: RefinementReport
-            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _refine(
+    tracks: Tracks,
+    contents: DatabaseContents,
+    images: dict[int, ImageInfo],
+    image_path: Path,
+    scales: np.ndarray,
+    model: XRefineNet,
+    options: RefineOptions,
+    report: RefinementReport,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Decode images in threads, cut patches into a store, and run the network on every track whose images
     are all decoded. Returns the moved nodes, their new positions [K, 2] (full resolution), the confidence of
     every member and which nodes [N] bool the confidence/shift gates kept in place."""
@@ -466,9 +570,12 @@ def _refine(tracks: Tracks, contents: DatabaseContents, images: dict[int, ImageI
         local_track = np.cumsum(np.r_[True, tracks.track[nodes][1:] != tracks.track[nodes][:-1]]) - 1
         refs, chunk_members = nodes[is_ref], nodes[~is_ref]
         ref_patches = resampled[tracks.track[refs]].astype(np.float32) if resample else patches[is_ref]
-        delta, conf = refine_tracks(model, ref_patches, patches[~is_ref], local_track[~is_ref], options.inference)
-        placed, accept = place_members(xy_work[reference[chunk_members]], xy_work[chunk_members], delta, conf,
-                                       options)
+        delta, conf = refine_tracks(
+            model, ref_patches, patches[~is_ref], local_track[~is_ref], options.inference
+        )
+        placed, accept = place_members(
+            xy_work[reference[chunk_members]], xy_work[chunk_members], delta, conf, options
+        )
         placed /= scales[chunk_members]
         # A keypoint pushed out of its image stays where it was: its patch was mostly padding.
         inside = (placed >= 0).all(axis=1) & (placed <= image_size[chunk_members]).all(axis=1)
@@ -529,8 +636,9 @@ def _chunk_stop(track_ends: np.ndarray, start: int, chunk: int, ready: int) -> i
     return ready if index == len(track_ends) else min(ready, int(track_ends[index]))
 
 
-def _processing_order(tracks: Tracks, by_image: list[tuple[int, np.ndarray]]
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _processing_order(
+    tracks: Tracks, by_image: list[tuple[int, np.ndarray]]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Where each node waits in the patch store, so that the network can read whole tracks sequentially.
 
     Tracks are ordered by the image after which they are complete (images decode in ``by_image`` order),
@@ -541,8 +649,9 @@ def _processing_order(tracks: Tracks, by_image: list[tuple[int, np.ndarray]]
     image_rank = np.zeros(len(tracks), np.int64)
     for rank, (_, nodes) in enumerate(by_image):
         image_rank[nodes] = rank
-    complete_after = (np.maximum.reduceat(image_rank, tracks.offsets[:-1]) if tracks.num_tracks
-                      else np.zeros(0, np.int64))
+    complete_after = (
+        np.maximum.reduceat(image_rank, tracks.offsets[:-1]) if tracks.num_tracks else np.zeros(0, np.int64)
+    )
     track_order = np.argsort(complete_after, kind="stable")
     lengths = tracks.lengths[track_order]
     first_slot = np.cumsum(lengths) - lengths
@@ -553,8 +662,9 @@ def _processing_order(tracks: Tracks, by_image: list[tuple[int, np.ndarray]]
     return order, slot, ready_after.astype(np.int64), np.cumsum(lengths)
 
 
-def _updated_keypoints(tracks: Tracks, contents: DatabaseContents, moved: np.ndarray, new_xy: np.ndarray
-                       ) -> tuple[dict[int, np.ndarray], np.ndarray]:
+def _updated_keypoints(
+    tracks: Tracks, contents: DatabaseContents, moved: np.ndarray, new_xy: np.ndarray
+) -> tuple[dict[int, np.ndarray], np.ndarray]:
     """Full keypoint arrays of the images with moved nodes (all columns, only x, y of those changed) and
     each moved node's shift in full-resolution pixels."""
     refined: dict[int, np.ndarray] = {}

@@ -25,7 +25,7 @@ import pycolmap
 
 from . import XRefineError, logger, refine_cli
 from .database import create_database, read_database
-from .hloc_io import import_into_database, image_size, open_h5, read_hloc, to_hloc
+from .hloc_io import image_size, import_into_database, open_h5, read_hloc, to_hloc
 from .refine import refine_database
 from .report import RefinementReport, check_report_path
 from .tracks import MODEL_STRATEGIES, REFERENCE_STRATEGIES
@@ -35,8 +35,14 @@ REFERENCES = {k: v for k, v in REFERENCE_STRATEGIES.items() if k not in MODEL_ST
 MIN_DTYPE = np.dtype(np.float32)  # refined keypoints are stored with at least this precision
 
 
-def build_database(features: Path, matches: Path, pairs: Path, image_dir: Path, database: Path,
-                   min_match_score: float | None = None) -> dict[str, int]:
+def build_database(
+    features: Path,
+    matches: Path,
+    pairs: Path,
+    image_dir: Path,
+    database: Path,
+    min_match_score: float | None = None,
+) -> dict[str, int]:
     """A COLMAP database of the pairs file's images (one camera each, sized as its image), their keypoints
     and matches; returns the image id of each name (1.. in name order)."""
     data = read_hloc(features, matches, pairs, min_match_score=min_match_score)
@@ -45,16 +51,23 @@ def build_database(features: Path, matches: Path, pairs: Path, image_dir: Path, 
     with open_h5(features, "features") as feats:
         for name, image_id in id_by_name.items():
             width, height = image_size(feats, name, image_dir)
-            cameras.append(pycolmap.Camera(model="SIMPLE_PINHOLE", width=width, height=height,
-                                           params=[1.2 * max(width, height), width / 2, height / 2],
-                                           camera_id=image_id))
+            cameras.append(
+                pycolmap.Camera(
+                    model="SIMPLE_PINHOLE",
+                    width=width,
+                    height=height,
+                    params=[1.2 * max(width, height), width / 2, height / 2],
+                    camera_id=image_id,
+                )
+            )
     create_database(database, cameras, [(i, name, i) for name, i in id_by_name.items()], {})
     import_into_database(database, id_by_name, data)
     return id_by_name
 
 
-def write_refined_features(features: Path, output: Path, before: dict[str, np.ndarray],
-                           after: dict[str, np.ndarray]) -> tuple[int, int]:
+def write_refined_features(
+    features: Path, output: Path, before: dict[str, np.ndarray], after: dict[str, np.ndarray]
+) -> tuple[int, int]:
     """Copy ``features`` to ``output`` (atomically) with the keypoints that moved between the COLMAP arrays
     ``before`` and ``after`` replaced; returns how many stored values changed and in how many images the
     keypoints were widened to float32."""
@@ -90,15 +103,27 @@ def replace_dataset(group: h5py.Group, key: str, values: np.ndarray) -> None:
     """``group[key]`` rewritten with ``values`` of another dtype: same attributes, chunks and compression."""
     dataset = group[key]
     attrs = dict(dataset.attrs)
-    layout = {"chunks": dataset.chunks, "compression": dataset.compression,
-              "compression_opts": dataset.compression_opts, "shuffle": dataset.shuffle}
+    layout = {
+        "chunks": dataset.chunks,
+        "compression": dataset.compression,
+        "compression_opts": dataset.compression_opts,
+        "shuffle": dataset.shuffle,
+    }
     del group[key]
     group.create_dataset(key, data=values, **layout).attrs.update(attrs)
 
 
-def refine_hloc_features(features: str | Path, matches: str | Path, pairs: str | Path, image_dir: str | Path,
-                         output: str | Path, min_match_score: float | None = None, *, overwrite: bool = False,
-                         **refine_options) -> RefinementReport:
+def refine_hloc_features(
+    features: str | Path,
+    matches: str | Path,
+    pairs: str | Path,
+    image_dir: str | Path,
+    output: str | Path,
+    min_match_score: float | None = None,
+    *,
+    overwrite: bool = False,
+    **refine_options,
+) -> RefinementReport:
     """Refine ``features`` (hloc) along the tracks of ``matches`` for the pairs of ``pairs`` into ``output``.
 
     ``refine_options`` are ``refine_database``'s (``weights=``, ``max_edge=``, ``options=``, ``model=``...);
@@ -115,19 +140,29 @@ def refine_hloc_features(features: str | Path, matches: str | Path, pairs: str |
         source, refined = Path(tmp) / "hloc.db", Path(tmp) / "refined.db"
         id_by_name = build_database(features, matches, pairs, image_dir, source, min_match_score)
         before = read_database(source, features, "raw").keypoints  # checked here, so errors name features.h5
-        report = refine_database(source, image_dir, refined, **{**refine_options, "matches": "raw", "backup": False})
+        report = refine_database(
+            source, image_dir, refined, **{**refine_options, "matches": "raw", "backup": False}
+        )
         report.database = str(features)
         report.output = str(output)
         if report.dry_run:
             return report
         after = read_database(refined, features, "raw").keypoints
     name_by_id = {i: name for name, i in id_by_name.items()}
-    changed, widened = write_refined_features(features, output, {name_by_id[i]: k for i, k in before.items()},
-                                              {name_by_id[i]: k for i, k in after.items()})
+    changed, widened = write_refined_features(
+        features,
+        output,
+        {name_by_id[i]: k for i, k in before.items()},
+        {name_by_id[i]: k for i, k in after.items()},
+    )
     report.keypoints_unchanged += report.keypoints_refined - changed
     report.keypoints_refined = changed  # as stored: what the output file actually holds differently
-    logger.info("%s: %d refined keypoints written%s", output, changed,
-                f" (as float32 in the {widened} images whose keypoints were float16)" if widened else "")
+    logger.info(
+        "%s: %d refined keypoints written%s",
+        output,
+        changed,
+        f" (as float32 in the {widened} images whose keypoints were float16)" if widened else "",
+    )
     return report
 
 
@@ -138,32 +173,60 @@ def check_features_output(output: Path, inputs: list[Path], overwrite: bool) -> 
         if output.exists() and path.exists() and output.samefile(path):
             raise XRefineError(f"{output}: is an input file; the inputs are never modified")
     if output.is_dir():
-        raise XRefineError(f"{output}: is a folder; --output names the new features file "
-                           f"(e.g. {output / 'features-refined.h5'})")
+        raise XRefineError(
+            f"{output}: is a folder; --output names the new features file "
+            f"(e.g. {output / 'features-refined.h5'})"
+        )
     if output.exists() and not overwrite:
-        raise XRefineError(f"{output}: already exists; pass --overwrite to replace it, or choose another name")
+        raise XRefineError(
+            f"{output}: already exists; pass --overwrite to replace it, or choose another name"
+        )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--features", type=Path, required=True, help="hloc features.h5 (only read)")
     parser.add_argument("--matches", type=Path, required=True, help="hloc matches.h5 (only read)")
-    parser.add_argument("--pairs", type=Path, required=True,
-                        help="pairs file ('name0 name1' per line): whose matches form the tracks")
-    parser.add_argument("--image-path", type=Path, required=True, help="folder of the images (hloc's image_dir)")
-    parser.add_argument("--output", type=Path, required=True,
-                        help="new features file: a copy of --features with the refined keypoints (float16 "
-                             "keypoints become float32, which the refinement needs)")
-    parser.add_argument("--min-match-score", type=float, default=None,
-                        help="ignore matches whose matching_scores0 is below this; unset: use all")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing --output or --report file")
+    parser.add_argument(
+        "--pairs",
+        type=Path,
+        required=True,
+        help="pairs file ('name0 name1' per line): whose matches form the tracks",
+    )
+    parser.add_argument(
+        "--image-path", type=Path, required=True, help="folder of the images (hloc's image_dir)"
+    )
+    parser.add_argument(
+        "--output",
+        type=Path,
+        required=True,
+        help="new features file: a copy of --features with the refined keypoints (float16 "
+        "keypoints become float32, which the refinement needs)",
+    )
+    parser.add_argument(
+        "--min-match-score",
+        type=float,
+        default=None,
+        help="ignore matches whose matching_scores0 is below this; unset: use all",
+    )
+    parser.add_argument(
+        "--overwrite", action="store_true", help="replace an existing --output or --report file"
+    )
     refine_cli.add_refinement_arguments(parser, REFERENCES)
 
 
 def run(args: argparse.Namespace) -> int:
     options = refine_cli.options_from_args(args)
     check_report_path(args.report, args.overwrite, [args.features, args.matches, args.output])
-    report = refine_hloc_features(args.features, args.matches, args.pairs, args.image_path, args.output,
-                                  args.min_match_score, overwrite=args.overwrite, options=options)
+    report = refine_hloc_features(
+        args.features,
+        args.matches,
+        args.pairs,
+        args.image_path,
+        args.output,
+        args.min_match_score,
+        overwrite=args.overwrite,
+        options=options,
+    )
     if args.report:
         report.to_json(args.report)
     print(report.summary())

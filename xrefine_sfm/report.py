@@ -57,7 +57,9 @@ class RefinementReport:
     shift_px_median: float | None = None
     shift_px_p95: float | None = None
     shift_px_max: float | None = None
-    confidence_histogram: dict[str, list] = field(default_factory=dict)  # of the last pass: {"edges", "counts"}
+    confidence_histogram: dict[str, list] = field(
+        default_factory=dict
+    )  # of the last pass: {"edges", "counts"}
     seconds: dict[str, float] = field(default_factory=lambda: {p: 0.0 for p in PHASES})
     backup: str | None = None  # where the database before this run was kept (in place)
     written: bool = False  # False: a dry run, or a run in place that refined nothing (nothing was written)
@@ -91,31 +93,43 @@ class RefinementReport:
         """A few lines for the terminal."""
         lengths = ", ".join(f"{k}: {v}" for k, v in sorted(self.track_length_histogram.items())[:8])
         more = " ..." if len(self.track_length_histogram) > 8 else ""
-        lines = [f"{self.num_tracks} tracks over {self.num_images - len(self.images_skipped)} images "
-                 f"({self.keypoints_in_tracks} of {self.keypoints_total} keypoints; lengths {lengths}{more})"
-                 + (f", from the 3D points of {self.tracks_from}" if self.tracks_from else "")]
+        lines = [
+            f"{self.num_tracks} tracks over {self.num_images - len(self.images_skipped)} images "
+            f"({self.keypoints_in_tracks} of {self.keypoints_total} keypoints; lengths {lengths}{more})"
+            + (f", from the 3D points of {self.tracks_from}" if self.tracks_from else "")
+        ]
         if self.images_skipped:
-            lines.append(f"skipped {len(self.images_skipped)} missing images: {', '.join(self.images_skipped[:5])}"
-                         f"{' ...' if len(self.images_skipped) > 5 else ''}")
+            lines.append(
+                f"skipped {len(self.images_skipped)} missing images: {', '.join(self.images_skipped[:5])}"
+                f"{' ...' if len(self.images_skipped) > 5 else ''}"
+            )
         if self.dry_run:
             lines.append("dry run: nothing refined or written")
         else:
             passes = f" in {self.passes} passes" if self.passes > 1 else ""
-            lines.append(f"refined {self.keypoints_refined} keypoints{passes}, {self.keypoints_unchanged} unchanged "
-                         f"(reference mode {self.reference_mode}; {self.keypoints_gated} kept by the confidence/"
-                         f"shift gates; {self.references_moved} references moved)")
+            lines.append(
+                f"refined {self.keypoints_refined} keypoints{passes}, {self.keypoints_unchanged} unchanged "
+                f"(reference mode {self.reference_mode}; {self.keypoints_gated} kept by the confidence/"
+                f"shift gates; {self.references_moved} references moved)"
+            )
             if self.keypoints_outside:
                 lines.append(f"{self.keypoints_outside} matched keypoints outside their image left unrefined")
             if self.shift_px_median is not None:
-                lines.append(f"shift median {self.shift_px_median:.3f} px, 95% {self.shift_px_p95:.3f} px, "
-                             f"max {self.shift_px_max:.3f} px")
+                lines.append(
+                    f"shift median {self.shift_px_median:.3f} px, 95% {self.shift_px_p95:.3f} px, "
+                    f"max {self.shift_px_max:.3f} px"
+                )
             if self.written:
-                lines.append(f"written to {self.output or self.database}"
-                             + (f" (the database before this run kept as {self.backup})" if self.backup else ""))
+                lines.append(
+                    f"written to {self.output or self.database}"
+                    + (f" (the database before this run kept as {self.backup})" if self.backup else "")
+                )
             else:
                 lines.append(f"nothing refined: {self.database} was not written")
         total = sum(self.seconds.values())
-        lines.append("time " + ", ".join(f"{k} {v:.1f}s" for k, v in self.seconds.items()) + f" (total {total:.1f}s)")
+        lines.append(
+            "time " + ", ".join(f"{k} {v:.1f}s" for k, v in self.seconds.items()) + f" (total {total:.1f}s)"
+        )
         return "\n".join(lines)
 
 
@@ -128,8 +142,11 @@ def check_report_path(path: Path | None, overwrite: bool, databases: list[Path])
         raise XRefineError(f"{path}: --report is a folder; name the JSON file, e.g. {path / 'report.json'}")
     if not path.parent.is_dir():
         raise XRefineError(f"{path}: the --report folder {path.parent} does not exist")
-    if any(os.path.realpath(path) == os.path.realpath(d) or (path.exists() and d.exists() and os.path.samefile(path, d))
-           for d in databases):
+    if any(
+        os.path.realpath(path) == os.path.realpath(d)
+        or (path.exists() and d.exists() and os.path.samefile(path, d))
+        for d in databases
+    ):
         raise XRefineError(f"{path}: --report names a database of this run")
     if path.exists() and not overwrite:
         raise XRefineError(f"{path}: already exists; pass --overwrite to replace it, or choose another name")

@@ -21,12 +21,12 @@ from scipy.sparse.csgraph import connected_components
 REFERENCE_STRATEGIES = {
     "degree": "the keypoint with the most correspondences inside its track (ties: lowest image id)",
     "scale": "the keypoint whose detection scale is the median of its track, so that no member is refined "
-             "against a reference at a very different scale (needs 4/6-column keypoints; else as degree)",
+    "against a reference at a very different scale (needs 4/6-column keypoints; else as degree)",
     "lowest-error": "the observation with the lowest reprojection error in the model (only with --tracks-from)",
     "frontal": "the observation that sees the surface most head-on: smallest angle between the viewing ray and "
-               "the surface normal estimated from the model's neighbouring 3D points (only with --tracks-from)",
+    "the surface normal estimated from the model's neighbouring 3D points (only with --tracks-from)",
     "highest-resolution": "the observation with the most working-resolution pixels per metre at the point: "
-                          "focal length over depth (only with --tracks-from)",
+    "focal length over depth (only with --tracks-from)",
 }
 # Strategies that rank the observations of a reconstruction's points by a per-node cost (lower is better).
 MODEL_STRATEGIES = ("lowest-error", "frontal", "highest-resolution")
@@ -65,8 +65,15 @@ class Tracks:
         return {int(v): int(c) for v, c in zip(values, counts)}
 
     @classmethod
-    def from_edges(cls, image0: np.ndarray, keypoint0: np.ndarray, image1: np.ndarray, keypoint1: np.ndarray,
-                   weight: np.ndarray, min_length: int = 2) -> "Tracks":
+    def from_edges(
+        cls,
+        image0: np.ndarray,
+        keypoint0: np.ndarray,
+        image1: np.ndarray,
+        keypoint1: np.ndarray,
+        weight: np.ndarray,
+        min_length: int = 2,
+    ) -> Tracks:
         """Tracks from correspondences ``(image0[k], keypoint0[k]) <-> (image1[k], keypoint1[k])``.
 
         Edges are taken by descending ``weight`` (for a database: the pair's number of matches), ties by
@@ -79,7 +86,8 @@ class Tracks:
         valid = image0 != image1  # a keypoint cannot correspond to one of its own image
         if not valid.all():
             image0, image1, keypoint0, keypoint1, weight = (
-                a[valid] for a in (image0, image1, keypoint0, keypoint1, weight))
+                a[valid] for a in (image0, image1, keypoint0, keypoint1, weight)
+            )
         # Node ids in (image, keypoint) order without sorting or hashing millions of keys (the slow part of
         # building tracks): a keypoint's slot among all keypoints up to each image's highest matched index,
         # then compressed to the matched ones.
@@ -104,23 +112,42 @@ class Tracks:
         node_image_index = np.searchsorted(image_offset, slots, side="right") - 1
         label = _spanning_forest(node0, node1, node_image_index)
         inside = label[node0] == label[node1]
-        degree = np.bincount(node0[inside], minlength=len(slots)) + np.bincount(node1[inside], minlength=len(slots))
+        degree = np.bincount(node0[inside], minlength=len(slots)) + np.bincount(
+            node1[inside], minlength=len(slots)
+        )
         keypoint = slots - image_offset[node_image_index]
         return cls._assemble(image_ids[node_image_index], keypoint, label, degree, min_length)
 
     @classmethod
-    def from_labels(cls, image_id: np.ndarray, keypoint: np.ndarray, label: np.ndarray, degree: np.ndarray,
-                    min_length: int = 2) -> "Tracks":
+    def from_labels(
+        cls,
+        image_id: np.ndarray,
+        keypoint: np.ndarray,
+        label: np.ndarray,
+        degree: np.ndarray,
+        min_length: int = 2,
+    ) -> Tracks:
         """Tracks from a track label per node (non-negative integers, e.g. a 3D point id); nodes must be unique
         (image, keypoint) pairs, at most one per image and label."""
         image_id, keypoint = np.asarray(image_id, np.int64), np.asarray(keypoint, np.int64)
         order = np.lexsort((keypoint, image_id))
-        return cls._assemble(image_id[order], keypoint[order], np.asarray(label, np.int64)[order],
-                             np.asarray(degree, np.int64)[order], min_length)
+        return cls._assemble(
+            image_id[order],
+            keypoint[order],
+            np.asarray(label, np.int64)[order],
+            np.asarray(degree, np.int64)[order],
+            min_length,
+        )
 
     @classmethod
-    def _assemble(cls, image_id: np.ndarray, keypoint: np.ndarray, label: np.ndarray, degree: np.ndarray,
-                  min_length: int) -> "Tracks":
+    def _assemble(
+        cls,
+        image_id: np.ndarray,
+        keypoint: np.ndarray,
+        label: np.ndarray,
+        degree: np.ndarray,
+        min_length: int,
+    ) -> Tracks:
         """Nodes sorted by (image, keypoint) with a label each -> tracks ordered by their first node."""
         num_labels = int(label.max()) + 1 if len(label) else 0
         sizes = np.bincount(label, minlength=num_labels)
@@ -134,16 +161,25 @@ class Tracks:
         track = track_of_label[label[nodes]]
         offsets = np.zeros(len(kept) + 1, np.int64)
         np.cumsum(np.bincount(track, minlength=len(kept)), out=offsets[1:])
-        return cls(image_id=image_id[nodes], keypoint=keypoint[nodes], track=track, offsets=offsets,
-                   degree=degree[nodes], is_reference=np.zeros(len(nodes), bool))
+        return cls(
+            image_id=image_id[nodes],
+            keypoint=keypoint[nodes],
+            track=track,
+            offsets=offsets,
+            degree=degree[nodes],
+            is_reference=np.zeros(len(nodes), bool),
+        )
 
-    def select_references(self, strategy: str = "degree", scale: np.ndarray | None = None,
-                          cost: np.ndarray | None = None) -> None:
+    def select_references(
+        self, strategy: str = "degree", scale: np.ndarray | None = None, cost: np.ndarray | None = None
+    ) -> None:
         """Mark one reference per track (see ``REFERENCE_STRATEGIES``); ``scale`` [N] is each node's
         detection scale in working-resolution pixels (NaN where unknown), used by ``scale``; ``cost`` [N] each
         node's cost under a model strategy (``MODEL_STRATEGIES``: lowest wins), needed by those."""
         if strategy not in REFERENCE_STRATEGIES:
-            raise ValueError(f"unknown reference strategy {strategy!r}; choose from {', '.join(REFERENCE_STRATEGIES)}")
+            raise ValueError(
+                f"unknown reference strategy {strategy!r}; choose from {', '.join(REFERENCE_STRATEGIES)}"
+            )
         if strategy in MODEL_STRATEGIES and cost is None:
             raise ValueError(f"the {strategy} reference needs a reconstruction's cost of every node")
         position = np.arange(len(self))  # (image, keypoint) order inside a track: the final tie-break
@@ -201,7 +237,9 @@ def _ordered_merge(node0: np.ndarray, node1: np.ndarray, node_image: np.ndarray)
     images: list[set | None] = [None] * len(node_image)
     node_img = node_image.tolist()
     for start in range(0, len(node0), _EDGE_CHUNK):
-        for a, b in zip(node0[start:start + _EDGE_CHUNK].tolist(), node1[start:start + _EDGE_CHUNK].tolist()):
+        for a, b in zip(
+            node0[start : start + _EDGE_CHUNK].tolist(), node1[start : start + _EDGE_CHUNK].tolist()
+        ):
             while parent[a] != a:
                 parent[a] = a = parent[parent[a]]
             while parent[b] != b:

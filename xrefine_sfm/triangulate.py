@@ -44,10 +44,16 @@ class TriangulationSummary:
     num_verified_pairs: int
 
     @classmethod
-    def of(cls, rec: pycolmap.Reconstruction, num_verified_pairs: int) -> "TriangulationSummary":
-        return cls(rec.num_reg_images(), rec.num_points3D(), rec.compute_num_observations(),
-                   rec.compute_mean_track_length(), rec.compute_mean_observations_per_reg_image(),
-                   rec.compute_mean_reprojection_error(), num_verified_pairs)
+    def of(cls, rec: pycolmap.Reconstruction, num_verified_pairs: int) -> TriangulationSummary:
+        return cls(
+            rec.num_reg_images(),
+            rec.num_points3D(),
+            rec.compute_num_observations(),
+            rec.compute_mean_track_length(),
+            rec.compute_mean_observations_per_reg_image(),
+            rec.compute_mean_reprojection_error(),
+            num_verified_pairs,
+        )
 
 
 def load_model(path: Path) -> pycolmap.Reconstruction:
@@ -138,8 +144,15 @@ def verify_ransac(database_path: Path, work_dir: Path) -> None:
     pycolmap.verify_matches(database_path, pairs, options=options)
 
 
-def epipolar_inliers(model: pycolmap.Reconstruction, id0: int, id1: int, kp0: np.ndarray, kp1: np.ndarray,
-                     matches: np.ndarray, max_error_px: float) -> np.ndarray:
+def epipolar_inliers(
+    model: pycolmap.Reconstruction,
+    id0: int,
+    id1: int,
+    kp0: np.ndarray,
+    kp1: np.ndarray,
+    matches: np.ndarray,
+    max_error_px: float,
+) -> np.ndarray:
     """Matches whose symmetric epipolar distances under the known poses are within ``max_error_px``."""
     im0, im1 = model.image(id0), model.image(id1)
     cam0, cam1 = model.camera(im0.camera_id), model.camera(im1.camera_id)
@@ -152,7 +165,9 @@ def epipolar_inliers(model: pycolmap.Reconstruction, id0: int, id1: int, kp0: np
     num = np.abs(np.sum(x1 * l1, axis=1))
     d1 = num / np.hypot(l1[:, 0], l1[:, 1])
     d0 = num / np.hypot(l0[:, 0], l0[:, 1])
-    keep = (d0 <= cam0.cam_from_img_threshold(max_error_px)) & (d1 <= cam1.cam_from_img_threshold(max_error_px))
+    keep = (d0 <= cam0.cam_from_img_threshold(max_error_px)) & (
+        d1 <= cam1.cam_from_img_threshold(max_error_px)
+    )
     return matches[keep]
 
 
@@ -172,8 +187,9 @@ def verify_known_pose(database_path: Path, model: pycolmap.Reconstruction, max_e
 
 def write_verified(db: pycolmap.Database, i: int, j: int, inliers: np.ndarray) -> None:
     # The explicit configuration matters: without it pycolmap 4.2.1 skips the geometry (0 points).
-    geometry = pycolmap.TwoViewGeometry(inlier_matches=np.asarray(inliers, np.uint32),
-                                        config=pycolmap.TwoViewGeometryConfiguration.CALIBRATED)
+    geometry = pycolmap.TwoViewGeometry(
+        inlier_matches=np.asarray(inliers, np.uint32), config=pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+    )
     db.write_two_view_geometry(i, j, geometry)
 
 
@@ -189,8 +205,9 @@ def count_verified_pairs(database_path: Path) -> int:
         return db.num_verified_image_pairs()
 
 
-def prepare_database(model: pycolmap.Reconstruction, source_db: Path, database_path: Path, verification: str,
-                     work_dir: Path) -> int:
+def prepare_database(
+    model: pycolmap.Reconstruction, source_db: Path, database_path: Path, verification: str, work_dir: Path
+) -> int:
     """Database for triangulation with the model's ids, verified; returns the number of verified pairs."""
     if verification not in VERIFICATIONS:
         raise XRefineError(f"unknown verification {verification!r}; choose from {', '.join(VERIFICATIONS)}")
@@ -206,14 +223,26 @@ def prepare_database(model: pycolmap.Reconstruction, source_db: Path, database_p
     return count_verified_pairs(database_path)
 
 
-def triangulate_model(model: pycolmap.Reconstruction, database_path: Path, image_dir: Path, output_dir: Path,
-                      num_threads: int = -1) -> pycolmap.Reconstruction:
+def triangulate_model(
+    model: pycolmap.Reconstruction,
+    database_path: Path,
+    image_dir: Path,
+    output_dir: Path,
+    num_threads: int = -1,
+) -> pycolmap.Reconstruction:
     """``pycolmap.triangulate_points`` with COLMAP's default options; the model's own points are cleared."""
     output_dir.mkdir(parents=True, exist_ok=True)
     options = pycolmap.IncrementalPipelineOptions()
     options.num_threads = num_threads
-    return pycolmap.triangulate_points(model, database_path, image_dir, output_dir, clear_points=True,
-                                       options=options, refine_intrinsics=False)
+    return pycolmap.triangulate_points(
+        model,
+        database_path,
+        image_dir,
+        output_dir,
+        clear_points=True,
+        options=options,
+        refine_intrinsics=False,
+    )
 
 
 def check_output(output_dir: Path, overwrite: bool) -> None:
@@ -224,8 +253,10 @@ def check_output(output_dir: Path, overwrite: bool) -> None:
     if not output_dir.parent.is_dir():
         raise XRefineError(f"{output_dir}: the folder {output_dir.parent} does not exist")
     if output_dir.is_dir() and any(output_dir.iterdir()) and not overwrite:
-        raise XRefineError(f"{output_dir}: --output is not empty (a previous model?); pass --overwrite to "
-                           "replace the files triangulation writes, or choose another folder")
+        raise XRefineError(
+            f"{output_dir}: --output is not empty (a previous model?); pass --overwrite to "
+            "replace the files triangulation writes, or choose another folder"
+        )
 
 
 def database_image_names(database: Path) -> set[str]:
@@ -242,13 +273,21 @@ def check_names(model: pycolmap.Reconstruction, names: set[str], database: Path,
     model_names = {im.name for im in model.images.values()}
     common = model_names & names
     if not common:
-        raise XRefineError(f"{database}: none of its {len(names)} image names is in the reference model "
-                           f"{model_dir} (database: {_examples(names)}; model: {_examples(model_names)})")
+        raise XRefineError(
+            f"{database}: none of its {len(names)} image names is in the reference model "
+            f"{model_dir} (database: {_examples(names)}; model: {_examples(model_names)})"
+        )
     unposed, ignored = len(model_names - common), len(names - common)
     if unposed or ignored:
-        logger.warning("%s: %d of its %d image names are in the reference model (model images without "
-                       "keypoints: %d; database images ignored: %d)", database, len(common), len(names),
-                       unposed, ignored)
+        logger.warning(
+            "%s: %d of its %d image names are in the reference model (model images without "
+            "keypoints: %d; database images ignored: %d)",
+            database,
+            len(common),
+            len(names),
+            unposed,
+            ignored,
+        )
 
 
 def _examples(names: set[str]) -> str:
@@ -268,9 +307,15 @@ def install(staging: Path, output_dir: Path) -> None:
         os.replace(path, output_dir / path.name)
 
 
-def main(reference_model: Path, database: Path, image_dir: Path, output_dir: Path,
-         verification: str = "ransac", num_threads: int = -1,
-         overwrite: bool = False) -> TriangulationSummary:
+def main(
+    reference_model: Path,
+    database: Path,
+    image_dir: Path,
+    output_dir: Path,
+    verification: str = "ransac",
+    num_threads: int = -1,
+    overwrite: bool = False,
+) -> TriangulationSummary:
     """Triangulate ``database``'s matches with the poses of ``reference_model`` into ``output_dir``.
 
     Writes ``output_dir/{cameras,images,points3D,...}.bin``, ``reconstruction.ply``, ``database.db`` (the
@@ -285,8 +330,9 @@ def main(reference_model: Path, database: Path, image_dir: Path, output_dir: Pat
     model = load_model(reference_model)
     check_names(model, database_image_names(database), database, Path(reference_model))
     try:
-        work_dir = tempfile.TemporaryDirectory(dir=output_dir.parent, prefix=f".{output_dir.name}.",
-                                               suffix=STAGING_SUFFIX)
+        work_dir = tempfile.TemporaryDirectory(
+            dir=output_dir.parent, prefix=f".{output_dir.name}.", suffix=STAGING_SUFFIX
+        )
     except OSError as err:
         raise XRefineError(f"{output_dir}: cannot write in {output_dir.parent} ({err.strerror})") from None
     with work_dir as tmp:
@@ -296,39 +342,72 @@ def main(reference_model: Path, database: Path, image_dir: Path, output_dir: Pat
         num_verified = prepare_database(model, database, staging / "database.db", verification, work)
         if num_verified == 0:
             logger.warning("no image pair passed verification: the reconstruction will have no points")
-        logger.info("triangulation 3/3: triangulating %d verified pairs with the poses of %d images",
-                    num_verified, model.num_reg_images())
+        logger.info(
+            "triangulation 3/3: triangulating %d verified pairs with the poses of %d images",
+            num_verified,
+            model.num_reg_images(),
+        )
         rec = triangulate_model(model, staging / "database.db", image_dir, staging, num_threads)
         rec.export_PLY(staging / "reconstruction.ply")
         summary = TriangulationSummary.of(rec, num_verified)
         (staging / "summary.json").write_text(json.dumps(asdict(summary), indent=2) + "\n")
         install(staging, output_dir)
-    logger.info("triangulated %d points (mean track length %.2f, reprojection error %.3f px) into %s",
-                summary.num_points3D, summary.mean_track_length, summary.mean_reprojection_error, output_dir)
+    logger.info(
+        "triangulated %d points (mean track length %.2f, reprojection error %.3f px) into %s",
+        summary.num_points3D,
+        summary.mean_track_length,
+        summary.mean_reprojection_error,
+        output_dir,
+    )
     return summary
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--reference-model", type=Path, required=True,
-                        help="COLMAP model with the known poses (text or binary), e.g. "
-                             "ETH3D's dslr_calibration_undistorted/; its own 3D points are ignored")
-    parser.add_argument("--database", type=Path, required=True,
-                        help="COLMAP database with keypoints and raw matches (only read; matched to the model "
-                             "by image name)")
+    parser.add_argument(
+        "--reference-model",
+        type=Path,
+        required=True,
+        help="COLMAP model with the known poses (text or binary), e.g. "
+        "ETH3D's dslr_calibration_undistorted/; its own 3D points are ignored",
+    )
+    parser.add_argument(
+        "--database",
+        type=Path,
+        required=True,
+        help="COLMAP database with keypoints and raw matches (only read; matched to the model by image name)",
+    )
     parser.add_argument("--image-path", type=Path, required=True, help="image folder (for point colours)")
-    parser.add_argument("--output", type=Path, required=True,
-                        help="output folder: the model (.bin), reconstruction.ply, database.db, summary.json")
-    parser.add_argument("--verification", choices=VERIFICATIONS, default="ransac",
-                        help="geometric verification: RANSAC essential matrix (4 px, >= 15 inliers, COLMAP's "
-                             "defaults), an epipolar check with the known poses (4 px), or none")
+    parser.add_argument(
+        "--output",
+        type=Path,
+        required=True,
+        help="output folder: the model (.bin), reconstruction.ply, database.db, summary.json",
+    )
+    parser.add_argument(
+        "--verification",
+        choices=VERIFICATIONS,
+        default="ransac",
+        help="geometric verification: RANSAC essential matrix (4 px, >= 15 inliers, COLMAP's "
+        "defaults), an epipolar check with the known poses (4 px), or none",
+    )
     parser.add_argument("--threads", type=int, default=-1, help="triangulation threads (-1: all cores)")
-    parser.add_argument("--overwrite", action="store_true",
-                        help="replace the files of an earlier triangulation in a non-empty --output folder")
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the files of an earlier triangulation in a non-empty --output folder",
+    )
     parser.add_argument("--quiet", action="store_true", help="only warnings and the final summary")
 
 
 def run(args: argparse.Namespace) -> int:
-    summary = main(args.reference_model, args.database, args.image_path, args.output, args.verification,
-                   args.threads, args.overwrite)
+    summary = main(
+        args.reference_model,
+        args.database,
+        args.image_path,
+        args.output,
+        args.verification,
+        args.threads,
+        args.overwrite,
+    )
     print(json.dumps(asdict(summary), indent=2))
     return 0

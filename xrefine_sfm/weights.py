@@ -44,11 +44,14 @@ def _torch_load(path: Path) -> object:
     except Exception as err:  # zip/pickle/EOF errors all mean the same thing to a user
         text = str(err).strip()
         if "Weights only load failed" in text:
-            raise XRefineError(f"{path}: refused to load: it holds objects other than tensors "
-                               "(only plain state dicts are loaded, never pickled code)") from None
+            raise XRefineError(
+                f"{path}: refused to load: it holds objects other than tensors "
+                "(only plain state dicts are loaded, never pickled code)"
+            ) from None
         first_line = text.splitlines()[0][:200] if text else type(err).__name__
-        raise XRefineError(f"{path}: not a readable torch checkpoint (truncated or foreign file?): "
-                           f"{first_line}") from None
+        raise XRefineError(
+            f"{path}: not a readable torch checkpoint (truncated or foreign file?): {first_line}"
+        ) from None
 
 
 def infer_variant(state_dict: dict[str, torch.Tensor]) -> str:
@@ -65,8 +68,11 @@ def build_model(state_dict: dict[str, torch.Tensor], variant: str, head: str, so
     expected = model.state_dict()
     missing = [k for k in expected if k not in state_dict]
     unexpected = [k for k in state_dict if k not in expected]
-    wrong = [f"{k} {tuple(state_dict[k].shape)} (expected {tuple(v.shape)})"
-             for k, v in expected.items() if k in state_dict and tuple(state_dict[k].shape) != tuple(v.shape)]
+    wrong = [
+        f"{k} {tuple(state_dict[k].shape)} (expected {tuple(v.shape)})"
+        for k, v in expected.items()
+        if k in state_dict and tuple(state_dict[k].shape) != tuple(v.shape)
+    ]
     problems = []
     if missing:
         problems.append(f"missing keys {missing[:4]}{' ...' if len(missing) > 4 else ''}")
@@ -93,8 +99,13 @@ def load_official(path: Path, head: str | None = None) -> XRefineNet:
     if head is None:
         head = "second" if path.stem.endswith(OFFICIAL_SECOND_ONLY_SUFFIX) else "two-view"
     model = build_model(state, variant, head, path)
-    model.metadata = {"variant": variant, "head": head, "patch_size": PATCH_SIZE, "source": str(path),
-                      "provenance": {"kind": "official", "epoch": ckpt.get("epoch"), "step": ckpt.get("step")}}
+    model.metadata = {
+        "variant": variant,
+        "head": head,
+        "patch_size": PATCH_SIZE,
+        "source": str(path),
+        "provenance": {"kind": "official", "epoch": ckpt.get("epoch"), "step": ckpt.get("step")},
+    }
     return model
 
 
@@ -102,7 +113,9 @@ def load_ours(path: Path, head: str | None = None) -> XRefineNet:
     """Our format: state dict ``.pt`` + ``.json`` sidecar with variant/head/patch size/provenance."""
     sidecar = path.with_suffix(".json")
     if not sidecar.exists():
-        raise XRefineError(f"{path}: no metadata sidecar {sidecar.name} next to it (expected our weights format)")
+        raise XRefineError(
+            f"{path}: no metadata sidecar {sidecar.name} next to it (expected our weights format)"
+        )
     try:
         meta = json.loads(sidecar.read_text())
     except json.JSONDecodeError as err:
@@ -135,8 +148,10 @@ def load_weights(spec: str | Path, head: str | None = None) -> XRefineNet:
     path = Path(spec).expanduser()
     if not path.exists():
         names = ", ".join(shipped) or "none ship with this version"
-        raise XRefineError(f"{path}: weights not found (pass a path to an official .pth or to our .pt "
-                           f"format, or a shipped name: {names})")
+        raise XRefineError(
+            f"{path}: weights not found (pass a path to an official .pth or to our .pt "
+            f"format, or a shipped name: {names})"
+        )
     if path.suffix == ".pth":
         return load_official(path, head)
     return load_ours(path, head)
@@ -148,8 +163,13 @@ def save_weights(model: XRefineNet, path: str | Path, provenance: dict | None = 
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu().float().contiguous() for k, v in model.state_dict().items()}
     torch.save(state, path)
-    meta = {"format_version": FORMAT_VERSION, "variant": model.variant, "head": model.head,
-            "patch_size": PATCH_SIZE, "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
-            "provenance": provenance or {}}
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "variant": model.variant,
+        "head": model.head,
+        "patch_size": PATCH_SIZE,
+        "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+        "provenance": provenance or {},
+    }
     path.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")
     return path

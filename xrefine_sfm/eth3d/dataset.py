@@ -63,8 +63,10 @@ class Scene:
             if not path.is_file():
                 raise XRefineError(f"{path}: missing (incomplete ETH3D scene folder {self.root})")
         if not self.image_names():
-            raise XRefineError(f"{self.image_dir / 'dslr_images_undistorted'}: no .JPG images "
-                               f"(incomplete ETH3D scene folder {self.root})")
+            raise XRefineError(
+                f"{self.image_dir / 'dslr_images_undistorted'}: no .JPG images "
+                f"(incomplete ETH3D scene folder {self.root})"
+            )
         text = self.mlp_path.read_text(errors="replace")
         for name in re.findall(r'filename="([^"]+)"', text):
             if not (self.mlp_path.parent / name).is_file():
@@ -82,8 +84,11 @@ def find_scenes(dataset_root: Path, names: list[str] | None = None) -> list[Scen
             if not scene.root.is_dir():
                 raise XRefineError(f"{scene.root}: scene folder not found")
     else:
-        scenes = [Scene(p.name, p) for p in sorted(dataset_root.iterdir())
-                  if (p / "dslr_calibration_undistorted").is_dir()]
+        scenes = [
+            Scene(p.name, p)
+            for p in sorted(dataset_root.iterdir())
+            if (p / "dslr_calibration_undistorted").is_dir()
+        ]
         if not scenes:
             raise XRefineError(f"{dataset_root}: no scene folders with dslr_calibration_undistorted/")
     for scene in scenes:

@@ -14,7 +14,8 @@ ACCURACY_MARGIN = 5.0  # percentage points below the lowest accuracy before roun
 DEFINITIONS = (
     "Accuracy: the share of triangulated points that lie within the tolerance of the laser scan.",
     "Completeness: the share of the scan's points that have a triangulated point within the tolerance.",
-    "A few percent completeness is normal: a few thousand sparse points cannot cover a scan of millions.")
+    "A few percent completeness is normal: a few thousand sparse points cannot cover a scan of millions.",
+)
 
 
 def aggregate(results: list[dict]) -> list[dict]:
@@ -42,11 +43,16 @@ def mean_row(features: str, method: str, category: str, subset: list[dict]) -> d
     def mean(metric: str, i: int) -> float:
         return float(np.mean([r["evaluation"][metric][i] for r in subset])) * 100
 
-    return {"features": features, "method": method, "category": category, "num_scenes": len(subset),
-            "tolerances": tolerances,
-            "accuracy": [mean("accuracies", i) for i in range(len(tolerances))],
-            "completeness": [mean("completenesses", i) for i in range(len(tolerances))],
-            "num_points3D": float(np.mean([r["triangulation"]["num_points3D"] for r in subset]))}
+    return {
+        "features": features,
+        "method": method,
+        "category": category,
+        "num_scenes": len(subset),
+        "tolerances": tolerances,
+        "accuracy": [mean("accuracies", i) for i in range(len(tolerances))],
+        "completeness": [mean("completenesses", i) for i in range(len(tolerances))],
+        "num_points3D": float(np.mean([r["triangulation"]["num_points3D"] for r in subset])),
+    }
 
 
 def overall_rows(rows: list[dict]) -> list[dict]:
@@ -69,8 +75,10 @@ def changes(rows: list[dict]) -> list[str]:
             continue
         parts = []
         for metric in ("accuracy", "completeness"):
-            deltas = [f"{a - b:+.2f}{' points' if i == 0 else ''} at {tolerance_label(t, ' ')}"
-                      for i, (a, b, t) in enumerate(zip(r[metric], base[metric], r["tolerances"]))]
+            deltas = [
+                f"{a - b:+.2f}{' points' if i == 0 else ''} at {tolerance_label(t, ' ')}"
+                for i, (a, b, t) in enumerate(zip(r[metric], base[metric], r["tolerances"]))
+            ]
             parts.append(f"{metric} " + ", ".join(deltas))
         name = f"{r['features']} + {r['method']} vs raw {r['features']}"
         lines.append(f"refinement ({name}): " + "; ".join(parts))
@@ -90,13 +98,20 @@ def markdown_table(rows: list[dict]) -> str:
     if not rows:
         return "(no results)\n"
     labels = [tolerance_label(t) for t in rows[0]["tolerances"]]
-    header = (["features", "refinement", "scenes", "category"] + [f"accuracy {x}" for x in labels]
-              + [f"completeness {x}" for x in labels] + ["points"])
+    header = (
+        ["features", "refinement", "scenes", "category"]
+        + [f"accuracy {x}" for x in labels]
+        + [f"completeness {x}" for x in labels]
+        + ["points"]
+    )
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for r in rows:
-        cells = ([r["features"], r["method"], str(r["num_scenes"]), r["category"]]
-                 + [f"{v:.2f}" for v in r["accuracy"]] + [f"{v:.2f}" for v in r["completeness"]]
-                 + [f"{r['num_points3D']:.0f}"])
+        cells = (
+            [r["features"], r["method"], str(r["num_scenes"]), r["category"]]
+            + [f"{v:.2f}" for v in r["accuracy"]]
+            + [f"{v:.2f}" for v in r["completeness"]]
+            + [f"{r['num_points3D']:.0f}"]
+        )
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -107,12 +122,19 @@ def write_csv(rows: list[dict], path: Path) -> None:
         if not rows:
             return
         labels = [tolerance_label(t) for t in rows[0]["tolerances"]]
-        writer.writerow(["features", "method", "category", "num_scenes"] + [f"accuracy_{x}" for x in labels]
-                        + [f"completeness_{x}" for x in labels] + ["num_points3D"])
+        writer.writerow(
+            ["features", "method", "category", "num_scenes"]
+            + [f"accuracy_{x}" for x in labels]
+            + [f"completeness_{x}" for x in labels]
+            + ["num_points3D"]
+        )
         for r in rows:
-            writer.writerow([r["features"], r["method"], r["category"], r["num_scenes"]]
-                            + [f"{v:.2f}" for v in r["accuracy"]] + [f"{v:.2f}" for v in r["completeness"]]
-                            + [f"{r['num_points3D']:.0f}"])
+            writer.writerow(
+                [r["features"], r["method"], r["category"], r["num_scenes"]]
+                + [f"{v:.2f}" for v in r["accuracy"]]
+                + [f"{v:.2f}" for v in r["completeness"]]
+                + [f"{r['num_points3D']:.0f}"]
+            )
 
 
 def accuracy_floor(rows: list[dict]) -> float:
@@ -124,6 +146,7 @@ def accuracy_floor(rows: list[dict]) -> float:
 
 def plot(rows: list[dict], path: Path) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -142,8 +165,11 @@ def plot(rows: list[dict], path: Path) -> None:
     for ax, title in zip(axes, ("accuracy", "completeness")):
         ax.set_xlabel("tolerance [cm]")
         ax.set_xticks([t * 100 for t in overall[0]["tolerances"]])
-        ax.set_title(f"ETH3D triangulation: {title}\n(mean over {overall[0]['num_scenes']} scene"
-                     f"{'s' if overall[0]['num_scenes'] != 1 else ''})", fontsize=10)
+        ax.set_title(
+            f"ETH3D triangulation: {title}\n(mean over {overall[0]['num_scenes']} scene"
+            f"{'s' if overall[0]['num_scenes'] != 1 else ''})",
+            fontsize=10,
+        )
         ax.grid(alpha=0.3)
         ax.legend()
     fig.tight_layout()

@@ -39,12 +39,13 @@ REFINE_METHODS = ("none", "xrefine")  # also "xrefine-<mode>" for any refine.REF
 def check_method(method: str) -> str | None:
     """The reference mode a method name asks for (None for "none"), or an error naming the choices."""
     from ..refine import DEFAULT_REFERENCE_MODE, REFERENCE_MODES
+
     if method == "none":
         return None
     if method == "xrefine":
         return DEFAULT_REFERENCE_MODE
-    if method.startswith("xrefine-") and method[len("xrefine-"):] in REFERENCE_MODES:
-        return method[len("xrefine-"):]
+    if method.startswith("xrefine-") and method[len("xrefine-") :] in REFERENCE_MODES:
+        return method[len("xrefine-") :]
     choices = ", ".join(["none", "xrefine"] + [f"xrefine-{m}" for m in REFERENCE_MODES])
     raise XRefineError(f"unknown refinement method {method!r}; choose from {choices}")
 
@@ -81,8 +82,9 @@ def build_matches_database(scene: Scene, features: str, path: Path, config: RunC
         for name, f in feats.items():
             db.write_keypoints(id_by_name[name], f.keypoints)
         for a, b in tqdm(exhaustive_pairs(names), desc="matching", disable=config.quiet):
-            matches, _ = match_mutual_nn(feats[a].descriptors, feats[b].descriptors, spec.ratio,
-                                         spec.min_similarity)
+            matches, _ = match_mutual_nn(
+                feats[a].descriptors, feats[b].descriptors, spec.ratio, spec.min_similarity
+            )
             if len(matches):
                 db.write_matches(id_by_name[a], id_by_name[b], matches)
     tri.verify_ransac(tmp, path.parent)
@@ -95,9 +97,17 @@ def method_database(scene: Scene, matches_db: Path, method: str, path: Path, con
     if mode is None:
         return {}
     from ..refine import refine_database
+
     options = {"reference_mode": mode, **config.refine_options}
-    report = refine_database(matches_db, scene.image_dir, output=path, weights=config.weights,
-                             quiet=config.quiet, overwrite=True, **options)  # (the caller decides to redo)
+    report = refine_database(
+        matches_db,
+        scene.image_dir,
+        output=path,
+        weights=config.weights,
+        quiet=config.quiet,
+        overwrite=True,
+        **options,
+    )  # (the caller decides to redo)
     return report.to_dict() if hasattr(report, "to_dict") else asdict(report)
 
 
@@ -106,26 +116,36 @@ def evaluate_ply(ply: Path, mlp: Path, tolerances: tuple[float, ...], quiet: boo
     try:
         points = load_reconstruction(ply)
         scans = load_scans(mlp)
-        logger.info("evaluating %d points against %d scans (%d points) at %s m", len(points), len(scans),
-                    sum(len(scan.points) for scan in scans), ", ".join(f"{t:g}" for t in tolerances))
+        logger.info(
+            "evaluating %d points against %d scans (%d points) at %s m",
+            len(points),
+            len(scans),
+            sum(len(scan.points) for scan in scans),
+            ", ".join(f"{t:g}" for t in tolerances),
+        )
         result = evaluate(points, scans, tolerances, quiet=quiet)
     except EvalError as err:
         raise XRefineError(str(err)) from None
     return result.to_dict()
 
 
-def check_reuse(results_path: Path, done: dict, method: str, weights: str | None, refine_options: dict) -> None:
+def check_reuse(
+    results_path: Path, done: dict, method: str, weights: str | None, refine_options: dict
+) -> None:
     """A finished run is reused only for what made it: the same method, weights and refine options (runs
     from before options were recorded used the defaults). Else the tables would silently show old numbers."""
     made = (done.get("refinement_method"), done.get("weights"), done.get("refine_options", {}))
     if made != (method, weights, refine_options):
-        raise XRefineError(f"{results_path}: made by {made[0]} with weights {made[1]} and options {made[2]}, "
-                           f"asked for {method} with weights {weights} and options {refine_options}; "
-                           "give this run another name or output folder, or redo it with --overwrite")
+        raise XRefineError(
+            f"{results_path}: made by {made[0]} with weights {made[1]} and options {made[2]}, "
+            f"asked for {method} with weights {weights} and options {refine_options}; "
+            "give this run another name or output folder, or redo it with --overwrite"
+        )
 
 
-def run_scene(scene: Scene, output_root: Path, features: str, method: str, config: RunConfig,
-              label: str | None = None) -> dict:
+def run_scene(
+    scene: Scene, output_root: Path, features: str, method: str, config: RunConfig, label: str | None = None
+) -> dict:
     """All steps for one (scene, features, method); returns the content of its results.json.
 
     ``label`` (default: the method) names the method's folder and its rows in the tables, so that several
@@ -158,22 +178,45 @@ def run_scene(scene: Scene, output_root: Path, features: str, method: str, confi
         timings["refinement"] = time.perf_counter() - start
     start = time.perf_counter()
     # The folder is this run's own: one left by an interrupted run is replaced.
-    summary = tri.main(scene.calibration_dir, db, scene.image_dir, method_dir / "triangulation",
-                       config.verification, overwrite=True)
+    summary = tri.main(
+        scene.calibration_dir,
+        db,
+        scene.image_dir,
+        method_dir / "triangulation",
+        config.verification,
+        overwrite=True,
+    )
     timings["triangulation"] = time.perf_counter() - start
     start = time.perf_counter()
-    scores = evaluate_ply(method_dir / "triangulation" / "reconstruction.ply", scene.mlp_path, config.tolerances,
-                          config.quiet)
+    scores = evaluate_ply(
+        method_dir / "triangulation" / "reconstruction.ply", scene.mlp_path, config.tolerances, config.quiet
+    )
     timings["evaluation"] = time.perf_counter() - start
-    results = {"scene": scene.name, "category": scene.category, "features": features, "method": label,
-               "refinement_method": method, "weights": weights, "refine_options": refine_options,
-               "triangulation": asdict(summary), "evaluation": scores, "refinement": refinement,
-               "timings_s": timings}
+    results = {
+        "scene": scene.name,
+        "category": scene.category,
+        "features": features,
+        "method": label,
+        "refinement_method": method,
+        "weights": weights,
+        "refine_options": refine_options,
+        "triangulation": asdict(summary),
+        "evaluation": scores,
+        "refinement": refinement,
+        "timings_s": timings,
+    }
     results_path.write_text(json.dumps(results, indent=2, default=_json_default) + "\n")
     acc = ", ".join(f"{100 * a:.2f}" for a in scores["accuracies"])
     comp = ", ".join(f"{100 * c:.2f}" for c in scores["completenesses"])
-    logger.info("%s/%s/%s: %d points, accuracy [%s], completeness [%s] %%", scene.name, features, label,
-                summary.num_points3D, acc, comp)
+    logger.info(
+        "%s/%s/%s: %d points, accuracy [%s], completeness [%s] %%",
+        scene.name,
+        features,
+        label,
+        summary.num_points3D,
+        acc,
+        comp,
+    )
     return results
 
 

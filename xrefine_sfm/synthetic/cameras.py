@@ -39,7 +39,9 @@ class PinholeCamera:
         """Pixel positions (N, 2) and z-depths (N,) of camera-frame points."""
         z = points_cam[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
-            xy = np.stack([self.fx * points_cam[:, 0] / z + self.cx, self.fy * points_cam[:, 1] / z + self.cy], -1)
+            xy = np.stack(
+                [self.fx * points_cam[:, 0] / z + self.cx, self.fy * points_cam[:, 1] / z + self.cy], -1
+            )
         return xy, z
 
     def contains(self, xy: np.ndarray) -> np.ndarray:
@@ -70,7 +72,7 @@ class Pose:
         return rotate(self.R, points_world) + self.t
 
     @classmethod
-    def look_at(cls, center, target, roll: float = 0.0) -> "Pose":
+    def look_at(cls, center, target, roll: float = 0.0) -> Pose:
         """The pose of a camera at `center` looking at `target` with world z up, rolled by `roll` rad."""
         center = np.asarray(center, np.float64)
         forward = np.asarray(target, np.float64) - center
@@ -93,11 +95,13 @@ def rotate(R: np.ndarray, vectors: np.ndarray) -> np.ndarray:
 def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrix of a quaternion (w, x, y, z), normalised first as COLMAP does."""
     w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
@@ -128,8 +132,10 @@ def sample_intrinsics(rng: np.random.Generator, width: int) -> PinholeCamera:
     height = int(round(width * 2 / 3))
     f = width * rng.uniform(0.82, 0.98)
     return PinholeCamera(
-        width=width, height=height,
-        fx=float(f * (1 + rng.uniform(-5e-4, 5e-4))), fy=float(f * (1 + rng.uniform(-5e-4, 5e-4))),
+        width=width,
+        height=height,
+        fx=float(f * (1 + rng.uniform(-5e-4, 5e-4))),
+        fy=float(f * (1 + rng.uniform(-5e-4, 5e-4))),
         cx=float(width / 2 + rng.uniform(-0.01, 0.01) * width),
         cy=float(height / 2 + rng.uniform(-0.01, 0.01) * height),
     )

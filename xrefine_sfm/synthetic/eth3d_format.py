@@ -28,7 +28,8 @@ def write_calibration(directory: Path, camera: PinholeCamera, poses: list[Pose],
         "# Camera list with one line of data per camera:\n"
         "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n"
         "# Number of cameras: 1\n"
-        f"{CAMERA_ID} PINHOLE {camera.width} {camera.height} {params}\n")
+        f"{CAMERA_ID} PINHOLE {camera.width} {camera.height} {params}\n"
+    )
     lines = [
         "# Image list with two lines of data per image:\n",
         "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n",
@@ -42,13 +43,16 @@ def write_calibration(directory: Path, camera: PinholeCamera, poses: list[Pose],
     (directory / "points3D.txt").write_text(
         "# 3D point list with one line of data per point:\n"
         "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n"
-        "# Number of points: 0, mean track length: 0\n")
+        "# Number of points: 0, mean track length: 0\n"
+    )
 
 
 def write_points_ply(path: Path, points: np.ndarray) -> None:
     """A binary little-endian PLY with only `float x, y, z` per vertex."""
-    header = ("ply\nformat binary_little_endian 1.0\n"
-              f"element vertex {len(points)}\nproperty float x\nproperty float y\nproperty float z\nend_header\n")
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {len(points)}\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+    )
     with open(path, "wb") as f:
         f.write(header.encode("ascii"))
         f.write(np.ascontiguousarray(points, "<f4").tobytes())
@@ -56,9 +60,11 @@ def write_points_ply(path: Path, points: np.ndarray) -> None:
 
 def write_mesh_ply(path: Path, vertices: np.ndarray, triangles: np.ndarray) -> None:
     """A binary little-endian PLY triangle mesh (float vertices, exact for float32-representable input)."""
-    header = ("ply\nformat binary_little_endian 1.0\n"
-              f"element vertex {len(vertices)}\nproperty float x\nproperty float y\nproperty float z\n"
-              f"element face {len(triangles)}\nproperty list uchar int vertex_indices\nend_header\n")
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {len(vertices)}\nproperty float x\nproperty float y\nproperty float z\n"
+        f"element face {len(triangles)}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
     faces = np.empty(len(triangles), dtype=[("n", "u1"), ("v", "<i4", 3)])
     faces["n"], faces["v"] = 3, triangles
     with open(path, "wb") as f:
@@ -78,11 +84,13 @@ def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     if "binary_little_endian" not in header or "vertex" not in counts:
         raise XRefineError(f"{path}: expected a binary little-endian PLY with vertices")
     n = int(counts["vertex"])
-    body = data[end + len(b"end_header\n"):]
+    body = data[end + len(b"end_header\n") :]
     vertices = np.frombuffer(body, "<f4", count=3 * n).reshape(n, 3).astype(np.float64)
     if "face" not in counts:
         return vertices, None
-    faces = np.frombuffer(body, dtype=[("n", "u1"), ("v", "<i4", 3)], count=int(counts["face"]), offset=12 * n)
+    faces = np.frombuffer(
+        body, dtype=[("n", "u1"), ("v", "<i4", 3)], count=int(counts["face"]), offset=12 * n
+    )
     return vertices, faces["v"].astype(np.int64)
 
 
@@ -92,8 +100,13 @@ def write_mlp(path: Path, filenames: list[str], matrices: list[np.ndarray]) -> N
     for filename, matrix in zip(filenames, matrices):
         label = Path(filename).stem
         rows = "".join(" ".join(repr(float(v)) for v in row) + " \n" for row in np.asarray(matrix))
-        lines += [f'  <MLMesh label="{label}" filename="{filename}">\n', "   <MLMatrix44>\n", rows,
-                  "</MLMatrix44>\n", "  </MLMesh>\n"]
+        lines += [
+            f'  <MLMesh label="{label}" filename="{filename}">\n',
+            "   <MLMatrix44>\n",
+            rows,
+            "</MLMatrix44>\n",
+            "  </MLMesh>\n",
+        ]
     lines += [" </MeshGroup>\n", " <RasterGroup/>\n", "</MeshLabProject>\n"]
     Path(path).write_text("".join(lines))
 
@@ -105,8 +118,9 @@ def read_mlp(path: Path) -> list[tuple[Path, np.ndarray]]:
     if group is None:
         raise XRefineError(f"{path}: no <MeshGroup> in the MeshLab project")
     scans = []
-    for filename, numbers in re.findall(r'<MLMesh[^>]*filename="([^"]+)"[^>]*>\s*<MLMatrix44>(.*?)</MLMatrix44>',
-                                        group.group(1), re.S):
+    for filename, numbers in re.findall(
+        r'<MLMesh[^>]*filename="([^"]+)"[^>]*>\s*<MLMatrix44>(.*?)</MLMatrix44>', group.group(1), re.S
+    ):
         values = [float(v) for v in numbers.split()]
         if len(values) != 16:
             raise XRefineError(f"{path}: the matrix of {filename} has {len(values)} numbers, not 16")

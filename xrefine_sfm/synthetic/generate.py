@@ -43,9 +43,17 @@ TEXELS_PER_PIXEL = 3.0  # and at most this many per rendered pixel: finer textur
 JPEG_QUALITY = 95
 
 
-def generate_scene(output_dir: str | Path, preset: str = "indoor", num_images: int = 12, width: int = 1200,
-                   seed: int = 0, quiet: bool = False, supersampling: int = 3, scan_step_deg: float | None = None,
-                   overwrite: bool = False) -> Path:
+def generate_scene(
+    output_dir: str | Path,
+    preset: str = "indoor",
+    num_images: int = 12,
+    width: int = 1200,
+    seed: int = 0,
+    quiet: bool = False,
+    supersampling: int = 3,
+    scan_step_deg: float | None = None,
+    overwrite: bool = False,
+) -> Path:
     """Render one synthetic scene into `output_dir` (ETH3D layout) and return that folder."""
     out = Path(output_dir)
     step = _check_arguments(preset, num_images, width, supersampling, scan_step_deg)
@@ -54,7 +62,8 @@ def generate_scene(output_dir: str | Path, preset: str = "indoor", num_images: i
     started = time.perf_counter()
 
     layout_rng, camera_rng, texture_rng, photo_rng, station_rng = (
-        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(5))
+        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(5)
+    )
     layout = PRESETS[preset](layout_rng, num_images)
     mesh = merge(layout.surfaces)
     raycaster = MeshRaycaster(mesh.vertices, mesh.triangles)
@@ -66,49 +75,94 @@ def generate_scene(output_dir: str | Path, preset: str = "indoor", num_images: i
     budget = min(TEXEL_BUDGET, TEXELS_PER_PIXEL * num_images * camera.width * camera.height)
     texels = texel_sizes(raycaster, mesh, camera, poses, budget)
     atlas = build_atlas(mesh, texels, texture_rng)
-    shader = Shader.build(mesh, vertex_atlas_coordinates(mesh, atlas), atlas.image, layout.lights, layout.ambient)
-    say(f"{preset} scene: {len(mesh.triangles)} triangles, atlas {atlas.image.shape[1]}x{atlas.image.shape[0]} "
-        f"texels ({time.perf_counter() - started:.1f} s)")
+    shader = Shader.build(
+        mesh, vertex_atlas_coordinates(mesh, atlas), atlas.image, layout.lights, layout.ambient
+    )
+    say(
+        f"{preset} scene: {len(mesh.triangles)} triangles, atlas {atlas.image.shape[1]}x{atlas.image.shape[0]} "
+        f"texels ({time.perf_counter() - started:.1f} s)"
+    )
 
     photometrics = []
     for pose, base in zip(tqdm(poses, desc="render", disable=quiet), basenames):
         photometrics.append(Photometric.sample(photo_rng))
-        _write_view(out, base, raycaster, shader, camera, pose, supersampling, layout.sky, photometrics[-1], photo_rng)
-    say(f"rendered {num_images} images of {camera.width}x{camera.height} ({time.perf_counter() - started:.1f} s)")
+        _write_view(
+            out, base, raycaster, shader, camera, pose, supersampling, layout.sky, photometrics[-1], photo_rng
+        )
+    say(
+        f"rendered {num_images} images of {camera.width}x{camera.height} ({time.perf_counter() - started:.1f} s)"
+    )
 
     stations = [Station.sample(station_rng, p) for p in layout.stations]
     scans = _write_scans(out / SCAN_DIR, raycaster, stations, camera, poses, step, quiet)
-    say(f"{len(stations)} scans with {sum(s['num_points'] for s in scans)} points "
-        f"({time.perf_counter() - started:.1f} s)")
+    say(
+        f"{len(stations)} scans with {sum(s['num_points'] for s in scans)} points "
+        f"({time.perf_counter() - started:.1f} s)"
+    )
 
     names = [f"dslr_images_undistorted/{b}.JPG" for b in basenames]
     write_calibration(out / CALIBRATION_DIR, camera, poses, names)
     write_mesh_ply(out / GROUND_TRUTH_DIR / "mesh.ply", mesh.vertices, mesh.triangles)
     scene = {
-        "generator": "xrefine-sfm synth", "version": VERSION, "preset": preset, "seed": seed,
-        "num_images": num_images, "width": camera.width, "height": camera.height, "supersampling": supersampling,
-        "camera": {"camera_id": CAMERA_ID, "model": "PINHOLE", "width": camera.width, "height": camera.height,
-                   "params": camera.params},
-        "images": [{"image_id": i, "name": name, "qvec": list(p.qvec), "tvec": list(p.tvec),
-                    "photometric": ph.todict()} for i, (name, p, ph) in enumerate(zip(names, poses, photometrics))],
+        "generator": "xrefine-sfm synth",
+        "version": VERSION,
+        "preset": preset,
+        "seed": seed,
+        "num_images": num_images,
+        "width": camera.width,
+        "height": camera.height,
+        "supersampling": supersampling,
+        "camera": {
+            "camera_id": CAMERA_ID,
+            "model": "PINHOLE",
+            "width": camera.width,
+            "height": camera.height,
+            "params": camera.params,
+        },
+        "images": [
+            {
+                "image_id": i,
+                "name": name,
+                "qvec": list(p.qvec),
+                "tvec": list(p.tvec),
+                "photometric": ph.todict(),
+            }
+            for i, (name, p, ph) in enumerate(zip(names, poses, photometrics))
+        ],
         "scans": scans,
-        "scan_settings": {"step_deg": step, "max_inclination_deg": MAX_INCLINATION_DEG,
-                          "occlusion_tolerance_m": OCCLUSION_TOLERANCE, "min_views": MIN_VIEWS},
-        "mesh": {"file": "mesh.ply", "num_vertices": len(mesh.vertices), "num_triangles": len(mesh.triangles),
-                 "num_surfaces": len(mesh.surfaces)},
-        "depth_maps": {"folder": "depth", "format": "float32 .npy (height, width)",
-                       "convention": "camera z-depth in metres of the ray through each pixel centre; inf: no surface"},
-        "texture": {"atlas_width": int(atlas.image.shape[1]), "atlas_height": int(atlas.image.shape[0]),
-                    "texel_size_min_m": float(texels.min()), "texel_size_max_m": float(texels.max()),
-                    "photos": PHOTOS},
+        "scan_settings": {
+            "step_deg": step,
+            "max_inclination_deg": MAX_INCLINATION_DEG,
+            "occlusion_tolerance_m": OCCLUSION_TOLERANCE,
+            "min_views": MIN_VIEWS,
+        },
+        "mesh": {
+            "file": "mesh.ply",
+            "num_vertices": len(mesh.vertices),
+            "num_triangles": len(mesh.triangles),
+            "num_surfaces": len(mesh.surfaces),
+        },
+        "depth_maps": {
+            "folder": "depth",
+            "format": "float32 .npy (height, width)",
+            "convention": "camera z-depth in metres of the ray through each pixel centre; inf: no surface",
+        },
+        "texture": {
+            "atlas_width": int(atlas.image.shape[1]),
+            "atlas_height": int(atlas.image.shape[0]),
+            "texel_size_min_m": float(texels.min()),
+            "texel_size_max_m": float(texels.max()),
+            "photos": PHOTOS,
+        },
     }
     (out / GROUND_TRUTH_DIR / "scene.json").write_text(json.dumps(scene, indent=1) + "\n")
     say(f"wrote {out} ({time.perf_counter() - started:.1f} s)")
     return out
 
 
-def _check_arguments(preset: str, num_images: int, width: int, supersampling: int,
-                     scan_step_deg: float | None) -> float:
+def _check_arguments(
+    preset: str, num_images: int, width: int, supersampling: int, scan_step_deg: float | None
+) -> float:
     """Refuse bad arguments before anything is written; return the scanner step in degrees."""
     if preset not in PRESETS:
         raise XRefineError(f"preset {preset!r}: unknown scene preset (choose from {', '.join(PRESETS)})")
@@ -134,18 +188,37 @@ def _prepare_folder(out: Path, overwrite: bool) -> None:
     (out / GROUND_TRUTH_DIR / "depth").mkdir(parents=True)
 
 
-def _write_view(out: Path, basename: str, raycaster: MeshRaycaster, shader: Shader, camera: PinholeCamera,
-                pose: Pose, supersampling: int, sky: bool, photometric: Photometric,
-                rng: np.random.Generator) -> None:
+def _write_view(
+    out: Path,
+    basename: str,
+    raycaster: MeshRaycaster,
+    shader: Shader,
+    camera: PinholeCamera,
+    pose: Pose,
+    supersampling: int,
+    sky: bool,
+    photometric: Photometric,
+    rng: np.random.Generator,
+) -> None:
     """Render, develop and save one image (JPEG) and its depth map."""
     image = develop(render(raycaster, shader, camera, pose, supersampling, sky), photometric, camera, rng)
-    cv2.imwrite(str(out / IMAGE_DIR / f"{basename}.JPG"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR),
-                [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    cv2.imwrite(
+        str(out / IMAGE_DIR / f"{basename}.JPG"),
+        cv2.cvtColor(image, cv2.COLOR_RGB2BGR),
+        [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY],
+    )
     np.save(out / GROUND_TRUTH_DIR / "depth" / f"{basename}.npy", depth_map(raycaster, camera, pose))
 
 
-def _write_scans(directory: Path, raycaster: MeshRaycaster, stations: list[Station], camera: PinholeCamera,
-                 poses: list[Pose], step_deg: float, quiet: bool) -> list[dict]:
+def _write_scans(
+    directory: Path,
+    raycaster: MeshRaycaster,
+    stations: list[Station],
+    camera: PinholeCamera,
+    poses: list[Pose],
+    step_deg: float,
+    quiet: bool,
+) -> list[dict]:
     """Scan from every station, keep the points seen by >= 2 images, write scanK.ply and the .mlp."""
     directory.mkdir(parents=True)
     records, filenames = [], []
@@ -155,8 +228,14 @@ def _write_scans(directory: Path, raycaster: MeshRaycaster, stations: list[Stati
         filename = f"scan{k}.ply"
         write_points_ply(directory / filename, station.to_scanner(kept).astype(np.float32))
         filenames.append(filename)
-        records.append({"filename": filename, "global_T_scan": station.matrix.tolist(),
-                        "num_points": len(kept), "num_raw_points": len(points)})
+        records.append(
+            {
+                "filename": filename,
+                "global_T_scan": station.matrix.tolist(),
+                "num_points": len(kept),
+                "num_raw_points": len(points),
+            }
+        )
     write_mlp(directory / "scan_alignment.mlp", filenames, [s.matrix for s in stations])
     return records
 
@@ -164,21 +243,39 @@ def _write_scans(directory: Path, raycaster: MeshRaycaster, stations: list[Stati
 # ----------------------------------------------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--output", type=Path, required=True, help="scene folder to write (ETH3D layout)")
-    parser.add_argument("--preset", choices=sorted(PRESETS), default="indoor",
-                        help="indoor: a room with objects circled by the camera; outdoor: a building facade")
+    parser.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        default="indoor",
+        help="indoor: a room with objects circled by the camera; outdoor: a building facade",
+    )
     parser.add_argument("--images", type=int, default=12, help="number of images")
     parser.add_argument("--width", type=int, default=1200, help="image width in pixels (height is 2/3 of it)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives identical files")
+    parser.add_argument(
+        "--seed", type=int, default=0, help="random seed; the same seed gives identical files"
+    )
     parser.add_argument("--supersampling", type=int, default=3, help="rays per pixel side (box filter)")
-    parser.add_argument("--scan-step", type=float, default=None,
-                        help="laser scanner angular step in degrees; when not given: "
-                        + ", ".join(f"{v} {k}" for k, v in DEFAULT_SCAN_STEP_DEG.items()))
+    parser.add_argument(
+        "--scan-step",
+        type=float,
+        default=None,
+        help="laser scanner angular step in degrees; when not given: "
+        + ", ".join(f"{v} {k}" for k, v in DEFAULT_SCAN_STEP_DEG.items()),
+    )
     parser.add_argument("--overwrite", action="store_true", help="replace a scene already in --output")
     parser.add_argument("--quiet", action="store_true", help="no progress bars or log messages")
 
 
 def run(args: argparse.Namespace) -> int:
-    generate_scene(args.output, preset=args.preset, num_images=args.images, width=args.width, seed=args.seed,
-                   quiet=args.quiet, supersampling=args.supersampling, scan_step_deg=args.scan_step,
-                   overwrite=args.overwrite)
+    generate_scene(
+        args.output,
+        preset=args.preset,
+        num_images=args.images,
+        width=args.width,
+        seed=args.seed,
+        quiet=args.quiet,
+        supersampling=args.supersampling,
+        scan_step_deg=args.scan_step,
+        overwrite=args.overwrite,
+    )
     return 0

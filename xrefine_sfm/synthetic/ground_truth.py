@@ -29,8 +29,9 @@ DEFAULT_OCCLUSION_REL_TOL = 1e-5
 class SceneGroundTruth:
     """The geometry behind a synthetic scene folder, answering queries per image name."""
 
-    def __init__(self, scene_dir: Path, reconstruction: pycolmap.Reconstruction, meta: dict,
-                 raycaster: MeshRaycaster):
+    def __init__(
+        self, scene_dir: Path, reconstruction: pycolmap.Reconstruction, meta: dict, raycaster: MeshRaycaster
+    ):
         self.scene_dir = scene_dir
         self.reconstruction = reconstruction
         self.meta = meta
@@ -40,22 +41,27 @@ class SceneGroundTruth:
             image = reconstruction.images[image_id]
             cam = reconstruction.cameras[image.camera_id]
             if cam.model != pycolmap.CameraModelId.PINHOLE:
-                raise XRefineError(f"{scene_dir / CALIBRATION_DIR}: camera {image.camera_id} is {cam.model.name}, "
-                                   "expected PINHOLE")
+                raise XRefineError(
+                    f"{scene_dir / CALIBRATION_DIR}: camera {image.camera_id} is {cam.model.name}, "
+                    "expected PINHOLE"
+                )
             fx, fy, cx, cy = (float(v) for v in cam.params)
             rigid = image.cam_from_world()
-            self._views[image.name] = (PinholeCamera(cam.width, cam.height, fx, fy, cx, cy),
-                                       np.asarray(rigid.rotation.matrix(), np.float64),
-                                       np.asarray(rigid.translation, np.float64))
+            self._views[image.name] = (
+                PinholeCamera(cam.width, cam.height, fx, fy, cx, cy),
+                np.asarray(rigid.rotation.matrix(), np.float64),
+                np.asarray(rigid.translation, np.float64),
+            )
         self.image_names: list[str] = list(self._views)
 
     @classmethod
-    def load(cls, scene_dir: str | Path) -> "SceneGroundTruth":
+    def load(cls, scene_dir: str | Path) -> SceneGroundTruth:
         scene_dir = Path(scene_dir)
         for required in (CALIBRATION_DIR, f"{GROUND_TRUTH_DIR}/scene.json", f"{GROUND_TRUTH_DIR}/mesh.ply"):
             if not (scene_dir / required).exists():
-                raise XRefineError(f"{scene_dir / required}: missing; is {scene_dir} a synthetic scene "
-                                   "(xrefine-sfm synth)?")
+                raise XRefineError(
+                    f"{scene_dir / required}: missing; is {scene_dir} a synthetic scene (xrefine-sfm synth)?"
+                )
         reconstruction = pycolmap.Reconstruction(scene_dir / CALIBRATION_DIR)
         meta = json.loads((scene_dir / GROUND_TRUTH_DIR / "scene.json").read_text())
         vertices, triangles = read_ply(scene_dir / GROUND_TRUTH_DIR / "mesh.ply")
@@ -90,8 +96,9 @@ class SceneGroundTruth:
         points = np.where(valid[:, None], center + depth[:, None] * directions, np.nan)
         return points, valid
 
-    def correspondences(self, src_name: str, xy: np.ndarray, dst_name: str,
-                        rel_tol: float = DEFAULT_OCCLUSION_REL_TOL) -> tuple[np.ndarray, np.ndarray]:
+    def correspondences(
+        self, src_name: str, xy: np.ndarray, dst_name: str, rel_tol: float = DEFAULT_OCCLUSION_REL_TOL
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Where the surface seen at src pixel positions xy (N, 2) appears in dst; valid only where it lies
         inside dst and is not occluded there (the ray from dst meets the surface within rel_tol x distance)."""
         points, valid = self.unproject(src_name, xy)

@@ -29,7 +29,9 @@ class Surface:
 class Mesh:
     """All surfaces of a scene merged into one mesh; `surface_of_triangle` maps back to the charts."""
 
-    vertices: np.ndarray  # (V, 3) float64 (float32-representable, so the float32 ray caster sees the same mesh)
+    vertices: (
+        np.ndarray
+    )  # (V, 3) float64 (float32-representable, so the float32 ray caster sees the same mesh)
     triangles: np.ndarray  # (T, 3) int64
     surface_of_triangle: np.ndarray  # (T,) int64
     surfaces: list[Surface]
@@ -60,8 +62,15 @@ def rect(center, normal, up, width: float, height: float, material: str) -> Surf
     return plane_patch(corner, right, up, width, height, material)
 
 
-def plane_patch(corner, s_axis, t_axis, width: float, height: float, material: str,
-                holes: tuple[tuple[float, float, float, float], ...] = ()) -> Surface:
+def plane_patch(
+    corner,
+    s_axis,
+    t_axis,
+    width: float,
+    height: float,
+    material: str,
+    holes: tuple[tuple[float, float, float, float], ...] = (),
+) -> Surface:
     """A planar rectangle spanned by unit axes s, t (front = s x t), optionally with rectangular holes.
 
     Holes `(s0, t0, s1, t1)` are cut by splitting the rectangle into a grid along all hole edges and
@@ -83,8 +92,9 @@ def plane_patch(corner, s_axis, t_axis, width: float, height: float, material: s
     return Surface(vertices, tris, st, (width, height), material)
 
 
-def heightfield(corner, s_axis, t_axis, width: float, height: float, heights: np.ndarray,
-                material: str) -> Surface:
+def heightfield(
+    corner, s_axis, t_axis, width: float, height: float, heights: np.ndarray, material: str
+) -> Surface:
     """A relief over the rectangle (s, t): `heights[nv, nu]` displaces along the front normal s x t.
 
     Border heights should be zero so the relief closes the hole it fills.
@@ -94,8 +104,9 @@ def heightfield(corner, s_axis, t_axis, width: float, height: float, heights: np
     normal = np.cross(s_axis, t_axis)
     ss, tt = np.meshgrid(np.linspace(0, width, nu), np.linspace(0, height, nv))
     st = np.stack([ss.ravel(), tt.ravel()], -1)
-    vertices = (np.asarray(corner, float) + st[:, :1] * s_axis + st[:, 1:] * t_axis
-                + heights.reshape(-1, 1) * normal)
+    vertices = (
+        np.asarray(corner, float) + st[:, :1] * s_axis + st[:, 1:] * t_axis + heights.reshape(-1, 1) * normal
+    )
     return Surface(vertices, grid_triangles(nu, nv), st, (width, height), material)
 
 
@@ -110,8 +121,9 @@ def random_relief(rng: np.random.Generator, nu: int, nv: int, amplitude: float) 
     return amplitude * field * taper
 
 
-def box(center, size, yaw: float, materials: tuple[str, ...], bottom: bool = False,
-        top: Surface | None = None) -> list[Surface]:
+def box(
+    center, size, yaw: float, materials: tuple[str, ...], bottom: bool = False, top: Surface | None = None
+) -> list[Surface]:
     """An axis-up box rotated by `yaw`; `center` is the centre of its bottom face.
 
     `top` replaces the top face (e.g. by a relief on a terrain block); each face is its own chart.
@@ -138,8 +150,9 @@ def box_axes(yaw: float) -> tuple[np.ndarray, np.ndarray]:
     return np.array([c, s, 0.0]), np.array([-s, c, 0.0])
 
 
-def recess(corner, s_axis, t_axis, width: float, height: float, depth: float,
-           back_material: str, side_material: str) -> list[Surface]:
+def recess(
+    corner, s_axis, t_axis, width: float, height: float, depth: float, back_material: str, side_material: str
+) -> list[Surface]:
     """A rectangular niche behind the hole (corner, width x height) of a wall facing s x t."""
     s_axis, t_axis = _unit(s_axis), _unit(t_axis)
     inward = -np.cross(s_axis, t_axis)
@@ -148,15 +161,20 @@ def recess(corner, s_axis, t_axis, width: float, height: float, depth: float,
     far_s, far_t = corner + width * s_axis, corner + height * t_axis
     sides = [  # each side faces into the niche
         plane_patch(corner, inward, t_axis, depth, height, side_material),  # left (faces +s)
-        plane_patch(far_s + depth * inward, -inward, t_axis, depth, height, side_material),  # right (faces -s)
-        plane_patch(corner + depth * inward, -inward, s_axis, depth, width, side_material),  # bottom (faces +t)
+        plane_patch(
+            far_s + depth * inward, -inward, t_axis, depth, height, side_material
+        ),  # right (faces -s)
+        plane_patch(
+            corner + depth * inward, -inward, s_axis, depth, width, side_material
+        ),  # bottom (faces +t)
         plane_patch(far_t, inward, s_axis, depth, width, side_material),  # top (faces -t)
     ]
     return [back] + sides
 
 
-def cylinder(center, radius: float, height: float, segments: int, side_material: str,
-             cap_material: str) -> list[Surface]:
+def cylinder(
+    center, radius: float, height: float, segments: int, side_material: str, cap_material: str
+) -> list[Surface]:
     """An upright cylinder standing on `center` (side chart wrapped once, plus a top cap)."""
     center = np.asarray(center, float)
     ang = np.linspace(0.0, 2 * np.pi, segments + 1)  # the seam vertex is duplicated for the texture wrap

@@ -23,7 +23,7 @@ class Photometric:
     shot_noise: float  # noise variance per unit intensity
 
     @classmethod
-    def sample(cls, rng: np.random.Generator) -> "Photometric":
+    def sample(cls, rng: np.random.Generator) -> Photometric:
         return cls(
             exposure=float(rng.uniform(0.36, 0.5)),
             white_balance=tuple(float(g) for g in rng.uniform(0.92, 1.08, 3)),
@@ -37,12 +37,13 @@ class Photometric:
         return asdict(self)
 
 
-def develop(radiance: np.ndarray, params: Photometric, camera: PinholeCamera,
-            rng: np.random.Generator) -> np.ndarray:
+def develop(
+    radiance: np.ndarray, params: Photometric, camera: PinholeCamera, rng: np.random.Generator
+) -> np.ndarray:
     """Turn a linear radiance image (H, W, 3) into the 8-bit RGB image the camera would record."""
     image = radiance * (params.exposure / max(float(radiance.mean()), 1e-6))
     image = image * np.asarray(params.white_balance, np.float32)
-    ys, xs = np.mgrid[0:camera.height, 0:camera.width].astype(np.float32) + 0.5
+    ys, xs = np.mgrid[0 : camera.height, 0 : camera.width].astype(np.float32) + 0.5
     r2 = ((xs - camera.cx) ** 2 + (ys - camera.cy) ** 2) / (0.25 * (camera.width**2 + camera.height**2))
     image *= (1.0 - params.vignetting * r2)[:, :, None]
     image = cv2.GaussianBlur(image, (0, 0), params.blur_sigma, borderType=cv2.BORDER_REFLECT)

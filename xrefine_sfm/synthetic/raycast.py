@@ -21,8 +21,9 @@ class MeshRaycaster:
         self.vertices = np.asarray(vertices, np.float64)
         self.triangles = np.asarray(triangles, np.int64)
         self._scene = o3d.t.geometry.RaycastingScene()
-        self._scene.add_triangles(o3c.Tensor(self.vertices.astype(np.float32)),
-                                  o3c.Tensor(self.triangles.astype(np.uint32)))
+        self._scene.add_triangles(
+            o3c.Tensor(self.vertices.astype(np.float32)), o3c.Tensor(self.triangles.astype(np.uint32))
+        )
         v0, v1, v2 = (self.vertices[self.triangles[:, k]] for k in range(3))
         self.normals = np.cross(v1 - v0, v2 - v0)  # unnormalised; only the plane matters
         self.offsets = np.einsum("ij,ij->i", self.normals, v0)
@@ -52,7 +53,9 @@ class MeshRaycaster:
             tri[sl][hit] = p
         return t, tri
 
-    def visible(self, center: np.ndarray, points: np.ndarray, abs_tol: float, rel_tol: float = 0.0) -> np.ndarray:
+    def visible(
+        self, center: np.ndarray, points: np.ndarray, abs_tol: float, rel_tol: float = 0.0
+    ) -> np.ndarray:
         """Whether each point is seen from `center`: the first surface along the ray lies within
         abs_tol + rel_tol * distance of the point (not in front of it)."""
         offsets = np.asarray(points, np.float64) - center

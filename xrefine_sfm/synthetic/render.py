@@ -32,8 +32,14 @@ class Shader:
     atlas_width: int
 
     @classmethod
-    def build(cls, mesh: Mesh, vertex_uv: np.ndarray, atlas: np.ndarray,
-              lights: list[tuple[np.ndarray, float]], ambient: float) -> "Shader":
+    def build(
+        cls,
+        mesh: Mesh,
+        vertex_uv: np.ndarray,
+        atlas: np.ndarray,
+        lights: list[tuple[np.ndarray, float]],
+        ambient: float,
+    ) -> Shader:
         tri = mesh.triangles
         v0, v1, v2 = (mesh.vertices[tri[:, k]] for k in range(3))
         face_normals = np.cross(v1 - v0, v2 - v0)  # length = 2 x area: area-weighted vertex normals
@@ -45,8 +51,17 @@ class Shader:
         for direction, strength in lights:
             shade += strength * np.clip(np.einsum("ij,j->i", normals, direction), 0.0, None)
         q, s = vertex_uv[tri], shade[tri]
-        table = np.concatenate([q[:, 0], q[:, 1] - q[:, 0], q[:, 2] - q[:, 0],
-                                s[:, :1], s[:, 1:2] - s[:, :1], s[:, 2:] - s[:, :1]], axis=1)
+        table = np.concatenate(
+            [
+                q[:, 0],
+                q[:, 1] - q[:, 0],
+                q[:, 2] - q[:, 0],
+                s[:, :1],
+                s[:, 1:2] - s[:, :1],
+                s[:, 2:] - s[:, :1],
+            ],
+            axis=1,
+        )
         return cls(table.astype(np.float32), atlas.reshape(-1, 3), atlas.shape[1])
 
     def shade(self, prim: np.ndarray, bary: np.ndarray) -> np.ndarray:
@@ -79,8 +94,9 @@ class Shader:
         return top
 
 
-def render(raycaster: MeshRaycaster, shader: Shader, camera: PinholeCamera, pose: Pose, supersampling: int,
-           sky: bool) -> np.ndarray:
+def render(
+    raycaster: MeshRaycaster, shader: Shader, camera: PinholeCamera, pose: Pose, supersampling: int, sky: bool
+) -> np.ndarray:
     """Linear radiance image (H, W, 3) float32: the box-filtered mean of supersampling^2 rays per pixel."""
     s = supersampling
     offsets = (np.arange(s) + 0.5) / s
@@ -92,7 +108,9 @@ def render(raycaster: MeshRaycaster, shader: Shader, camera: PinholeCamera, pose
 
     def block(r0: int) -> None:
         r1 = min(r0 + rows, camera.height)
-        down = (((np.arange(r0, r1)[:, None] + offsets).ravel() - camera.cy) / camera.fy)[:, None] * R[1] + R[2]
+        down = (((np.arange(r0, r1)[:, None] + offsets).ravel() - camera.cy) / camera.fy)[:, None] * R[1] + R[
+            2
+        ]
         rays = np.empty((len(down), len(across), 6), np.float32)
         rays[..., :3] = center
         rays[..., 3:] = down[:, None, :] + across[None, :, :]
@@ -115,7 +133,7 @@ def render(raycaster: MeshRaycaster, shader: Shader, camera: PinholeCamera, pose
 
 def depth_map(raycaster: MeshRaycaster, camera: PinholeCamera, pose: Pose) -> np.ndarray:
     """z-depth (H, W) float32 of the ray through each pixel centre (i + 0.5, j + 0.5); inf where nothing is hit."""
-    ys, xs = np.mgrid[0:camera.height, 0:camera.width] + 0.5
+    ys, xs = np.mgrid[0 : camera.height, 0 : camera.width] + 0.5
     directions = rotate(pose.R.T, camera.pixel_rays(xs, ys).reshape(-1, 3))  # camera z = 1: t is the z-depth
     t, _ = raycaster.intersect(pose.center, directions)
     return t.reshape(camera.height, camera.width).astype(np.float32)
@@ -127,8 +145,15 @@ def sky_colour(directions: np.ndarray) -> np.ndarray:
     return SKY_HORIZON + (SKY_ZENITH - SKY_HORIZON) * elevation[:, None].astype(np.float32)
 
 
-def texel_sizes(raycaster: MeshRaycaster, mesh: Mesh, camera: PinholeCamera, poses: list[Pose],
-                budget: float, detail: float = 0.8, stride: int = 8) -> np.ndarray:
+def texel_sizes(
+    raycaster: MeshRaycaster,
+    mesh: Mesh,
+    camera: PinholeCamera,
+    poses: list[Pose],
+    budget: float,
+    detail: float = 0.8,
+    stride: int = 8,
+) -> np.ndarray:
     """Texel size (metres) per surface from a coarse preview of every view.
 
     A surface gets texels slightly finer (`detail`) than one pixel at the 10th-percentile distance it is
@@ -136,7 +161,7 @@ def texel_sizes(raycaster: MeshRaycaster, mesh: Mesh, camera: PinholeCamera, pos
     by the same factor, and no chart side exceeds 8190 texels.
     """
     f = 0.5 * (camera.fx + camera.fy)
-    ys, xs = np.mgrid[stride // 2:camera.height:stride, stride // 2:camera.width:stride] + 0.5
+    ys, xs = np.mgrid[stride // 2 : camera.height : stride, stride // 2 : camera.width : stride] + 0.5
     rays = camera.pixel_rays(xs, ys).reshape(-1, 3)
     surface_ids, distances = [], []
     for pose in poses:

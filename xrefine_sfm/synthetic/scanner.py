@@ -28,10 +28,17 @@ class Station:
     position: np.ndarray
 
     @classmethod
-    def sample(cls, rng: np.random.Generator, position: np.ndarray) -> "Station":
+    def sample(cls, rng: np.random.Generator, position: np.ndarray) -> Station:
         """A levelled scanner (tilt within 2 degrees) with a random heading at `position`."""
         yaw, pitch, roll = rng.uniform(0, 2 * np.pi), *np.deg2rad(rng.uniform(-2, 2, 2))
-        cz, sz, cy, sy, cx, sx = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
+        cz, sz, cy, sy, cx, sx = (
+            np.cos(yaw),
+            np.sin(yaw),
+            np.cos(pitch),
+            np.sin(pitch),
+            np.cos(roll),
+            np.sin(roll),
+        )
         Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
         Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
         Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
@@ -56,7 +63,7 @@ def scan(raycaster: MeshRaycaster, station: Station, step_deg: float) -> np.ndar
     rows = max(1, (1 << 21) // len(azimuth))
     points = []
     for r0 in range(0, len(inclination), rows):
-        inc, az = np.meshgrid(inclination[r0:r0 + rows], azimuth, indexing="ij")
+        inc, az = np.meshgrid(inclination[r0 : r0 + rows], azimuth, indexing="ij")
         local = np.stack([np.sin(inc) * np.cos(az), np.sin(inc) * np.sin(az), np.cos(inc)], -1).reshape(-1, 3)
         directions = rotate(station.rotation, local)
         t, _ = raycaster.intersect(station.position, directions)
@@ -65,8 +72,14 @@ def scan(raycaster: MeshRaycaster, station: Station, step_deg: float) -> np.ndar
     return np.concatenate(points)
 
 
-def covisible(raycaster: MeshRaycaster, points: np.ndarray, camera: PinholeCamera, poses: list[Pose],
-              min_views: int = MIN_VIEWS, tolerance: float = OCCLUSION_TOLERANCE) -> np.ndarray:
+def covisible(
+    raycaster: MeshRaycaster,
+    points: np.ndarray,
+    camera: PinholeCamera,
+    poses: list[Pose],
+    min_views: int = MIN_VIEWS,
+    tolerance: float = OCCLUSION_TOLERANCE,
+) -> np.ndarray:
     """Mask of the points seen by at least `min_views` images (inside the image, not occluded)."""
     counts = np.zeros(len(points), np.int64)
     for pose in poses:

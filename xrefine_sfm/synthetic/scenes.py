@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .mesh import (Surface, box, box_axes, cylinder, heightfield, plane_patch, random_relief, recess)
+from .mesh import Surface, box, box_axes, cylinder, heightfield, plane_patch, random_relief, recess
 
 X, Y, Z = np.eye(3)
 RELIEF_SPACING = 0.012  # metres between relief vertices
@@ -38,8 +38,16 @@ class Layout:
     sky: bool  # whether rays can leave the scene (outdoor)
 
 
-def _relief(rng: np.random.Generator, corner, s_axis, t_axis, width: float, height: float, amplitude: float,
-            material: str) -> Surface:
+def _relief(
+    rng: np.random.Generator,
+    corner,
+    s_axis,
+    t_axis,
+    width: float,
+    height: float,
+    amplitude: float,
+    material: str,
+) -> Surface:
     nu, nv = max(8, int(width / RELIEF_SPACING)), max(8, int(height / RELIEF_SPACING))
     return heightfield(corner, s_axis, t_axis, width, height, random_relief(rng, nu, nv, amplitude), material)
 
@@ -58,8 +66,12 @@ def indoor(rng: np.random.Generator, num_images: int) -> Layout:
         plane_patch((-lx / 2, ly / 2, hz), X, -Y, lx, ly, _choice(rng, ("plaster", "paint"))),
     ]
     # Walls as (corner, s axis, length); the front (s x z) faces into the room.
-    walls = [((lx / 2, -ly / 2, 0), -X, lx), ((-lx / 2, ly / 2, 0), X, lx),
-             ((-lx / 2, -ly / 2, 0), Y, ly), ((lx / 2, ly / 2, 0), -Y, ly)]
+    walls = [
+        ((lx / 2, -ly / 2, 0), -X, lx),
+        ((-lx / 2, ly / 2, 0), X, lx),
+        ((-lx / 2, -ly / 2, 0), Y, ly),
+        ((lx / 2, ly / 2, 0), -Y, ly),
+    ]
     relief_wall = int(rng.integers(4))
     relief_w, relief_h = rng.uniform(1.2, 2.0), rng.uniform(0.8, 1.2)
     relief_s0 = rng.uniform(0.5, walls[relief_wall][2] - relief_w - 0.5)
@@ -70,8 +82,18 @@ def indoor(rng: np.random.Generator, num_images: int) -> Layout:
         if k == relief_wall:
             hole = (relief_s0, relief_t0, relief_s0 + relief_w, relief_t0 + relief_h)
             surfaces.append(plane_patch(corner, s_axis, Z, length, hz, material, holes=(hole,)))
-            surfaces.append(_relief(rng, corner + relief_s0 * s_axis + relief_t0 * Z, s_axis, Z, relief_w, relief_h,
-                                    rng.uniform(0.05, 0.12), "stone"))
+            surfaces.append(
+                _relief(
+                    rng,
+                    corner + relief_s0 * s_axis + relief_t0 * Z,
+                    s_axis,
+                    Z,
+                    relief_w,
+                    relief_h,
+                    rng.uniform(0.05, 0.12),
+                    "stone",
+                )
+            )
         else:
             surfaces.append(plane_patch(corner, s_axis, Z, length, hz, material))
     # Cabinets against the walls, kept clear of the relief.
@@ -80,13 +102,21 @@ def indoor(rng: np.random.Generator, num_images: int) -> Layout:
         corner, s_axis, length = walls[k]
         width, depth, height = rng.uniform(0.6, 1.4), rng.uniform(0.3, 0.45), rng.uniform(0.5, 2.0)
         s = rng.uniform(width / 2 + 0.2, length - width / 2 - 0.2)
-        if k == relief_wall and s + width / 2 > relief_s0 - 0.1 and s - width / 2 < relief_s0 + relief_w + 0.1:
+        if (
+            k == relief_wall
+            and s + width / 2 > relief_s0 - 0.1
+            and s - width / 2 < relief_s0 + relief_w + 0.1
+        ):
             continue
         inward = np.cross(s_axis, Z)
         base = np.asarray(corner) + s * s_axis + (0.5 * depth + 0.002) * inward
         yaw = float(np.arctan2(s_axis[1], s_axis[0]))
-        surfaces += box(base, (width, depth, height), yaw, (_choice(rng, ("wood", "paint", "pictures")),
-                                                          "wood", "paint", "pictures", "wood"))
+        surfaces += box(
+            base,
+            (width, depth, height),
+            yaw,
+            (_choice(rng, ("wood", "paint", "pictures")), "wood", "paint", "pictures", "wood"),
+        )
     # The central cluster.
     centre = np.array([rng.uniform(-0.15, 0.15), rng.uniform(-0.15, 0.15), 0.0])
     surfaces += _table_with_objects(rng, centre)
@@ -95,11 +125,19 @@ def indoor(rng: np.random.Generator, num_images: int) -> Layout:
         r = rng.uniform(0.95, 1.1)
         pos = centre + r * np.array([np.cos(a), np.sin(a), 0.0])
         if k % 3 == 2:
-            surfaces += cylinder(pos, rng.uniform(0.12, 0.2), rng.uniform(0.35, 0.6), 48,
-                                 _choice(rng, ("paint", "pictures")), "paint")
+            surfaces += cylinder(
+                pos,
+                rng.uniform(0.12, 0.2),
+                rng.uniform(0.35, 0.6),
+                48,
+                _choice(rng, ("paint", "pictures")),
+                "paint",
+            )
         else:
             size = rng.uniform(0.2, 0.44, 3)
-            surfaces += box(pos, size, rng.uniform(0, np.pi), ("pictures", "paint", "wood", "pictures", "paint"))
+            surfaces += box(
+                pos, size, rng.uniform(0, np.pi), ("pictures", "paint", "wood", "pictures", "paint")
+            )
     # The walk: an arc around the cluster (15-25 degrees per image, at most 340 in all), looking at it;
     # every fourth view looks across the room.
     rx, ry = lx / 2 - 0.9, ly / 2 - 0.9
@@ -113,7 +151,9 @@ def indoor(rng: np.random.Generator, num_images: int) -> Layout:
         target = centre + np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(0.3, 0.9)])
         if i % 4 == 3:
             across = target - cam
-            target = cam + 2.5 * np.array([across[0], across[1], 0.0]) + np.array([0, 0, rng.uniform(-0.5, 0.3)])
+            target = (
+                cam + 2.5 * np.array([across[0], across[1], 0.0]) + np.array([0, 0, rng.uniform(-0.5, 0.3)])
+            )
         views.append(View(cam, target, rng.uniform(-0.05, 0.05)))
     stations = []
     for a in start + span * np.array([0.25, 0.75]) + np.pi / 8:
@@ -129,8 +169,9 @@ def _table_with_objects(rng: np.random.Generator, centre: np.ndarray) -> list[Su
     yaw = rng.uniform(0, np.pi)
     ex, ey = box_axes(yaw)
     top_material = _choice(rng, ("wood", "paint"))
-    surfaces = box(centre + (height - 0.05) * Z, (tx, ty, 0.05), yaw, ("wood",) * 4 + (top_material, "wood"),
-                   bottom=True)
+    surfaces = box(
+        centre + (height - 0.05) * Z, (tx, ty, 0.05), yaw, ("wood",) * 4 + (top_material, "wood"), bottom=True
+    )
     for sx, sy in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
         leg = centre + sx * (tx / 2 - 0.06) * ex + sy * (ty / 2 - 0.06) * ey
         surfaces += box(leg, (0.05, 0.05, height - 0.05), yaw, ("wood",))
@@ -171,8 +212,16 @@ def outdoor(rng: np.random.Generator, num_images: int) -> Layout:
             if f == 0 and c == door_col:
                 s0, t0 = c * col_w + (col_w - door_w) / 2, steps * 0.16
                 holes.append((s0, t0, s0 + door_w, t0 + door_h))
-                surfaces += recess(corner + s0 * X + t0 * Z, X, Z, door_w, door_h, 0.4,
-                                   _choice(rng, ("wood", "paint")), "plaster")
+                surfaces += recess(
+                    corner + s0 * X + t0 * Z,
+                    X,
+                    Z,
+                    door_w,
+                    door_h,
+                    0.4,
+                    _choice(rng, ("wood", "paint")),
+                    "plaster",
+                )
                 continue
             s0, t0 = c * col_w + (col_w - ww) / 2, f * floor_h + sill
             holes.append((s0, t0, s0 + ww, t0 + wh))
@@ -180,14 +229,27 @@ def outdoor(rng: np.random.Generator, num_images: int) -> Layout:
             surfaces += recess(corner + s0 * X + t0 * Z, X, Z, ww, wh, depth, "window", "plaster")
             back = corner + depth * Y
             mid_s = s0 + ww / 2
-            surfaces += box(back + mid_s * X + (t0 + 0.001) * Z - 0.026 * Y, (0.05, 0.05, wh - 0.002), 0.0, ("paint",))
-            surfaces += box(back + mid_s * X + (t0 + wh * 0.62) * Z - 0.026 * Y,
-                            (ww - 0.002, 0.05, 0.05), 0.0, ("paint",))
+            surfaces += box(
+                back + mid_s * X + (t0 + 0.001) * Z - 0.026 * Y, (0.05, 0.05, wh - 0.002), 0.0, ("paint",)
+            )
+            surfaces += box(
+                back + mid_s * X + (t0 + wh * 0.62) * Z - 0.026 * Y, (ww - 0.002, 0.05, 0.05), 0.0, ("paint",)
+            )
             if f >= 1 and rng.random() < 0.6:
                 panel = (s0, f * floor_h + 0.2, s0 + ww, f * floor_h + sill - 0.1)
                 holes.append(panel)
-                surfaces.append(_relief(rng, corner + panel[0] * X + panel[1] * Z, X, Z, panel[2] - panel[0],
-                                        panel[3] - panel[1], rng.uniform(0.03, 0.08), "stone"))
+                surfaces.append(
+                    _relief(
+                        rng,
+                        corner + panel[0] * X + panel[1] * Z,
+                        X,
+                        Z,
+                        panel[2] - panel[0],
+                        panel[3] - panel[1],
+                        rng.uniform(0.03, 0.08),
+                        "stone",
+                    )
+                )
     surfaces.append(plane_patch(corner, X, Z, wf, hf, facade_material, holes=tuple(holes)))
     trim = _choice(rng, ("stone", "paint", "plaster"))
     surfaces += box(np.array([0.0, -0.1, floor_h - 0.1]), (wf + 0.2, 0.2, 0.25), 0.0, (trim,))
@@ -219,26 +281,38 @@ def outdoor(rng: np.random.Generator, num_images: int) -> Layout:
     for i, x in enumerate(xs):
         y = rng.uniform(-4.6, -3.8) if i % 3 == 1 else rng.uniform(-9.0, -5.5)
         cam = np.array([x, y, rng.uniform(1.5, 1.8)])
-        aim = np.clip(x + rng.uniform(-0.2, 0.2) * wf, -0.4 * wf, 0.4 * wf)  # on the facade, obliquely at the ends
+        aim = np.clip(
+            x + rng.uniform(-0.2, 0.2) * wf, -0.4 * wf, 0.4 * wf
+        )  # on the facade, obliquely at the ends
         target = np.array([aim, 0.0, rng.uniform(1.0, 0.4 * hf)])
         views.append(View(cam, target, rng.uniform(-0.03, 0.03)))
-    stations = [np.array([x + rng.uniform(-1, 1), rng.uniform(-7.5, -4.5), rng.uniform(1.4, 1.7)])
-                for x in (-wf / 3, 0.0, wf / 3)]
+    stations = [
+        np.array([x + rng.uniform(-1, 1), rng.uniform(-7.5, -4.5), rng.uniform(1.4, 1.7)])
+        for x in (-wf / 3, 0.0, wf / 3)
+    ]
     elevation, azimuth = np.deg2rad(rng.uniform(25, 55)), np.deg2rad(rng.uniform(-150, -30))
-    sun = np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
-    return Layout(surfaces, views, stations, [(sun, 0.55), (_unit([0.2, -1.0, 0.3]), 0.15)], ambient=0.45,
-                  sky=True)
+    sun = np.array(
+        [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)]
+    )
+    return Layout(
+        surfaces, views, stations, [(sun, 0.55), (_unit([0.2, -1.0, 0.3]), 0.15)], ambient=0.45, sky=True
+    )
 
 
 def _street_furniture(rng: np.random.Generator, wf: float) -> list[Surface]:
     """A bench, planters, bollards and a lamp post between the facade and the walk (y in [-3.2, -1.2])."""
     surfaces = []
     xs = rng.permutation(np.linspace(-0.45 * wf, 0.45 * wf, 7))
-    surfaces += box(np.array([xs[0], rng.uniform(-3.0, -2.0), 0.0]), (1.6, 0.45, 0.45), rng.uniform(-0.2, 0.2),
-                    ("wood",))
+    surfaces += box(
+        np.array([xs[0], rng.uniform(-3.0, -2.0), 0.0]), (1.6, 0.45, 0.45), rng.uniform(-0.2, 0.2), ("wood",)
+    )
     for x in xs[1:3]:
-        surfaces += box(np.array([x, rng.uniform(-3.0, -1.6), 0.0]), (0.8, 0.8, 0.6), rng.uniform(0, 1.5),
-                        ("stone", "paint"))
+        surfaces += box(
+            np.array([x, rng.uniform(-3.0, -1.6), 0.0]),
+            (0.8, 0.8, 0.6),
+            rng.uniform(0, 1.5),
+            ("stone", "paint"),
+        )
     for x in xs[3:6]:
         surfaces += cylinder(np.array([x, rng.uniform(-2.6, -1.4), 0.0]), 0.1, 0.9, 32, "paint", "paint")
     surfaces += cylinder(np.array([xs[6], rng.uniform(-3.2, -2.6), 0.0]), 0.07, 4.0, 32, "paint", "paint")
@@ -251,8 +325,11 @@ def _ground(rng: np.random.Generator, wf: float) -> list[Surface]:
     far = _choice(rng, ("ground", "stone"))
     x1 = 3.0 * np.ceil((wf / 2 + 6.0) / 3.0)
     y1, big = 15.0, 80.0
-    surfaces = [plane_patch((x, y, 0), X, Y, 3.0, 3.0, near)
-                for x in np.arange(-x1, x1, 3.0) for y in np.arange(-y1, 0.0, 3.0)]
+    surfaces = [
+        plane_patch((x, y, 0), X, Y, 3.0, 3.0, near)
+        for x in np.arange(-x1, x1, 3.0)
+        for y in np.arange(-y1, 0.0, 3.0)
+    ]
     surfaces += [
         plane_patch((-big, -big, 0), X, Y, big - x1, 2 * big, far),
         plane_patch((x1, -big, 0), X, Y, big - x1, 2 * big, far),

@@ -8,7 +8,7 @@ Photographs are only those shipped inside the scikit-image wheel (no download), 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 
 import cv2
 import numpy as np
@@ -42,7 +42,7 @@ class Atlas:
     texel_sizes: np.ndarray  # (S,) float64 metres per texel
 
 
-@lru_cache(maxsize=None)
+@cache
 def load_photo(name: str) -> np.ndarray:
     """A bundled scikit-image photograph as float32 RGB in [0, 1]."""
     import skimage.data
@@ -58,7 +58,10 @@ def load_photo(name: str) -> np.ndarray:
 
 def build_atlas(mesh: Mesh, texel_sizes: np.ndarray, rng: np.random.Generator) -> Atlas:
     """Generate every surface's texture at its texel size and shelf-pack them into one atlas."""
-    charts = [make_texture(s.material, rng, _chart_shape(s, t), float(t)) for s, t in zip(mesh.surfaces, texel_sizes)]
+    charts = [
+        make_texture(s.material, rng, _chart_shape(s, t), float(t))
+        for s, t in zip(mesh.surfaces, texel_sizes)
+    ]
     padded = [cv2.copyMakeBorder(c, GUTTER, GUTTER, GUTTER, GUTTER, cv2.BORDER_REPLICATE) for c in charts]
     total = sum(p.shape[0] * p.shape[1] for p in padded)
     width = max(max(p.shape[1] for p in padded), 2048, int(np.sqrt(total) * 1.05))
@@ -72,7 +75,7 @@ def build_atlas(mesh: Mesh, texel_sizes: np.ndarray, rng: np.random.Generator) -
         x, shelf = x + w, max(shelf, h)
     image = np.zeros((y + shelf, width, 3), np.uint8)
     for (x, y), p in zip(origins, padded):
-        image[y:y + p.shape[0], x:x + p.shape[1]] = p
+        image[y : y + p.shape[0], x : x + p.shape[1]] = p
     return Atlas(image, origins + GUTTER, np.asarray(texel_sizes, np.float64))
 
 
@@ -102,8 +105,15 @@ def make_texture(material: str, rng: np.random.Generator, shape: tuple[int, int]
     return image
 
 
-def noise(rng: np.random.Generator, shape: tuple[int, int], texel: float, min_cell: float, max_cell: float,
-          beta: float = 0.7, aspect: float = 1.0) -> np.ndarray:
+def noise(
+    rng: np.random.Generator,
+    shape: tuple[int, int],
+    texel: float,
+    min_cell: float,
+    max_cell: float,
+    beta: float = 0.7,
+    aspect: float = 1.0,
+) -> np.ndarray:
     """Zero-mean, unit-variance multi-scale value noise with cells from min_cell to max_cell metres.
 
     Octave amplitudes grow as cell**beta; `aspect` > 1 stretches the cells along s (wood grain).
@@ -117,17 +127,26 @@ def noise(rng: np.random.Generator, shape: tuple[int, int], texel: float, min_ce
         gh = int(np.ceil(h * texel / cell)) + 3
         gw = int(np.ceil(w * texel / (cell * aspect))) + 3
         grid = rng.standard_normal((gh, gw)).astype(np.float32)
-        up = cv2.resize(grid, (int(round(gw * cell * aspect / texel)), int(round(gh * cell / texel))),
-                        interpolation=cv2.INTER_CUBIC)
+        up = cv2.resize(
+            grid,
+            (int(round(gw * cell * aspect / texel)), int(round(gh * cell / texel))),
+            interpolation=cv2.INTER_CUBIC,
+        )
         oy, ox = rng.integers(0, up.shape[0] - h + 1), rng.integers(0, up.shape[1] - w + 1)
-        total += cell ** beta * up[oy:oy + h, ox:ox + w]
+        total += cell**beta * up[oy : oy + h, ox : ox + w]
     return (total - total.mean()) / max(float(total.std()), 1e-12)
 
 
-def _colour(rng: np.random.Generator, value: tuple[float, float], saturation: tuple[float, float],
-            hue: tuple[float, float] = (0.0, 180.0)) -> np.ndarray:
+def _colour(
+    rng: np.random.Generator,
+    value: tuple[float, float],
+    saturation: tuple[float, float],
+    hue: tuple[float, float] = (0.0, 180.0),
+) -> np.ndarray:
     """A random RGB colour in [0, 1] from HSV ranges (OpenCV hue scale 0-180)."""
-    hsv = np.array([[[rng.uniform(*hue), rng.uniform(*saturation) * 255, rng.uniform(*value) * 255]]], np.uint8)
+    hsv = np.array(
+        [[[rng.uniform(*hue), rng.uniform(*saturation) * 255, rng.uniform(*value) * 255]]], np.uint8
+    )
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0].astype(np.float32) / 255.0
 
 
@@ -141,8 +160,9 @@ def _sigmoid(x: np.ndarray) -> np.ndarray:
     return 1.0 / (1.0 + np.exp(-x))
 
 
-def _tiled_photo(rng: np.random.Generator, name: str, shape: tuple[int, int], texel: float,
-                 tile_m: float) -> np.ndarray:
+def _tiled_photo(
+    rng: np.random.Generator, name: str, shape: tuple[int, int], texel: float, tile_m: float
+) -> np.ndarray:
     """A photograph tiled across the chart with a physical tile width of tile_m metres."""
     photo = load_photo(name)
     tw = max(4, int(round(tile_m / texel)))
@@ -152,11 +172,12 @@ def _tiled_photo(rng: np.random.Generator, name: str, shape: tuple[int, int], te
     reps = (shape[0] // th + 2, shape[1] // tw + 2)
     tiled = np.tile(tile, (reps[0], reps[1], 1))
     oy, ox = rng.integers(0, th), rng.integers(0, tw)
-    return np.clip(tiled[oy:oy + shape[0], ox:ox + shape[1]], 0.0, 1.0)
+    return np.clip(tiled[oy : oy + shape[0], ox : ox + shape[1]], 0.0, 1.0)
 
 
-def _paste_pictures(rng: np.random.Generator, image: np.ndarray, texel: float, count: int,
-                    size_m: tuple[float, float]) -> None:
+def _paste_pictures(
+    rng: np.random.Generator, image: np.ndarray, texel: float, count: int, size_m: tuple[float, float]
+) -> None:
     """Paste framed photographs (upright when t points up) at random places, in place."""
     h, w = image.shape[:2]
     for _ in range(count):
@@ -167,10 +188,11 @@ def _paste_pictures(rng: np.random.Generator, image: np.ndarray, texel: float, c
         if pw + 2 * frame >= w or ph + 2 * frame >= h or pw < 8:
             continue
         y, x = rng.integers(0, h - ph - 2 * frame), rng.integers(0, w - pw - 2 * frame)
-        image[y:y + ph + 2 * frame, x:x + pw + 2 * frame] = _colour(rng, (0.05, 0.9), (0.0, 0.5))
+        image[y : y + ph + 2 * frame, x : x + pw + 2 * frame] = _colour(rng, (0.05, 0.9), (0.0, 0.5))
         interp = cv2.INTER_AREA if pw < photo.shape[1] else cv2.INTER_CUBIC
-        image[y + frame:y + frame + ph, x + frame:x + frame + pw] = cv2.resize(photo, (pw, ph),
-                                                                               interpolation=interp)[::-1]
+        image[y + frame : y + frame + ph, x + frame : x + frame + pw] = cv2.resize(
+            photo, (pw, ph), interpolation=interp
+        )[::-1]
 
 
 def _plaster(rng: np.random.Generator, shape: tuple[int, int], texel: float) -> np.ndarray:
@@ -205,15 +227,20 @@ def _tiles(rng: np.random.Generator, shape: tuple[int, int], texel: float) -> np
     """A tiled photograph (bricks or gravel) under a slowly varying tint."""
     name = ("brick", "gravel")[rng.integers(2)]
     photo = _tiled_photo(rng, name, shape, texel, rng.uniform(0.5, 1.5))
-    tint = _palette(_sigmoid(noise(rng, shape, texel, 0.1, 2.0)), [_colour(rng, (0.6, 1.0), (0.1, 0.5))
-                                                                   for _ in range(2)])
+    tint = _palette(
+        _sigmoid(noise(rng, shape, texel, 0.1, 2.0)), [_colour(rng, (0.6, 1.0), (0.1, 0.5)) for _ in range(2)]
+    )
     return photo * tint * 1.3
 
 
 def _brick(rng: np.random.Generator, shape: tuple[int, int], texel: float) -> np.ndarray:
     """Brick wall photograph, tiled and tinted."""
     photo = _tiled_photo(rng, "brick", shape, texel, rng.uniform(0.8, 1.6))
-    return photo * _colour(rng, (0.8, 1.0), (0.1, 0.4)) * (1.0 + 0.15 * noise(rng, shape, texel, 0.05, 2.0))[..., None]
+    return (
+        photo
+        * _colour(rng, (0.8, 1.0), (0.1, 0.4))
+        * (1.0 + 0.15 * noise(rng, shape, texel, 0.05, 2.0))[..., None]
+    )
 
 
 def _stone(rng: np.random.Generator, shape: tuple[int, int], texel: float) -> np.ndarray:
@@ -230,7 +257,9 @@ def _wood(rng: np.random.Generator, shape: tuple[int, int], texel: float) -> np.
     rings = np.sin(12.0 * grain + 3.0 * noise(rng, shape, texel, 0.05, 0.4))
     t = np.clip(0.5 + 0.3 * rings + 0.15 * grain, 0.0, 1.0)
     brown = (8.0, 22.0)
-    return _palette(t, [_colour(rng, (0.25, 0.45), (0.5, 0.8), brown), _colour(rng, (0.55, 0.85), (0.3, 0.6), brown)])
+    return _palette(
+        t, [_colour(rng, (0.25, 0.45), (0.5, 0.8), brown), _colour(rng, (0.55, 0.85), (0.3, 0.6), brown)]
+    )
 
 
 def _ground(rng: np.random.Generator, shape: tuple[int, int], texel: float) -> np.ndarray:
@@ -249,8 +278,16 @@ def _window(rng: np.random.Generator, shape: tuple[int, int], texel: float) -> n
 
 
 MATERIALS = {
-    "plaster": _plaster, "paint": _paint, "posters": _posters, "pictures": _pictures, "tiles": _tiles,
-    "brick": _brick, "stone": _stone, "wood": _wood, "ground": _ground, "window": _window,
+    "plaster": _plaster,
+    "paint": _paint,
+    "posters": _posters,
+    "pictures": _pictures,
+    "tiles": _tiles,
+    "brick": _brick,
+    "stone": _stone,
+    "wood": _wood,
+    "ground": _ground,
+    "window": _window,
 }
 MARK_DENSITY = {"plaster": 12.0, "paint": 20.0, "posters": 6.0, "pictures": 15.0, "wood": 4.0, "stone": 8.0}
 
@@ -272,14 +309,35 @@ def _draw_marks(image: np.ndarray, rng: np.random.Generator, texel: float, densi
         if kind == 0:
             cv2.circle(image, (int(cx), int(cy)), max(int(size), scale), colour, -1, cv2.LINE_AA, shift)
         elif kind == 1:
-            cv2.circle(image, (int(cx), int(cy)), max(int(size), scale), colour, max(1, int(size / scale / 4)),
-                       cv2.LINE_AA, shift)
+            cv2.circle(
+                image,
+                (int(cx), int(cy)),
+                max(int(size), scale),
+                colour,
+                max(1, int(size / scale / 4)),
+                cv2.LINE_AA,
+                shift,
+            )
         elif kind == 2:
             half = size * rng.uniform(0.3, 1.0)
-            cv2.rectangle(image, (int(cx - size), int(cy - half)), (int(cx + size), int(cy + half)), colour, -1,
-                          cv2.LINE_AA, shift)
+            cv2.rectangle(
+                image,
+                (int(cx - size), int(cy - half)),
+                (int(cx + size), int(cy + half)),
+                colour,
+                -1,
+                cv2.LINE_AA,
+                shift,
+            )
         else:
             angle = rng.uniform(0, np.pi)
             dx, dy = 2 * size * np.cos(angle), 2 * size * np.sin(angle)
-            cv2.line(image, (int(cx - dx), int(cy - dy)), (int(cx + dx), int(cy + dy)), colour,
-                     max(1, int(size / scale / 5)), cv2.LINE_AA, shift)
+            cv2.line(
+                image,
+                (int(cx - dx), int(cy - dy)),
+                (int(cx + dx), int(cy + dy)),
+                colour,
+                max(1, int(size / scale / 5)),
+                cv2.LINE_AA,
+                shift,
+            )

@@ -14,8 +14,10 @@ VECTOR_FIELDS = ("base1", "base2", "offset1", "offset2", "gt1", "gt2", "gt2_exac
 
 def gather(samples: SampleSet, index: np.ndarray) -> dict[str, torch.Tensor]:
     """Tensors of the samples at ``index``: patches [B, 1, 11, 11] in [0, 1], vectors float32, pose per sample."""
-    batch = {name: torch.from_numpy(getattr(samples, name)[index]).unsqueeze(1).float().div_(255.0)
-             for name in PATCH_FIELDS}
+    batch = {
+        name: torch.from_numpy(getattr(samples, name)[index]).unsqueeze(1).float().div_(255.0)
+        for name in PATCH_FIELDS
+    }
     for name in VECTOR_FIELDS:
         batch[name] = torch.from_numpy(getattr(samples, name)[index].astype(np.float32))
     pair = samples.pair[index]
@@ -28,8 +30,9 @@ def gather(samples: SampleSet, index: np.ndarray) -> dict[str, torch.Tensor]:
     return batch
 
 
-def resample_references(batch: dict[str, torch.Tensor], rng: np.random.Generator, fraction: float
-                        ) -> dict[str, torch.Tensor]:
+def resample_references(
+    batch: dict[str, torch.Tensor], rng: np.random.Generator, fraction: float
+) -> dict[str, torch.Tensor]:
     """For a random ``fraction`` of the samples, the reference patch cut exactly at the sub-pixel reference
     (as ``refine``'s resample mode cuts it) and, to match, the correspondence of that exact reference as the
     target: the network then also learns the bilinear patches it is given at inference."""
@@ -39,8 +42,14 @@ def resample_references(batch: dict[str, torch.Tensor], rng: np.random.Generator
     return batch
 
 
-def training_batch(samples: SampleSet, index: np.ndarray, rng: np.random.Generator, dihedral: bool,
-                   jitter: bool, resampled: float = 0.0) -> dict[str, torch.Tensor]:
+def training_batch(
+    samples: SampleSet,
+    index: np.ndarray,
+    rng: np.random.Generator,
+    dihedral: bool,
+    jitter: bool,
+    resampled: float = 0.0,
+) -> dict[str, torch.Tensor]:
     batch = gather(samples, index)
     if resampled > 0:  # no random draw otherwise: runs without it stay as they were
         batch = resample_references(batch, rng, resampled)

@@ -65,12 +65,16 @@ def check_config(cache_dir: Path, head: str, config: CacheConfig) -> None:
             if section in recorded:
                 recorded[section].setdefault(key, value)
         if recorded.get("shard_format", 1) != config.shard_format:
-            raise XRefineError(f"{path}: the cache's shards are of an older format ({recorded.get('shard_format', 1)}, "
-                               f"this version writes {config.shard_format}); delete {path.parent} to rebuild them "
-                               "(the rendered scenes are reused)")
+            raise XRefineError(
+                f"{path}: the cache's shards are of an older format ({recorded.get('shard_format', 1)}, "
+                f"this version writes {config.shard_format}); delete {path.parent} to rebuild them "
+                "(the rendered scenes are reused)"
+            )
         if recorded != config.todict():
-            raise XRefineError(f"{path}: the cache was built with other settings ({recorded}); "
-                               "use another --cache-dir or the same settings")
+            raise XRefineError(
+                f"{path}: the cache was built with other settings ({recorded}); "
+                "use another --cache-dir or the same settings"
+            )
     else:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(config.todict(), indent=1) + "\n")
@@ -81,15 +85,32 @@ def scene_shard(scene_dir: Path, head: str, rng: np.random.Generator, config: Ca
     gt = SceneGroundTruth.load(scene_dir)
     grays: dict[str, np.ndarray] = {}
     detections: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    sets = [build_samples(scene_view_pair(gt, src, dst, grays, detections, config.members.detector), head, rng,
-                          config.counts, config.members)
-            for src, dst, _ in overlapping_pairs(gt)]
+    sets = [
+        build_samples(
+            scene_view_pair(gt, src, dst, grays, detections, config.members.detector),
+            head,
+            rng,
+            config.counts,
+            config.members,
+        )
+        for src, dst, _ in overlapping_pairs(gt)
+    ]
     return SampleSet.concatenate(sets)
 
 
 def photo_shard(head: str, rng: np.random.Generator, num_pairs: int, config: CacheConfig) -> SampleSet:
-    return SampleSet.concatenate([build_samples(random_photo_pair(rng, detector=config.members.detector), head, rng,
-                                                config.counts, config.members) for _ in range(num_pairs)])
+    return SampleSet.concatenate(
+        [
+            build_samples(
+                random_photo_pair(rng, detector=config.members.detector),
+                head,
+                rng,
+                config.counts,
+                config.members,
+            )
+            for _ in range(num_pairs)
+        ]
+    )
 
 
 def _scene_task(cache_dir: Path, head: str, config: CacheConfig, spec: SceneSpec, path: Path) -> int:
@@ -123,8 +144,9 @@ def _child_logging(min_log_level: int) -> None:
     pycolmap.logging.minloglevel = min_log_level
 
 
-def build_cache(cache_dir: Path, head: str, config: CacheConfig = CacheConfig(), quiet: bool = True,
-                workers: int = 1) -> dict[str, list[Path]]:
+def build_cache(
+    cache_dir: Path, head: str, config: CacheConfig = CacheConfig(), quiet: bool = True, workers: int = 1
+) -> dict[str, list[Path]]:
     """Make (or complete) the cache for ``head``; returns the shard files per split.
 
     Every shard draws from its own generator (seeded by the cache seed, the head and the scene seed or photo
@@ -134,8 +156,10 @@ def build_cache(cache_dir: Path, head: str, config: CacheConfig = CacheConfig(),
     check_config(cache_dir, head, config)
     shards: dict[str, list[Path]] = {"train": [], "val": []}
     tasks = []  # (function, arguments) of every missing shard
-    specs = {"train": split_specs("train", config.train_scenes, config.train_images),
-             "val": split_specs("val", config.val_scenes, config.val_images)}
+    specs = {
+        "train": split_specs("train", config.train_scenes, config.train_images),
+        "val": split_specs("val", config.val_scenes, config.val_images),
+    }
     for split, split_scenes in specs.items():
         out = shard_dir(cache_dir, head, split)
         out.mkdir(parents=True, exist_ok=True)
@@ -153,8 +177,12 @@ def build_cache(cache_dir: Path, head: str, config: CacheConfig = CacheConfig(),
     bar = tqdm(total=len(tasks), desc=f"{head} cache shards", disable=quiet or not tasks)
     if workers > 1 and len(tasks) > 1:
         # spawn, not fork: the children import cv2 before pycolmap themselves, and inherit no torch threads
-        with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=get_context("spawn"), initializer=_child_logging,
-                                 initargs=(_colmap_log_level(),)) as pool:
+        with ProcessPoolExecutor(
+            min(workers, len(tasks)),
+            mp_context=get_context("spawn"),
+            initializer=_child_logging,
+            initargs=(_colmap_log_level(),),
+        ) as pool:
             futures = {pool.submit(fn, *task_args): task_args[-1] for fn, task_args in tasks}
             for future in as_completed(futures):
                 logger.info(f"{futures[future].name}: {future.result()} samples")
@@ -172,17 +200,26 @@ def recorded_config(cache_dir: Path, head: str) -> CacheConfig:
     cache's (``--extra-cache``) under their own settings; ``build_cache`` with it completes missing shards."""
     path = Path(cache_dir) / "samples" / head / "config.json"
     if not path.is_file():
-        raise XRefineError(f"{path}: missing; build that cache first (xrefine-sfm train --head {head} "
-                           f"--cache-dir {cache_dir} --build-only with its settings)")
+        raise XRefineError(
+            f"{path}: missing; build that cache first (xrefine-sfm train --head {head} "
+            f"--cache-dir {cache_dir} --build-only with its settings)"
+        )
     recorded = json.loads(path.read_text())
     members = {key: value for (section, key), value in LATER_SETTINGS.items() if section == "members"}
     recorded.pop("shard_format", None)  # an older format is refused by check_config, not converted
-    return CacheConfig(**{**recorded, "counts": SampleCounts(**recorded["counts"]),
-                          "members": MemberRule(**{**members, **recorded["members"]})})
+    return CacheConfig(
+        **{
+            **recorded,
+            "counts": SampleCounts(**recorded["counts"]),
+            "members": MemberRule(**{**members, **recorded["members"]}),
+        }
+    )
 
 
 def load_split(shards: dict[str, list[Path]], split: str) -> SampleSet:
     samples = load_shards(shards[split])
     if len(samples) == 0:
-        raise XRefineError(f"{shards[split][0].parent if shards[split] else split}: no {split} samples in the cache")
+        raise XRefineError(
+            f"{shards[split][0].parent if shards[split] else split}: no {split} samples in the cache"
+        )
     return samples

@@ -27,13 +27,25 @@ class TrainState:
     rng_state: dict = field(default_factory=dict)  # numpy bit generator state (batch sampling, augmentation)
 
 
-def save_checkpoint(path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer, state: TrainState,
-                    config: dict) -> None:
+def save_checkpoint(
+    path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer, state: TrainState, config: dict
+) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    torch.save({"model": {k: v.cpu() for k, v in model.state_dict().items()},
-                "optimizer": _to_cpu(optimizer.state_dict()), "step": state.step,
-                "seconds": state.seconds, "best_score": state.best_score, "best_step": state.best_step, "history": state.history,
-                "rng_state": state.rng_state, "torch_rng": torch.get_rng_state(), "config": config}, tmp)
+    torch.save(
+        {
+            "model": {k: v.cpu() for k, v in model.state_dict().items()},
+            "optimizer": _to_cpu(optimizer.state_dict()),
+            "step": state.step,
+            "seconds": state.seconds,
+            "best_score": state.best_score,
+            "best_step": state.best_step,
+            "history": state.history,
+            "rng_state": state.rng_state,
+            "torch_rng": torch.get_rng_state(),
+            "config": config,
+        },
+        tmp,
+    )
     tmp.replace(path)
 
 
@@ -48,7 +60,9 @@ def _to_cpu(value):
     return value
 
 
-def load_checkpoint(path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> tuple[TrainState, dict]:
+def load_checkpoint(
+    path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer
+) -> tuple[TrainState, dict]:
     """Restore model, optimizer and torch RNG in place; returns the training state and the run's config."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
@@ -59,8 +73,14 @@ def load_checkpoint(path: Path, model: torch.nn.Module, optimizer: torch.optim.O
     model.load_state_dict(ckpt["model"])
     optimizer.load_state_dict(ckpt["optimizer"])
     torch.set_rng_state(ckpt["torch_rng"])
-    state = TrainState(step=ckpt["step"], seconds=ckpt["seconds"], best_score=ckpt["best_score"], best_step=ckpt["best_step"],
-                       history=ckpt["history"], rng_state=ckpt["rng_state"])
+    state = TrainState(
+        step=ckpt["step"],
+        seconds=ckpt["seconds"],
+        best_score=ckpt["best_score"],
+        best_step=ckpt["best_step"],
+        history=ckpt["history"],
+        rng_state=ckpt["rng_state"],
+    )
     return state, ckpt["config"]
 
 

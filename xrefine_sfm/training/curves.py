@@ -10,8 +10,14 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (after choosing the headless backend)
 
-PLOTTED = ("pixel_after_median", "pixel_after_p90", "sift_after_median", "sift_engine_median", "resampled_after_median",
-           "gauss_after_median")
+PLOTTED = (
+    "pixel_after_median",
+    "pixel_after_p90",
+    "sift_after_median",
+    "sift_engine_median",
+    "resampled_after_median",
+    "gauss_after_median",
+)
 
 
 def write_csv(path: Path, history: list[dict]) -> None:

@@ -9,7 +9,7 @@ OpenCV's warps quantise positions to 1/32 px and its bicubic kernel (a = -0.75) 
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import cv2
 import numpy as np
@@ -20,14 +20,30 @@ from .pairs import ViewPair, to_gray_u8
 from .photometric import PhotoChange, apply
 
 # Photographs bundled inside the scikit-image wheel (no download needed); all public domain or CC0.
-PHOTO_NAMES = ("astronaut", "brick", "camera", "chelsea", "coffee", "coins", "grass", "gravel",
-               "hubble_deep_field", "rocket", "text", "page", "moon", "immunohistochemistry", "retina",
-               "cell", "clock")
+PHOTO_NAMES = (
+    "astronaut",
+    "brick",
+    "camera",
+    "chelsea",
+    "coffee",
+    "coins",
+    "grass",
+    "gravel",
+    "hubble_deep_field",
+    "rocket",
+    "text",
+    "page",
+    "moon",
+    "immunohistochemistry",
+    "retina",
+    "cell",
+    "clock",
+)
 VIEW_SIZE = (512, 384)  # (width, height) of both views
 PHOTO_MIN_SIDE = 600  # photos are resampled so their shorter side is at least this, times a random scale
 
 
-@lru_cache(maxsize=None)
+@cache
 def load_photo(name: str) -> np.ndarray:
     """A bundled photograph as gray uint8."""
     import skimage.data
@@ -50,15 +66,21 @@ def warp(image: np.ndarray, H: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     ys, xs = np.mgrid[0:h, 0:w]
     centres = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], 1)
     src = apply_homography(np.linalg.inv(H), centres)
-    out = map_coordinates(image.astype(np.float32), [src[:, 1] - 0.5, src[:, 0] - 0.5], order=3, mode="constant",
-                          cval=0.0).reshape(h, w)
+    out = map_coordinates(
+        image.astype(np.float32), [src[:, 1] - 0.5, src[:, 0] - 0.5], order=3, mode="constant", cval=0.0
+    ).reshape(h, w)
     if image.dtype == np.uint8:
         return np.clip(np.rint(out), 0, 255).astype(np.uint8)
     return out.astype(image.dtype)
 
 
-def random_view(rng: np.random.Generator, centre: np.ndarray, angle: float, scale: float,
-                size: tuple[int, int] = VIEW_SIZE) -> np.ndarray:
+def random_view(
+    rng: np.random.Generator,
+    centre: np.ndarray,
+    angle: float,
+    scale: float,
+    size: tuple[int, int] = VIEW_SIZE,
+) -> np.ndarray:
     """Photo -> view homography: the photo point ``centre`` lands mid-view, rotated, scaled, in perspective."""
     c, s = np.cos(angle), np.sin(angle)
     to_origin = np.array([[1.0, 0, -centre[0]], [0, 1, -centre[1]], [0, 0, 1]])
@@ -68,10 +90,16 @@ def random_view(rng: np.random.Generator, centre: np.ndarray, angle: float, scal
     return to_view @ tilt @ similarity @ to_origin
 
 
-def view_pair_from_homographies(photo: np.ndarray, H1: np.ndarray, H2: np.ndarray,
-                                size: tuple[int, int] = VIEW_SIZE, change1: PhotoChange | None = None,
-                                change2: PhotoChange | None = None, rng: np.random.Generator | None = None,
-                                detector: str = "sift") -> ViewPair:
+def view_pair_from_homographies(
+    photo: np.ndarray,
+    H1: np.ndarray,
+    H2: np.ndarray,
+    size: tuple[int, int] = VIEW_SIZE,
+    change1: PhotoChange | None = None,
+    change2: PhotoChange | None = None,
+    rng: np.random.Generator | None = None,
+    detector: str = "sift",
+) -> ViewPair:
     """Two views ``H1``/``H2`` of ``photo`` (gray uint8), with ``detector``'s keypoints and matches; a point is
     valid where it shows the photo in both."""
     rng = rng or np.random.default_rng(0)
@@ -82,8 +110,13 @@ def view_pair_from_homographies(photo: np.ndarray, H1: np.ndarray, H2: np.ndarra
         views.append(apply(view, change, rng) if change else view)
 
     def on_photo(xy_photo: np.ndarray) -> np.ndarray:
-        return (np.isfinite(xy_photo).all(1) & (xy_photo[:, 0] >= 0) & (xy_photo[:, 0] < w)
-                & (xy_photo[:, 1] >= 0) & (xy_photo[:, 1] < h))
+        return (
+            np.isfinite(xy_photo).all(1)
+            & (xy_photo[:, 0] >= 0)
+            & (xy_photo[:, 0] < w)
+            & (xy_photo[:, 1] >= 0)
+            & (xy_photo[:, 1] < h)
+        )
 
     def in_view(xy: np.ndarray) -> np.ndarray:
         return (xy[:, 0] >= 0) & (xy[:, 0] < size[0]) & (xy[:, 1] >= 0) & (xy[:, 1] < size[1])
@@ -92,27 +125,51 @@ def view_pair_from_homographies(photo: np.ndarray, H1: np.ndarray, H2: np.ndarra
         def correspond(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             xy = np.asarray(xy, np.float64)
             dst = apply_homography(H_dst @ np.linalg.inv(H_src), xy)
-            valid = in_view(xy) & on_photo(apply_homography(np.linalg.inv(H_src), xy)) & in_view(np.nan_to_num(dst, nan=-1))
+            valid = (
+                in_view(xy)
+                & on_photo(apply_homography(np.linalg.inv(H_src), xy))
+                & in_view(np.nan_to_num(dst, nan=-1))
+            )
             return np.where(valid[:, None], dst, np.nan), valid
+
         return correspond
 
-    (detections1, descriptors1), (detections2, descriptors2) = detect(views[0], detector), detect(views[1], detector)
-    return ViewPair(gray1=views[0], gray2=views[1], forward=mapping(H1, H2), backward=mapping(H2, H1),
-                    detections1=detections1, detections2=detections2,
-                    detection_matches=descriptor_matches(descriptors1, descriptors2, detector),
-                    source="photo")
+    (detections1, descriptors1), (detections2, descriptors2) = (
+        detect(views[0], detector),
+        detect(views[1], detector),
+    )
+    return ViewPair(
+        gray1=views[0],
+        gray2=views[1],
+        forward=mapping(H1, H2),
+        backward=mapping(H2, H1),
+        detections1=detections1,
+        detections2=detections2,
+        detection_matches=descriptor_matches(descriptors1, descriptors2, detector),
+        source="photo",
+    )
 
 
-def random_photo_pair(rng: np.random.Generator, size: tuple[int, int] = VIEW_SIZE, detector: str = "sift") -> ViewPair:
+def random_photo_pair(
+    rng: np.random.Generator, size: tuple[int, int] = VIEW_SIZE, detector: str = "sift"
+) -> ViewPair:
     """A random photo, resampled to a random resolution, seen in two random related views."""
     photo = load_photo(PHOTO_NAMES[int(rng.integers(len(PHOTO_NAMES)))])
     zoom = PHOTO_MIN_SIDE / min(photo.shape) * float(rng.uniform(0.8, 1.6))
-    photo = cv2.resize(photo, None, fx=zoom, fy=zoom, interpolation=cv2.INTER_AREA if zoom < 1 else cv2.INTER_CUBIC)
+    photo = cv2.resize(
+        photo, None, fx=zoom, fy=zoom, interpolation=cv2.INTER_AREA if zoom < 1 else cv2.INTER_CUBIC
+    )
     h, w = photo.shape
     centre = rng.uniform((0.35 * w, 0.35 * h), (0.65 * w, 0.65 * h))
     angle, scale = float(rng.uniform(-np.pi, np.pi)), float(np.exp(rng.uniform(np.log(0.8), np.log(1.25))))
     H1 = random_view(rng, centre, angle, scale, size)
-    H2 = random_view(rng, centre + rng.normal(0, 20, 2), angle + float(rng.uniform(-0.5, 0.5)),
-                     scale * float(np.exp(rng.uniform(-0.3, 0.3))), size)
-    return view_pair_from_homographies(photo, H1, H2, size, PhotoChange.sample(rng), PhotoChange.sample(rng), rng,
-                                       detector)
+    H2 = random_view(
+        rng,
+        centre + rng.normal(0, 20, 2),
+        angle + float(rng.uniform(-0.5, 0.5)),
+        scale * float(np.exp(rng.uniform(-0.3, 0.3))),
+        size,
+    )
+    return view_pair_from_homographies(
+        photo, H1, H2, size, PhotoChange.sample(rng), PhotoChange.sample(rng), rng, detector
+    )

@@ -42,7 +42,9 @@ def detect(gray: np.ndarray, detector: str = "sift") -> tuple[np.ndarray, np.nda
     return keypoints[:, :2].astype(np.float64), l2_normalised(descriptors)
 
 
-def descriptor_matches(descriptors1: np.ndarray, descriptors2: np.ndarray, detector: str = "sift") -> np.ndarray:
+def descriptor_matches(
+    descriptors1: np.ndarray, descriptors2: np.ndarray, detector: str = "sift"
+) -> np.ndarray:
     """[M, 2] indices of mutual nearest-neighbour descriptor matches, filtered as the pipeline filters
     ``detector``'s (ratio test for SIFT, minimum similarity for XFeat)."""
     spec = detector_spec(detector)
@@ -54,8 +56,9 @@ def quantise(xy: np.ndarray) -> np.ndarray:
     return np.floor(xy) + 0.5
 
 
-def gaussian_noise(rng: np.random.Generator, shape: tuple[int, ...], sigma: float = NOISE_SIGMA,
-                   limit: float = NOISE_LIMIT) -> np.ndarray:
+def gaussian_noise(
+    rng: np.random.Generator, shape: tuple[int, ...], sigma: float = NOISE_SIGMA, limit: float = NOISE_LIMIT
+) -> np.ndarray:
     """N(0, sigma) with every value of magnitude >= limit redrawn (both signs, unlike the official quirk)."""
     noise = rng.normal(0.0, sigma, size=shape)
     bad = np.abs(noise) >= limit

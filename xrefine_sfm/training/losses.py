@@ -41,8 +41,14 @@ def sampson_distance(x1: torch.Tensor, x2: torch.Tensor, essential: torch.Tensor
     return numerator / denominator.clamp_min(1e-18)
 
 
-def sampson_loss(points1: torch.Tensor, points2: torch.Tensor, essential: torch.Tensor, intrinsics1: torch.Tensor,
-                 intrinsics2: torch.Tensor, threshold: float = SAMPSON_THRESHOLD) -> torch.Tensor:
+def sampson_loss(
+    points1: torch.Tensor,
+    points2: torch.Tensor,
+    essential: torch.Tensor,
+    intrinsics1: torch.Tensor,
+    intrinsics2: torch.Tensor,
+    threshold: float = SAMPSON_THRESHOLD,
+) -> torch.Tensor:
     """Mean truncated Sampson loss of refined pixel matches (points [N, 2], E [N, 3, 3], intrinsics [N, 4])."""
     # float64: the epipolar residual of a 1 px error is ~1e-3 of coordinates ~1, too close to float32 rounding.
     points1, points2, essential = points1.double(), points2.double(), essential.double()

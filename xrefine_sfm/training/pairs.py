@@ -25,8 +25,8 @@ The detections are SIFT's unless ``MemberRule.detector`` names another detector 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -103,7 +103,9 @@ def to_gray_u8(rgb: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(rgb[..., :3].astype(np.float64) @ RGB_TO_GRAY), 0, 255).astype(np.uint8)
 
 
-def jacobian(forward: Correspondence, xy: np.ndarray, step: float = JACOBIAN_STEP) -> tuple[np.ndarray, np.ndarray]:
+def jacobian(
+    forward: Correspondence, xy: np.ndarray, step: float = JACOBIAN_STEP
+) -> tuple[np.ndarray, np.ndarray]:
     """Local 2x2 Jacobian of the correspondence at xy (central differences) and where it is defined."""
     cols, valid = [], np.ones(len(xy), bool)
     for axis in range(2):
@@ -122,22 +124,29 @@ def inside(xy: np.ndarray, image: np.ndarray) -> np.ndarray:
     return np.isfinite(xy).all(1) & (xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)
 
 
-def reference_keypoints(view: ViewPair, rng: np.random.Generator, counts: SampleCounts, rule: MemberRule
-                        ) -> list[tuple[str, np.ndarray, np.ndarray | None]]:
+def reference_keypoints(
+    view: ViewPair, rng: np.random.Generator, counts: SampleCounts, rule: MemberRule
+) -> list[tuple[str, np.ndarray, np.ndarray | None]]:
     """(kind name suffix, image-1 keypoints, their paired image-2 detections or None) per keypoint source."""
     h, w = view.gray1.shape[:2]
     uniform = random_positions(rng, w, h, counts.random)
-    sift = view.detections1[rng.permutation(len(view.detections1))[:counts.sift]]
+    sift = view.detections1[rng.permutation(len(view.detections1))[: counts.sift]]
     if rule.members == "matched":
-        chosen = view.detection_matches[rng.permutation(len(view.detection_matches))[:counts.detected]]
+        chosen = view.detection_matches[rng.permutation(len(view.detection_matches))[: counts.detected]]
         detected = view.detections1[chosen[:, 0]], view.detections2[chosen[:, 1]]
     else:
-        detected = view.detections1[rng.permutation(len(view.detections1))[:counts.detected]], None
+        detected = view.detections1[rng.permutation(len(view.detections1))[: counts.detected]], None
     return [("random", uniform, None), ("sift", sift, None), ("detected", *detected)]
 
 
-def member_keypoints(view: ViewPair, kind: str, truth2: np.ndarray, rng: np.random.Generator, rule: MemberRule,
-                     paired: np.ndarray | None) -> np.ndarray:
+def member_keypoints(
+    view: ViewPair,
+    kind: str,
+    truth2: np.ndarray,
+    rng: np.random.Generator,
+    rule: MemberRule,
+    paired: np.ndarray | None,
+) -> np.ndarray:
     """Image-2 keypoints for true correspondences ``truth2``: noisy copies or detections (NaN: none)."""
     if kind != "detected":
         return truth2 + gaussian_noise(rng, truth2.shape, rule.noise)
@@ -150,8 +159,14 @@ def member_keypoints(view: ViewPair, kind: str, truth2: np.ndarray, rng: np.rand
     return np.where((index >= 0)[:, None], view.detections2[np.maximum(index, 0)], np.nan)
 
 
-def second_only_targets(view: ViewPair, kind: str, ref: np.ndarray, paired: np.ndarray | None,
-                        rng: np.random.Generator, rule: MemberRule) -> dict:
+def second_only_targets(
+    view: ViewPair,
+    kind: str,
+    ref: np.ndarray,
+    paired: np.ndarray | None,
+    rng: np.random.Generator,
+    rule: MemberRule,
+) -> dict:
     anchor = quantise(ref)
     truth2, valid = view.forward(anchor)
     exact2, valid_exact = view.forward(ref)
@@ -159,12 +174,27 @@ def second_only_targets(view: ViewPair, kind: str, ref: np.ndarray, paired: np.n
     member = member_keypoints(view, kind, exact2, rng, rule, paired)
     keep = valid & valid_exact & valid_jac & inside(member, view.gray2)
     base2 = quantise(member)
-    return dict(keep=keep, kp1=ref, kp2=member, base1=anchor, base2=base2, gt1=np.zeros_like(ref),
-                gt2=truth2 - base2, gt2_exact=exact2 - base2, jacobian=jac)
+    return dict(
+        keep=keep,
+        kp1=ref,
+        kp2=member,
+        base1=anchor,
+        base2=base2,
+        gt1=np.zeros_like(ref),
+        gt2=truth2 - base2,
+        gt2_exact=exact2 - base2,
+        jacobian=jac,
+    )
 
 
-def two_view_targets(view: ViewPair, kind: str, points: np.ndarray, paired: np.ndarray | None,
-                     rng: np.random.Generator, rule: MemberRule) -> dict:
+def two_view_targets(
+    view: ViewPair,
+    kind: str,
+    points: np.ndarray,
+    paired: np.ndarray | None,
+    rng: np.random.Generator,
+    rule: MemberRule,
+) -> dict:
     truth2, valid = view.forward(points)
     kp1 = points + gaussian_noise(rng, points.shape, rule.noise) if kind != "detected" else points
     kp2 = member_keypoints(view, kind, truth2, rng, rule, paired)
@@ -175,34 +205,60 @@ def two_view_targets(view: ViewPair, kind: str, points: np.ndarray, paired: np.n
     mid2, valid_mid = view.forward(mid1)
     jac, valid_jac = jacobian(view.forward, mid1)
     keep &= valid_back & valid_mid & valid_jac
-    return dict(keep=keep, kp1=kp1, kp2=kp2, base1=base1, base2=base2, gt1=mid1 - base1, gt2=mid2 - base2,
-                gt2_exact=mid2 - base2, jacobian=jac)
+    return dict(
+        keep=keep,
+        kp1=kp1,
+        kp2=kp2,
+        base1=base1,
+        base2=base2,
+        gt1=mid1 - base1,
+        gt2=mid2 - base2,
+        gt2_exact=mid2 - base2,
+        jacobian=jac,
+    )
 
 
-def build_samples(view: ViewPair, head: str, rng: np.random.Generator, counts: SampleCounts = SampleCounts(),
-                  rule: MemberRule = MemberRule()) -> SampleSet:
+def build_samples(
+    view: ViewPair,
+    head: str,
+    rng: np.random.Generator,
+    counts: SampleCounts = SampleCounts(),
+    rule: MemberRule = MemberRule(),
+) -> SampleSet:
     """All samples of one ordered view pair for ``head`` ("second" or "two-view")."""
     has_pose = view.essential is not None
     parts = []
     for kind, ref, paired in reference_keypoints(view, rng, counts, rule):
         if len(ref) == 0:
             continue
-        t = (second_only_targets if head == "second" else two_view_targets)(view, kind, ref, paired, rng, rule)
+        t = (second_only_targets if head == "second" else two_view_targets)(
+            view, kind, ref, paired, rng, rule
+        )
         keep = t["keep"] & (np.abs(t["gt2"]) <= MAX_TARGET).all(1) & (np.abs(t["gt1"]) <= MAX_TARGET).all(1)
         idx = np.flatnonzero(keep)
         if len(idx) == 0:
             continue
-        f32 = {k: np.asarray(t[k][idx], np.float32) for k in ("base1", "base2", "gt1", "gt2", "gt2_exact", "jacobian")}
-        parts.append(SampleSet(
-            patch1=extract_patches(view.gray1, t["kp1"][idx])[:, 0],
-            patch2=extract_patches(view.gray2, t["kp2"][idx])[:, 0],
-            patch1_exact=np.rint(255 * extract_patches_bilinear(view.gray1, t["kp1"][idx])[:, 0]).astype(np.uint8),
-            offset1=(t["kp1"][idx] - t["base1"][idx]).astype(np.float32),
-            offset2=(t["kp2"][idx] - t["base2"][idx]).astype(np.float32),
-            pair=np.full(len(idx), -1, np.int32),
-            kind=np.full(len(idx), KINDS.index(f"{view.source}-{kind}"), np.uint8),
-            essential=np.zeros((0, 3, 3)), intrinsics1=np.zeros((0, 4)), intrinsics2=np.zeros((0, 4)),
-            **f32))
+        f32 = {
+            k: np.asarray(t[k][idx], np.float32)
+            for k in ("base1", "base2", "gt1", "gt2", "gt2_exact", "jacobian")
+        }
+        parts.append(
+            SampleSet(
+                patch1=extract_patches(view.gray1, t["kp1"][idx])[:, 0],
+                patch2=extract_patches(view.gray2, t["kp2"][idx])[:, 0],
+                patch1_exact=np.rint(255 * extract_patches_bilinear(view.gray1, t["kp1"][idx])[:, 0]).astype(
+                    np.uint8
+                ),
+                offset1=(t["kp1"][idx] - t["base1"][idx]).astype(np.float32),
+                offset2=(t["kp2"][idx] - t["base2"][idx]).astype(np.float32),
+                pair=np.full(len(idx), -1, np.int32),
+                kind=np.full(len(idx), KINDS.index(f"{view.source}-{kind}"), np.uint8),
+                essential=np.zeros((0, 3, 3)),
+                intrinsics1=np.zeros((0, 4)),
+                intrinsics2=np.zeros((0, 4)),
+                **f32,
+            )
+        )
     joined = SampleSet.concatenate(parts)
     if has_pose:  # one pose for the whole view pair: row 0 of its pair table
         joined.pair[:] = 0

@@ -21,12 +21,14 @@ class PhotoChange:
     jpeg_quality: int  # 0 = no JPEG round trip
 
     @classmethod
-    def sample(cls, rng: np.random.Generator) -> "PhotoChange":
-        return cls(gain=float(np.exp(rng.uniform(np.log(0.6), np.log(1.5)))),
-                   gamma=float(np.exp(rng.uniform(np.log(0.7), np.log(1.4)))),
-                   blur_sigma=float(rng.uniform(0.3, 1.0)) if rng.random() < 0.6 else 0.0,
-                   noise_sigma=float(rng.uniform(0.0, 0.02)),
-                   jpeg_quality=int(rng.integers(40, 96)) if rng.random() < 0.6 else 0)
+    def sample(cls, rng: np.random.Generator) -> PhotoChange:
+        return cls(
+            gain=float(np.exp(rng.uniform(np.log(0.6), np.log(1.5)))),
+            gamma=float(np.exp(rng.uniform(np.log(0.7), np.log(1.4)))),
+            blur_sigma=float(rng.uniform(0.3, 1.0)) if rng.random() < 0.6 else 0.0,
+            noise_sigma=float(rng.uniform(0.0, 0.02)),
+            jpeg_quality=int(rng.integers(40, 96)) if rng.random() < 0.6 else 0,
+        )
 
 
 def apply(image: np.ndarray, change: PhotoChange, rng: np.random.Generator) -> np.ndarray:

@@ -23,8 +23,21 @@ import numpy as np
 
 KINDS = ("scene-random", "scene-sift", "scene-detected", "photo-random", "photo-sift", "photo-detected")
 DETECTED_KINDS = ("scene-detected", "photo-detected")  # members that are real detections
-PER_SAMPLE = ("patch1", "patch2", "patch1_exact", "base1", "base2", "offset1", "offset2", "gt1", "gt2", "gt2_exact",
-              "jacobian", "pair", "kind")
+PER_SAMPLE = (
+    "patch1",
+    "patch2",
+    "patch1_exact",
+    "base1",
+    "base2",
+    "offset1",
+    "offset2",
+    "gt1",
+    "gt2",
+    "gt2_exact",
+    "jacobian",
+    "pair",
+    "kind",
+)
 
 
 @dataclass
@@ -49,10 +62,14 @@ class SampleSet:
     def __len__(self) -> int:
         return len(self.kind)
 
-    def subset(self, index: np.ndarray) -> "SampleSet":
+    def subset(self, index: np.ndarray) -> SampleSet:
         """The samples at ``index`` (the pair table is kept whole)."""
-        return SampleSet(**{f.name: (getattr(self, f.name)[index] if f.name in PER_SAMPLE else getattr(self, f.name))
-                            for f in fields(self)})
+        return SampleSet(
+            **{
+                f.name: (getattr(self, f.name)[index] if f.name in PER_SAMPLE else getattr(self, f.name))
+                for f in fields(self)
+            }
+        )
 
     def save(self, path: Path) -> None:
         """Write atomically, so an interrupted build never leaves a truncated shard behind."""
@@ -61,12 +78,12 @@ class SampleSet:
         tmp.replace(path)
 
     @classmethod
-    def load(cls, path: Path) -> "SampleSet":
+    def load(cls, path: Path) -> SampleSet:
         with np.load(path) as data:
             return cls(**{f.name: data[f.name] for f in fields(cls)})
 
     @classmethod
-    def concatenate(cls, sets: list["SampleSet"]) -> "SampleSet":
+    def concatenate(cls, sets: list[SampleSet]) -> SampleSet:
         """One set from many, renumbering each set's pair table rows."""
         if not sets:
             return empty()
@@ -74,21 +91,39 @@ class SampleSet:
         for s in sets:
             pairs.append(np.where(s.pair >= 0, s.pair + offset, -1).astype(np.int32))
             offset += len(s.essential)
-        joined = {name: np.concatenate([getattr(s, name) for s in sets]) for name in PER_SAMPLE if name != "pair"}
-        return cls(**joined, pair=np.concatenate(pairs),
-                   essential=np.concatenate([s.essential for s in sets]),
-                   intrinsics1=np.concatenate([s.intrinsics1 for s in sets]),
-                   intrinsics2=np.concatenate([s.intrinsics2 for s in sets]))
+        joined = {
+            name: np.concatenate([getattr(s, name) for s in sets]) for name in PER_SAMPLE if name != "pair"
+        }
+        return cls(
+            **joined,
+            pair=np.concatenate(pairs),
+            essential=np.concatenate([s.essential for s in sets]),
+            intrinsics1=np.concatenate([s.intrinsics1 for s in sets]),
+            intrinsics2=np.concatenate([s.intrinsics2 for s in sets]),
+        )
 
 
 def empty() -> SampleSet:
     vec = np.zeros((0, 2), np.float32)
     patches = np.zeros((0, 11, 11), np.uint8)
-    return SampleSet(patch1=patches, patch2=patches, patch1_exact=patches,
-                     base1=vec, base2=vec, offset1=vec, offset2=vec, gt1=vec, gt2=vec, gt2_exact=vec,
-                     jacobian=np.zeros((0, 2, 2), np.float32), pair=np.zeros(0, np.int32),
-                     kind=np.zeros(0, np.uint8), essential=np.zeros((0, 3, 3)), intrinsics1=np.zeros((0, 4)),
-                     intrinsics2=np.zeros((0, 4)))
+    return SampleSet(
+        patch1=patches,
+        patch2=patches,
+        patch1_exact=patches,
+        base1=vec,
+        base2=vec,
+        offset1=vec,
+        offset2=vec,
+        gt1=vec,
+        gt2=vec,
+        gt2_exact=vec,
+        jacobian=np.zeros((0, 2, 2), np.float32),
+        pair=np.zeros(0, np.int32),
+        kind=np.zeros(0, np.uint8),
+        essential=np.zeros((0, 3, 3)),
+        intrinsics1=np.zeros((0, 4)),
+        intrinsics2=np.zeros((0, 4)),
+    )
 
 
 def load_shards(paths: list[Path]) -> SampleSet:

@@ -43,8 +43,12 @@ class SceneSpec:
 def split_specs(split: str, num_scenes: int, num_images: int, width: int | None = None) -> list[SceneSpec]:
     """The scenes of a split; ``width`` None cycles through moderate widths."""
     base = SPLIT_SEED_BASE[split]
-    return [SceneSpec(PRESET_CYCLE[k % 2], base + k, num_images,
-                      width or WIDTH_CYCLE[(k // 2) % len(WIDTH_CYCLE)]) for k in range(num_scenes)]
+    return [
+        SceneSpec(
+            PRESET_CYCLE[k % 2], base + k, num_images, width or WIDTH_CYCLE[(k // 2) % len(WIDTH_CYCLE)]
+        )
+        for k in range(num_scenes)
+    ]
 
 
 def render_scenes(scene_root: Path, specs: list[SceneSpec], quiet: bool = True) -> list[Path]:
@@ -54,14 +58,23 @@ def render_scenes(scene_root: Path, specs: list[SceneSpec], quiet: bool = True) 
         folder = scene_root / spec.name
         if not (folder / "ground_truth" / "scene.json").exists():
             logger.info(f"rendering scene {spec.name} ({spec.num_images} images)")
-            generate_scene(folder, preset=spec.preset, num_images=spec.num_images, width=spec.width,
-                           seed=spec.seed, quiet=True, scan_step_deg=SCAN_STEP_DEG, overwrite=True)
+            generate_scene(
+                folder,
+                preset=spec.preset,
+                num_images=spec.num_images,
+                width=spec.width,
+                seed=spec.seed,
+                quiet=True,
+                scan_step_deg=SCAN_STEP_DEG,
+                overwrite=True,
+            )
         folders.append(folder)
     return folders
 
 
-def overlapping_pairs(gt: SceneGroundTruth, min_overlap: float = MIN_OVERLAP, grid: int = 24
-                      ) -> list[tuple[str, str, float]]:
+def overlapping_pairs(
+    gt: SceneGroundTruth, min_overlap: float = MIN_OVERLAP, grid: int = 24
+) -> list[tuple[str, str, float]]:
     """Ordered (src, dst, overlap) pairs whose overlap (visible fraction of a pixel grid of src) is large enough."""
     pairs = []
     for src in gt.image_names:
@@ -98,8 +111,14 @@ def read_gray(gt: SceneGroundTruth, name: str) -> np.ndarray:
     return to_gray_u8(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
 
 
-def scene_view_pair(gt: SceneGroundTruth, src: str, dst: str, grays: dict[str, np.ndarray],
-                    detections: dict[str, tuple[np.ndarray, np.ndarray]], detector: str = "sift") -> ViewPair:
+def scene_view_pair(
+    gt: SceneGroundTruth,
+    src: str,
+    dst: str,
+    grays: dict[str, np.ndarray],
+    detections: dict[str, tuple[np.ndarray, np.ndarray]],
+    detector: str = "sift",
+) -> ViewPair:
     """One ordered pair of a rendered scene with ``detector``'s keypoints and matches; ``grays``/``detections``
     (keypoints, descriptors) are per-image caches filled on demand."""
     for name in (src, dst):
@@ -107,12 +126,16 @@ def scene_view_pair(gt: SceneGroundTruth, src: str, dst: str, grays: dict[str, n
             grays[name] = read_gray(gt, name)
             detections[name] = detect(grays[name], detector)
     cam1, cam2 = gt.camera(src), gt.camera(dst)
-    return ViewPair(gray1=grays[src], gray2=grays[dst],
-                    forward=lambda xy: gt.correspondences(src, xy, dst),
-                    backward=lambda xy: gt.correspondences(dst, xy, src),
-                    detections1=detections[src][0], detections2=detections[dst][0],
-                    detection_matches=descriptor_matches(detections[src][1], detections[dst][1], detector),
-                    source="scene",
-                    essential=essential_matrix(*relative_pose(gt, src, dst)),
-                    intrinsics1=np.array([cam1.fx, cam1.fy, cam1.cx, cam1.cy]),
-                    intrinsics2=np.array([cam2.fx, cam2.fy, cam2.cx, cam2.cy]))
+    return ViewPair(
+        gray1=grays[src],
+        gray2=grays[dst],
+        forward=lambda xy: gt.correspondences(src, xy, dst),
+        backward=lambda xy: gt.correspondences(dst, xy, src),
+        detections1=detections[src][0],
+        detections2=detections[dst][0],
+        detection_matches=descriptor_matches(detections[src][1], detections[dst][1], detector),
+        source="scene",
+        essential=essential_matrix(*relative_pose(gt, src, dst)),
+        intrinsics1=np.array([cam1.fx, cam1.fy, cam1.cx, cam1.cy]),
+        intrinsics2=np.array([cam2.fx, cam2.fy, cam2.cx, cam2.cy]),
+    )

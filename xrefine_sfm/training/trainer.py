@@ -73,7 +73,9 @@ class TrainConfig:
         if self.loss not in LOSSES:
             raise XRefineError(f"--loss {self.loss}: choose from {', '.join(LOSSES)}")
         if self.reference_target not in REFERENCE_TARGETS:
-            raise XRefineError(f"--reference-target {self.reference_target}: choose from {', '.join(REFERENCE_TARGETS)}")
+            raise XRefineError(
+                f"--reference-target {self.reference_target}: choose from {', '.join(REFERENCE_TARGETS)}"
+            )
         if not 0.0 <= self.resampled_references <= 1.0:
             raise XRefineError(f"--resampled-references {self.resampled_references}: must be between 0 and 1")
         if self.resampled_references and (self.head != "second" or self.loss != "epe"):
@@ -102,8 +104,9 @@ def targets(batch: dict[str, torch.Tensor], config: TrainConfig) -> tuple[torch.
     return batch["gt1"], batch["gt2"]
 
 
-def deltas(model: XRefineNet, patch1: torch.Tensor, patch2: torch.Tensor, bf16: bool
-           ) -> tuple[torch.Tensor, torch.Tensor]:
+def deltas(
+    model: XRefineNet, patch1: torch.Tensor, patch2: torch.Tensor, bf16: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The network's (delta1, delta2), optionally with the encoder and attention in bfloat16."""
     if not bf16:
         return model(patch1, patch2)
@@ -159,13 +162,24 @@ def check_resume(saved: dict, config: TrainConfig, path: Path) -> None:
     # A setting added after the checkpoint was written counts as its default there.
     changed = [k for k in current if k not in RESUMABLE_CHANGES and saved.get(k, defaults[k]) != current[k]]
     if changed:
-        raise XRefineError(f"{path}: cannot resume with different {', '.join(changed)} "
-                           f"(checkpoint has {', '.join(f'{k}={saved.get(k, defaults[k])!r}' for k in changed)})")
+        raise XRefineError(
+            f"{path}: cannot resume with different {', '.join(changed)} "
+            f"(checkpoint has {', '.join(f'{k}={saved.get(k, defaults[k])!r}' for k in changed)})"
+        )
 
 
-def train(config: TrainConfig, train_set: SampleSet, val_set: SampleSet, run_dir: Path, resume: bool = False,
-          quiet: bool = False, time_limit_s: float | None = None, stop_after: int | None = None,
-          provenance: dict | None = None, device: str = "cpu") -> TrainState:
+def train(
+    config: TrainConfig,
+    train_set: SampleSet,
+    val_set: SampleSet,
+    run_dir: Path,
+    resume: bool = False,
+    quiet: bool = False,
+    time_limit_s: float | None = None,
+    stop_after: int | None = None,
+    provenance: dict | None = None,
+    device: str = "cpu",
+) -> TrainState:
     """Train until ``config.steps`` (or the time limit / ``stop_after`` steps of this call); returns the state.
 
     Validation, checkpoint and curve happen every ``checkpoint_every`` steps and when the call ends. Batches
@@ -188,8 +202,10 @@ def train(config: TrainConfig, train_set: SampleSet, val_set: SampleSet, run_dir
         check_resume(saved, config, ckpt_path)
         logger.info(f"resumed {ckpt_path} at step {state.step}")
     elif ckpt_path.exists():
-        raise XRefineError(f"{ckpt_path}: the run folder already holds a checkpoint "
-                           "(pass --resume to continue it, or choose another --run-dir)")
+        raise XRefineError(
+            f"{ckpt_path}: the run folder already holds a checkpoint "
+            "(pass --resume to continue it, or choose another --run-dir)"
+        )
     else:
         state = TrainState()
     rng = generator_from_state(state.rng_state, config.seed)
@@ -198,10 +214,21 @@ def train(config: TrainConfig, train_set: SampleSet, val_set: SampleSet, run_dir
 
     def checkpoint(train_loss: float) -> None:
         metrics = summarise(model, val_set)
-        state.history.append({"step": state.step, "seconds": round(state.seconds, 1), "lr": lr_at(state.step, config),
-                              "train_loss": train_loss, **metrics})
-        weights_provenance = {**(provenance or {}), "config": asdict(config), "step": state.step,
-                              "validation": metrics}
+        state.history.append(
+            {
+                "step": state.step,
+                "seconds": round(state.seconds, 1),
+                "lr": lr_at(state.step, config),
+                "train_loss": train_loss,
+                **metrics,
+            }
+        )
+        weights_provenance = {
+            **(provenance or {}),
+            "config": asdict(config),
+            "step": state.step,
+            "validation": metrics,
+        }
         save_weights(model, run_dir / "snapshots" / f"step_{state.step:06d}.pt", weights_provenance)
         if metrics["score"] < state.best_score:
             state.best_score, state.best_step = metrics["score"], state.step
@@ -210,20 +237,35 @@ def train(config: TrainConfig, train_set: SampleSet, val_set: SampleSet, run_dir
         save_checkpoint(ckpt_path, model, optimizer, state, asdict(config))
         write_csv(run_dir / "curve.csv", state.history)
         plot(run_dir / "curve.png", state.history, f"XRefine {config.variant} {config.head} ({config.loss})")
-        logger.info(f"step {state.step}: loss {train_loss:.4f}, " + ", ".join(
-            f"{k} {v:.3f}" for k, v in metrics.items() if k.endswith("after_median") or k == "score"))
+        logger.info(
+            f"step {state.step}: loss {train_loss:.4f}, "
+            + ", ".join(
+                f"{k} {v:.3f}" for k, v in metrics.items() if k.endswith("after_median") or k == "score"
+            )
+        )
 
     if not state.history:
         checkpoint(float("nan"))
     started, steps_this_call, losses = time.perf_counter(), 0, []
     last_time = started
-    bar = tqdm(total=config.steps, initial=state.step, disable=quiet, desc=f"train {config.head}",
-               mininterval=1.0 if sys.stderr.isatty() else 30.0)
+    bar = tqdm(
+        total=config.steps,
+        initial=state.step,
+        disable=quiet,
+        desc=f"train {config.head}",
+        mininterval=1.0 if sys.stderr.isatty() else 30.0,
+    )
     while state.step < config.steps:
         for group in optimizer.param_groups:
             group["lr"] = lr_at(state.step, config)
-        batch = training_batch(train_set, index[rng.integers(0, len(index), config.batch_size)], rng,
-                               dihedral=dihedral, jitter=config.augment, resampled=config.resampled_references)
+        batch = training_batch(
+            train_set,
+            index[rng.integers(0, len(index), config.batch_size)],
+            rng,
+            dihedral=dihedral,
+            jitter=config.augment,
+            resampled=config.resampled_references,
+        )
         if target.type != "cpu":
             batch = {k: v.to(target, non_blocking=True) for k, v in batch.items()}
         loss = objective(model, batch, config)
@@ -237,9 +279,15 @@ def train(config: TrainConfig, train_set: SampleSet, val_set: SampleSet, run_dir
         state.seconds += now - last_time
         last_time = now
         bar.update(1)
-        bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}", lr=f"{lr_at(state.step, config):.1e}", refresh=False)
+        bar.set_postfix(
+            loss=f"{np.mean(losses[-50:]):.4f}", lr=f"{lr_at(state.step, config):.1e}", refresh=False
+        )
         out_of_time = time_limit_s is not None and now - started >= time_limit_s
-        done = state.step >= config.steps or out_of_time or (stop_after is not None and steps_this_call >= stop_after)
+        done = (
+            state.step >= config.steps
+            or out_of_time
+            or (stop_after is not None and steps_this_call >= stop_after)
+        )
         if state.step % config.checkpoint_every == 0 or done:
             checkpoint(float(np.mean(losses)))
             losses = []

@@ -22,14 +22,18 @@ from ..model import XRefineNet
 from .batches import gather
 from .samples import DETECTED_KINDS, KINDS, SampleSet
 
-ROWS = {"pixel": DETECTED_KINDS, "sift": DETECTED_KINDS,
-        "gauss": ("scene-random", "scene-sift", "photo-random", "photo-sift")}
+ROWS = {
+    "pixel": DETECTED_KINDS,
+    "sift": DETECTED_KINDS,
+    "gauss": ("scene-random", "scene-sift", "photo-random", "photo-sift"),
+}
 EVAL_BATCH = 4096
 
 
 @torch.no_grad()
-def predict(model: XRefineNet, samples: SampleSet, batch_size: int = EVAL_BATCH, first: str = "patch1"
-            ) -> tuple[np.ndarray, np.ndarray]:
+def predict(
+    model: XRefineNet, samples: SampleSet, batch_size: int = EVAL_BATCH, first: str = "patch1"
+) -> tuple[np.ndarray, np.ndarray]:
     """Deltas (d1, d2) [N, 2] of the model for every sample; ``first`` names the first patch's field."""
     was_training = model.training
     model.eval()
@@ -59,13 +63,21 @@ def errors(samples: SampleSet, head: str, d1: np.ndarray, d2: np.ndarray, row: s
     if head == "two-view":
         if row == "pixel":
             return {"before": match_error(samples, zero, zero), "after": match_error(samples, d1, d2)}
-        return {"before": match_error(samples, samples.offset1, samples.offset2), "after": match_error(samples, d1, d2)}
+        return {
+            "before": match_error(samples, samples.offset1, samples.offset2),
+            "after": match_error(samples, d1, d2),
+        }
     if row == "pixel":
-        return {"before": np.linalg.norm(samples.gt2, axis=1), "after": np.linalg.norm(d2 - samples.gt2, axis=1)}
+        return {
+            "before": np.linalg.norm(samples.gt2, axis=1),
+            "after": np.linalg.norm(d2 - samples.gt2, axis=1),
+        }
     engine = d2 + np.einsum("nij,nj->ni", samples.jacobian, samples.offset1)
-    return {"before": np.linalg.norm(samples.offset2 - samples.gt2_exact, axis=1),
-            "after": np.linalg.norm(d2 - samples.gt2_exact, axis=1),
-            "engine": np.linalg.norm(engine - samples.gt2_exact, axis=1)}
+    return {
+        "before": np.linalg.norm(samples.offset2 - samples.gt2_exact, axis=1),
+        "after": np.linalg.norm(d2 - samples.gt2_exact, axis=1),
+        "engine": np.linalg.norm(engine - samples.gt2_exact, axis=1),
+    }
 
 
 def summarise(model: XRefineNet, samples: SampleSet) -> dict[str, float]:
