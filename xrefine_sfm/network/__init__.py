@@ -1,0 +1,1 @@
+"""The XRefine network: its layers, weights, patches and batched inference."""

@@ -1,0 +1,1 @@
+"""The refinement engine: tracks, references, patches through the network, refined keypoints written back."""

@@ -1,0 +1,1 @@
+"""Structure-from-motion steps around the refinement: features, matching, triangulation, reconstruction tracks."""
