@@ -767,6 +767,8 @@ def main(argv: list[str] | None = None) -> dict:
     unknown = [s for s in sections if s not in SECTIONS]
     if unknown or not sections:
         raise XRefineError(f"--sections {args.sections!r}: choose from {', '.join(SECTIONS)}")
+    if args.update_docs and args.quick:
+        raise XRefineError("--update-docs: a --quick run's numbers do not belong in the docs")
     methods = build_methods(args.official, args.variant, args.threads)
     refiner = Refiner(methods)
     args.output.mkdir(parents=True, exist_ok=True)
@@ -790,7 +792,18 @@ def main(argv: list[str] | None = None) -> dict:
     table = markdown(result)
     (args.output / "bench_real.md").write_text(table)
     print(table)
+    if args.update_docs:
+        write_doc_tables(result)
     return result
+
+
+def write_doc_tables(result: dict) -> None:
+    """This run's tables into docs/benchmarks.md, so the docs show what was measured."""
+    import doc_tables  # pipelines/, this script's folder, is on sys.path
+
+    for name, section in (("real-stereo", "stereo"), ("real-multiview", "multiview")):
+        if section in result:
+            doc_tables.update(name, result)
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -843,6 +856,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help=f"smoke run: {QUICK_STEREO_KEYPOINTS} stereo keypoints, the first "
         f"{QUICK_PHOTOS} photos at {QUICK_MAX_EDGE} px, at most {QUICK_FEATURES} SIFT "
         "features each",
+    )
+    parser.add_argument(
+        "--update-docs",
+        action="store_true",
+        help="write the tables into docs/benchmarks.md (pipelines/doc_tables.py; not with --quick)",
     )
     return parser.parse_args(argv)
 

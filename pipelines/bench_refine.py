@@ -223,6 +223,7 @@ def main(
     threads: int | None,
     json_path: Path | None,
     sections: set[int] = frozenset({1, 2, 4}),
+    update_docs: bool = False,
 ) -> dict:
     work.mkdir(parents=True, exist_ok=True)
     model = load_weights(weights)
@@ -261,6 +262,10 @@ def main(
     )
     if json_path:
         json_path.write_text(json.dumps(results, indent=2) + "\n")
+    if update_docs and results["threads_sweep"]:
+        import doc_tables  # pipelines/, this script's folder, is on sys.path
+
+        doc_tables.update("refine-threads", results)
     return results
 
 
@@ -373,6 +378,11 @@ if __name__ == "__main__":
     parser.add_argument(
         "--json", type=Path, default=Path("bench_refine.json"), help="where to write the results"
     )
+    parser.add_argument(
+        "--update-docs",
+        action="store_true",
+        help="write section 4's table into docs/benchmarks.md (pipelines/doc_tables.py)",
+    )
     args = parser.parse_args()
     main(
         args.weights,
@@ -382,4 +392,5 @@ if __name__ == "__main__":
         args.threads,
         args.json,
         {int(s) for s in args.sections.split(",")},
+        args.update_docs,
     )
