@@ -3,7 +3,7 @@
 Every set of weights refines the same matches of a scene, so the scenes pair up.
 
 Why paired, and why many scenes: the weights differ by tenths of a percent at 2 cm, and one render moves a
-row by more than that (session 6: re-rendering the same seeds moved even the raw rows). Four scenes per
+row by more than that (re-rendering the same seeds once moved even the raw rows). Four scenes per
 category cannot tell the two apart. So next to the means this reports, per category and entry, the per-scene
 difference of each candidate to a baseline: mean, its standard error, and on how many scenes the candidate
 is ahead, level or behind.

@@ -68,7 +68,7 @@ def official_weights(reference_dir: Path) -> dict[str, Path]:
 
 @pytest.fixture(scope="session")
 def synthetic_scene_small(tmp_path_factory) -> Path:
-    """A small rendered indoor scene in ETH3D layout (5 images, 480 px), shared by the whole session."""
+    """A small rendered indoor scene in ETH3D layout (5 images, 480 px), shared by the whole test run."""
     from xrefine_sfm.synthetic import generate_scene
 
     return Path(
@@ -323,7 +323,7 @@ def default_weights() -> Path:
 
 @pytest.fixture(scope="session")
 def default_model(default_weights: Path):
-    """The shipped default network, loaded once for the session."""
+    """The shipped default network, loaded once per test run."""
     from xrefine_sfm.weights import load_weights
 
     return load_weights(default_weights)

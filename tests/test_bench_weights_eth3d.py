@@ -92,7 +92,7 @@ def test_same_weights_under_two_names_tie_on_every_scene(
 ):
     scene_root = tmp_path / "scenes"
     scene_root.mkdir()
-    # The session's rendered scenes have seeds 11 (indoor) and 12 (outdoor): exactly what render() would name them.
+    # The test run's rendered scenes have seeds 11 (indoor) and 12 (outdoor): exactly what render() would name them.
     (scene_root / "indoor_11").symlink_to(synthetic_scene_small)
     (scene_root / "outdoor_12").symlink_to(synthetic_scene_outdoor)
     stamp = (synthetic_scene_small / "ground_truth" / "scene.json").stat().st_mtime_ns

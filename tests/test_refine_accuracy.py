@@ -62,7 +62,7 @@ def noisy_sift_scene(make_planar_scene):
 def test_sift_keypoints_get_closer_to_the_truth(noisy_sift_scene, default_model, tmp_path, read_db):
     """SIFT keypoints moved by 0.5 px noise: measured 0.91 -> 0.23 px mean (official network: 0.27).
     (Unperturbed SIFT on these clean renders is within 0.15 px, where the published rule, which aligns to the
-    reference's pixel centre, ends at ~0.42 px: see the refine section of the README.)"""
+    reference's pixel centre, ends at ~0.42 px: see --reference-mode in docs/refinement.md.)"""
     out = tmp_path / "refined.db"
     refine_database(
         noisy_sift_scene.database, noisy_sift_scene.image_dir, out, RefineOptions(quiet=True), default_model

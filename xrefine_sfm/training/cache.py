@@ -42,7 +42,7 @@ class CacheConfig:
     val_images: int = 6
     photo_pairs: int = 300  # training only: validation is on held-out rendered scenes
     counts: SampleCounts = field(default_factory=SampleCounts)
-    # members of detected samples (cycles 1-3 of the shipped weights: MemberRule("nearest", 2.5))
+    # members of detected samples (second-only and two-view v1-v3 used MemberRule("nearest", 2.5))
     members: MemberRule = field(default_factory=MemberRule)
     seed: int = 0
     # What a shard holds: 2 added the bilinearly resampled reference patch (``patch1_exact``).

@@ -19,7 +19,7 @@ default; both keypoints for the two-view head) or a real detection, picked one o
   filters that detector: ratio test for SIFT, similarity for XFeat), as a real pipeline pairs them; it
   counts when it lies within the detection radius of the true correspondence.
 - ``nearest``: the image-2 detection nearest the true correspondence (mutual, within the radius), which
-  also pairs neighbouring features that no descriptor would match (cycles 1-3 were trained on these).
+  also pairs neighbouring features that no descriptor would match (the weights up to v3 were trained on these).
 The detections are SIFT's unless ``MemberRule.detector`` names another detector of ``features.DETECTORS``.
 """
 

@@ -43,7 +43,7 @@ class TrainConfig:
     variant: str = "small"
     loss: str = "epe"
     # Charbonnier eps of the end-point loss (px): quadratic below, linear above. Small = median-seeking and
-    # robust; larger weights the 0.5-2 px errors more (1.0 and 3.0 did not improve the two-view tail, session 3).
+    # robust; larger weights the 0.5-2 px errors more (1.0 and 3.0 did not improve the two-view tail).
     loss_eps: float = CHARBONNIER_EPS
     # Second-only head: "centre" = the member goes to the correspondence of the reference's pixel centre,
     # "exact" = to the correspondence of the sub-pixel reference (which the network cannot see).
@@ -59,14 +59,14 @@ class TrainConfig:
     # sub-pixel reference (``refine``'s default reference mode) and the exact correspondence as target.
     resampled_references: float = 0.0
     # Detected members that start >= FAR_DETECTION_PX from their truth are drawn this many times as often: they
-    # are ~4 % of the detections in the cache, yet XFeat-like matches have many of them (session 10 pilot).
+    # are ~4 % of the detections in the cache, yet XFeat-like matches have many of them (see docs/experiments.md).
     far_detections_weight: int = 1
     # Encoder and attention in bfloat16 autocast (~1.8x faster on CPUs with AMX/AVX-512-BF16); the score map and
     # soft-argmax stay float32, since bfloat16 would quantise the deltas to ~0.04 px. Validation is float32.
     bf16: bool = False
     seed: int = 0
     # Start from these weights (a shipped name or a path) instead of He initialisation: a further training
-    # cycle with a fresh schedule, e.g. to continue a run whose cosine has decayed.
+    # run with a fresh schedule, e.g. to continue a run whose cosine has decayed.
     init_weights: str | None = None
 
     def validate(self) -> None:
