@@ -192,14 +192,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=MEMBER_RULES,
         default=CACHE_DEFAULTS.members.members,
         help="members of the detected samples: the detection the reference's descriptor matches "
-        "(as a real pipeline pairs them) or the one nearest the true correspondence (cycles 1-3)",
+        "(as a real pipeline pairs them) or the one nearest the true correspondence (the weights up to v3)",
     )
     parser.add_argument(
         "--detection-radius",
         type=float,
         default=CACHE_DEFAULTS.members.radius,
         help="px: the farthest that member may lie from the true correspondence (default: COLMAP's "
-        "RANSAC max_error, the largest error verified matches have; cycles 1-3 used 2.5)",
+        "RANSAC max_error, the largest error verified matches have; the weights up to v3 used 2.5)",
     )
     parser.add_argument(
         "--member-noise",
