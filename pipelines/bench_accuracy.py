@@ -21,16 +21,16 @@ import cv2
 import numpy as np
 import pycolmap
 
-from xrefine_sfm.database import open_checked, read_database, snapshot
+from xrefine_sfm.colmap.database import open_checked, read_database, snapshot
 from xrefine_sfm.eth3d.cli import main as run_eth3d
 from xrefine_sfm.eth3d.dataset import Scene
 from xrefine_sfm.eth3d.runner import RunConfig, build_matches_database
-from xrefine_sfm.features import DETECTORS
 from xrefine_sfm.inference import InferenceOptions
+from xrefine_sfm.network.weights import load_weights
 from xrefine_sfm.refine import DEFAULT_REFERENCE_MODE, REFERENCE_MODES, RefineOptions, refine_database
+from xrefine_sfm.refinement.tracks import Tracks, edges_from_pairs
+from xrefine_sfm.sfm.features import DETECTORS
 from xrefine_sfm.synthetic import SceneGroundTruth, generate_scene
-from xrefine_sfm.tracks import Tracks, edges_from_pairs
-from xrefine_sfm.weights import load_weights
 
 HELD_OUT = {"indoor": 9101, "outdoor": 9102}  # seeds used nowhere else
 # Where the member keypoints start -> the detector whose matches give the tracks.

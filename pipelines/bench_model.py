@@ -26,8 +26,8 @@ from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
 from xrefine_sfm.inference import InferenceOptions, refine_tracks
-from xrefine_sfm.model import XRefineNet
-from xrefine_sfm.weights import load_weights
+from xrefine_sfm.network.model import XRefineNet
+from xrefine_sfm.network.weights import load_weights
 
 TRACK_LENGTHS = (2, 4, 8, 16, 32)
 

@@ -2,10 +2,10 @@
 
 On a rendered scene with exact ground truth: SIFT keypoints (optionally with added Gaussian noise, as real
 photos have), triangulated with the true poses; then "raw": that model re-triangulated and bundle-adjusted with
-fixed and with free poses, and "refined": the same after ``refine --tracks-from`` (``refine_model.main``).
-Then the reference choice: the same refinement (fixed poses) with each reference strategy. Reported: mean
-reprojection error, camera position error against the true poses (as is, and after aligning the camera centres
-by a similarity), ETH3D accuracy of the (aligned) 3D points.
+fixed and with free poses, and "refined": the same after ``refine --tracks-from``
+(``refinement.along_reconstruction.main``). Then the reference choice: the same refinement (fixed poses) with
+each reference strategy. Reported: mean reprojection error, camera position error against the true poses (as
+is, and after aligning the camera centres by a similarity), ETH3D accuracy of the (aligned) 3D points.
 
     python pipelines/bench_model_tracks.py --weights ../shared/reference/weights/X_adjust_only_second_keypoint.pth \
         --output bench_model_tracks.json
@@ -25,13 +25,13 @@ import pycolmap
 
 from eval_eth3d.evaluate import evaluate
 from eval_eth3d.inputs import load_scans
-from xrefine_sfm.database import read_database, write_keypoints
+from xrefine_sfm.colmap.database import read_database, write_keypoints
 from xrefine_sfm.eth3d.dataset import Scene
 from xrefine_sfm.eth3d.runner import RunConfig, build_matches_database
-from xrefine_sfm.refine_model import main as refine_model
-from xrefine_sfm.refine_model import write_refined_model
+from xrefine_sfm.refinement.along_reconstruction import main as refine_model
+from xrefine_sfm.refinement.along_reconstruction import write_refined_model
+from xrefine_sfm.sfm.triangulation import read_reconstruction, triangulate_model
 from xrefine_sfm.synthetic import generate_scene
-from xrefine_sfm.triangulate import load_model, triangulate_model
 
 TOLERANCES = (0.01, 0.02, 0.05)
 REFERENCES = ("degree", "frontal", "highest-resolution", "lowest-error")
@@ -57,7 +57,7 @@ def scores(model_dir: Path, truth_dir: Path, scans) -> dict:
     """Reprojection error; camera position error against the true poses, as is and after the similarity that
     best aligns the camera centres (free-pose bundle adjustment may drift along its weakly constrained
     directions); ETH3D accuracy of the 3D points after that alignment."""
-    rec, truth = load_model(model_dir), load_model(truth_dir)
+    rec, truth = read_reconstruction(model_dir), read_reconstruction(truth_dir)
     names = [im.name for im in rec.images.values() if im.has_pose]
     centres = np.array([rec.find_image_with_name(n).projection_center() for n in names])
     true = np.array([truth.find_image_with_name(n).projection_center() for n in names])
@@ -85,7 +85,7 @@ def run_variant(scene: Scene, sigma: float, weights: str, work: Path, seed: int)
     shutil.copyfile(database, noisy)
     add_noise(noisy, sigma, seed)
     model = work / f"input_{sigma}"
-    rec = triangulate_model(load_model(scene.calibration_dir), noisy, scene.image_dir, model)
+    rec = triangulate_model(read_reconstruction(scene.calibration_dir), noisy, scene.image_dir, model)
     rec.export_PLY(model / "reconstruction.ply")
     report, _ = refine_model(
         noisy,

@@ -41,13 +41,13 @@ import numpy as np
 import pycolmap
 
 from xrefine_sfm import XRefineError, logger
-from xrefine_sfm.database import create_database, open_checked, read_database, snapshot
-from xrefine_sfm.features import DETECTORS, extract_features, l2_normalised, sift_detector
+from xrefine_sfm.colmap.database import create_database, open_checked, read_database, snapshot
 from xrefine_sfm.inference import InferenceOptions
-from xrefine_sfm.matching import exhaustive_pairs, match_mutual_nn
-from xrefine_sfm.model_tracks import bundle_adjust, update_points2D
 from xrefine_sfm.refine import RefineOptions, load_model, refine_database
-from xrefine_sfm.triangulate import main as triangulate_known_poses
+from xrefine_sfm.sfm.features import DETECTORS, extract_features, l2_normalised, sift_detector
+from xrefine_sfm.sfm.matching import exhaustive_pairs, match_mutual_nn
+from xrefine_sfm.sfm.reconstruction_tracks import bundle_adjust, update_points2D
+from xrefine_sfm.sfm.triangulation import main as triangulate_known_poses
 
 DEFAULT_PHOTOS = Path(__file__).resolve().parents[1] / ".." / "shared" / "real" / "sacre_coeur" / "images"
 SECTIONS = ("stereo", "multiview")

@@ -31,12 +31,12 @@ import numpy as np
 import torch
 
 from xrefine_sfm.inference import InferenceOptions, image_to_tensor, refine_pair, refine_tracks
-from xrefine_sfm.matching import match_mutual_nn
-from xrefine_sfm.patches import extract_patches, extract_patches_bilinear, patch_base
+from xrefine_sfm.network.patches import extract_patches, extract_patches_bilinear, patch_base
+from xrefine_sfm.network.weights import load_weights
+from xrefine_sfm.sfm.matching import match_mutual_nn
 from xrefine_sfm.synthetic import SceneGroundTruth
 from xrefine_sfm.training.keypoints import detect, quantise
 from xrefine_sfm.training.scenes import overlapping_pairs, render_scenes, split_specs
-from xrefine_sfm.weights import load_weights
 
 OFFICIAL = {
     "official second-only": "xrefine_small_general_adjust_only_second_keypoint.pth",

@@ -204,7 +204,7 @@ def build_planar_scene(
     from scipy.spatial import cKDTree
     from skimage.data import immunohistochemistry
 
-    from xrefine_sfm.database import create_database
+    from xrefine_sfm.colmap.database import create_database
 
     rng = np.random.default_rng(seed)
     texture = cv2.resize(immunohistochemistry(), (1024, 1024), interpolation=cv2.INTER_CUBIC)
@@ -315,8 +315,8 @@ def grid_db(grid_scene, tmp_path) -> PlanarScene:
 def default_weights() -> Path:
     """The shipped second-only network's file, what ``refine`` uses without ``--weights``: it is in every
     clone, so tests of the engine, hloc, runner and CLI need no reference dir (only parity tests do)."""
+    from xrefine_sfm.network.weights import shipped_weights
     from xrefine_sfm.refine import DEFAULT_WEIGHTS
-    from xrefine_sfm.weights import shipped_weights
 
     return shipped_weights()[DEFAULT_WEIGHTS]
 
@@ -324,7 +324,7 @@ def default_weights() -> Path:
 @pytest.fixture(scope="session")
 def default_model(default_weights: Path):
     """The shipped default network, loaded once per test run."""
-    from xrefine_sfm.weights import load_weights
+    from xrefine_sfm.network.weights import load_weights
 
     return load_weights(default_weights)
 

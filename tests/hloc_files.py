@@ -9,8 +9,8 @@ import cv2
 import h5py
 import numpy as np
 
-from xrefine_sfm.features import extract_features
-from xrefine_sfm.matching import exhaustive_pairs, match_mutual_nn
+from xrefine_sfm.sfm.features import extract_features
+from xrefine_sfm.sfm.matching import exhaustive_pairs, match_mutual_nn
 
 
 @dataclass

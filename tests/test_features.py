@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from xrefine_sfm import XRefineError
-from xrefine_sfm.features import detector_spec, l2_normalised, sift_detector
-from xrefine_sfm.matching import match_mutual_nn
+from xrefine_sfm.sfm.features import detector_spec, l2_normalised, sift_detector
+from xrefine_sfm.sfm.matching import match_mutual_nn
 from xrefine_sfm.synthetic.textures import load_photo
 from xrefine_sfm.training.homography import load_photo as load_gray_photo
 from xrefine_sfm.training.keypoints import detect

@@ -11,8 +11,8 @@ import pytest
 
 from hloc_files import write_hloc_files
 from xrefine_sfm import XRefineError
-from xrefine_sfm.hloc_io import find_pair, names_to_pair, read_hloc
-from xrefine_sfm.refine_hloc import build_database, write_refined_features
+from xrefine_sfm.colmap.hloc_files import find_pair, names_to_pair, read_hloc
+from xrefine_sfm.refinement.hloc import build_database, write_refined_features
 
 A, B = "dslr_images_undistorted/DSC_2389.JPG", "dslr_images_undistorted/DSC_2390.JPG"
 

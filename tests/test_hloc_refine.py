@@ -17,8 +17,8 @@ from hloc_files import write_hloc_files
 from xrefine_sfm import XRefineError, logger
 from xrefine_sfm.cli import main as cli_main
 from xrefine_sfm.refine import refine_database
-from xrefine_sfm.refine_hloc import build_database, refine_hloc_features
-from xrefine_sfm.tracks import MODEL_STRATEGIES
+from xrefine_sfm.refinement.hloc import build_database, refine_hloc_features
+from xrefine_sfm.refinement.tracks import MODEL_STRATEGIES
 
 
 @pytest.fixture(scope="module")
@@ -309,7 +309,9 @@ def test_outputs_are_refused_before_any_work(files, tmp_path, capsys, monkeypatc
         report = tmp_path / "no" / "report.json"
     else:
         report.write_text("keep me")
-    monkeypatch.setattr("xrefine_sfm.refine_hloc.build_database", lambda *a, **k: pytest.fail("work started"))
+    monkeypatch.setattr(
+        "xrefine_sfm.refinement.hloc.build_database", lambda *a, **k: pytest.fail("work started")
+    )
     code = cli_main(
         [
             "refine-hloc",

@@ -13,9 +13,9 @@ import pytest
 
 from hloc_files import write_hloc_files
 from xrefine_sfm import XRefineError, cli
-from xrefine_sfm import hloc_triangulation as pipeline
-from xrefine_sfm import triangulate as tri
-from xrefine_sfm.hloc_io import import_into_database, read_hloc
+from xrefine_sfm.colmap.hloc_files import import_into_database, read_hloc
+from xrefine_sfm.sfm import hloc_triangulation as pipeline
+from xrefine_sfm.sfm import triangulation as tri
 
 OUTPUTS = ["cameras.bin", "database.db", "frames.bin", "images.bin", "points3D.bin", "rigs.bin"]
 
@@ -32,7 +32,7 @@ def command(monkeypatch):
     monkeypatch.setitem(
         cli.SUBCOMMANDS,
         "triangulate-hloc",
-        ("xrefine_sfm.hloc_triangulation", "Triangulate hloc's features and matches"),
+        ("xrefine_sfm.sfm.hloc_triangulation", "Triangulate hloc's features and matches"),
     )
     return lambda *args: cli.main(["triangulate-hloc", *map(str, args)])
 
@@ -93,7 +93,7 @@ def test_poses_are_the_reference_ones(synthetic_scene_small, files, tmp_path):
 def test_undefined_two_view_geometries_give_no_points(synthetic_scene_small, files, tmp_path):
     """Why hloc's own triangulation.main gives 0 points on pycolmap 4.2.1: it writes the verified matches as
     two-view geometries without a configuration, which COLMAP 4.2 skips."""
-    model = tri.load_model(synthetic_scene_small / "dslr_calibration_undistorted")
+    model = tri.read_reconstruction(synthetic_scene_small / "dslr_calibration_undistorted")
     database = tmp_path / "hloc.db"
     tri.create_database_from_model(model, database)
     id_by_name = {im.name: im.image_id for im in model.images.values()}

@@ -11,9 +11,9 @@ import numpy as np
 import pycolmap
 
 from xrefine_sfm.cli import main as cli_main
-from xrefine_sfm.database import DatabaseContents, ImageInfo
-from xrefine_sfm.model_tracks import ModelObservations
+from xrefine_sfm.colmap.database import DatabaseContents, ImageInfo
 from xrefine_sfm.refine import RefineOptions, _build_tracks
+from xrefine_sfm.sfm.reconstruction_tracks import ModelObservations
 
 
 def set_keypoints(path, image_id: int, kps: np.ndarray) -> None:

@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from xrefine_sfm.inference import InferenceOptions, refine_tracks
-from xrefine_sfm.model import XRefineNet
-from xrefine_sfm.patches import patches_to_tensor
-from xrefine_sfm.weights import load_weights
+from xrefine_sfm.network.model import XRefineNet
+from xrefine_sfm.network.patches import patches_to_tensor
+from xrefine_sfm.network.weights import load_weights
 
 
 def random_tracks(seed: int, num_tracks: int = 40, max_len: int = 9):
@@ -89,7 +89,7 @@ def test_bf16_encoder_stays_within_hundredths_of_a_pixel(request, key):
 
 def test_confidence_spans_flat_to_sharpest_attainable_score_map():
     """Scores are tanh-bounded: one cell at +1 and the rest at -1 is the sharpest map (confidence 1)."""
-    from xrefine_sfm.model import RefinementOutput
+    from xrefine_sfm.network.model import RefinementOutput
 
     sharpest = torch.tensor([[1.0] + [-1.0] * 8]).softmax(-1)
     flat = torch.full((1, 9), 1 / 9)

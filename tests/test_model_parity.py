@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from xrefine_sfm.inference import image_to_tensor, refine_pair
-from xrefine_sfm.patches import extract_patches, patches_to_tensor
-from xrefine_sfm.weights import load_weights
+from xrefine_sfm.network.patches import extract_patches, patches_to_tensor
+from xrefine_sfm.network.weights import load_weights
 
 pytestmark = pytest.mark.parity
 MODELS = ["small_general", "small_aos", "large_general", "large_aos"]

@@ -12,9 +12,9 @@ import shutil
 import numpy as np
 import pytest
 
-from xrefine_sfm.database import read_database
+from xrefine_sfm.colmap.database import read_database
 from xrefine_sfm.refine import RefineOptions, refine_database
-from xrefine_sfm.tracks import Tracks, edges_from_pairs
+from xrefine_sfm.refinement.tracks import Tracks, edges_from_pairs
 
 
 def reference_tracks(scene, tmp_path, matches: str = "verified") -> Tracks:

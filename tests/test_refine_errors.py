@@ -13,9 +13,9 @@ import numpy as np
 import pycolmap
 import pytest
 
-from xrefine_sfm import database as database_module
 from xrefine_sfm.cli import main
-from xrefine_sfm.database import create_database
+from xrefine_sfm.colmap import database as database_module
+from xrefine_sfm.colmap.database import create_database
 
 
 def fingerprint(path: Path):
@@ -173,7 +173,7 @@ def test_unreadable_or_wrong_size_images(capsys, grid_db, tmp_path, weights, how
 
 
 def test_weights_missing_or_unknown(capsys, grid_db, tmp_path, monkeypatch):
-    import xrefine_sfm.weights as weights_module
+    import xrefine_sfm.network.weights as weights_module
 
     monkeypatch.setattr(weights_module, "SHIPPED_DIR", tmp_path / "no_weights_shipped")
     message = refine_error(capsys, grid_db.database, grid_db.image_dir)

@@ -16,11 +16,11 @@ import pytest
 
 from xrefine_sfm import XRefineError
 from xrefine_sfm.cli import main as cli_main
-from xrefine_sfm.database import read_database
-from xrefine_sfm.model_tracks import read_observations
-from xrefine_sfm.refine_model import main as refine_model
-from xrefine_sfm.tracks import MODEL_STRATEGIES, Tracks
-from xrefine_sfm.triangulate import load_model, triangulate_model
+from xrefine_sfm.colmap.database import read_database
+from xrefine_sfm.refinement.along_reconstruction import main as refine_model
+from xrefine_sfm.refinement.tracks import MODEL_STRATEGIES, Tracks
+from xrefine_sfm.sfm.reconstruction_tracks import read_observations
+from xrefine_sfm.sfm.triangulation import read_reconstruction, triangulate_model
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +34,7 @@ def scene_model(synthetic_scene_small: Path, tmp_path_factory) -> dict:
     database = root / "matches.db"
     build_matches_database(scene, "sift", database, RunConfig(quiet=True))
     model = root / "sparse"
-    rec = triangulate_model(load_model(scene.calibration_dir), database, scene.image_dir, model)
+    rec = triangulate_model(read_reconstruction(scene.calibration_dir), database, scene.image_dir, model)
     assert rec.num_points3D() > 50
     return {"database": database, "model": model, "images": scene.image_dir}
 

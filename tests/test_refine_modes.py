@@ -14,9 +14,9 @@ import numpy as np
 import pycolmap
 import pytest
 
-from xrefine_sfm.database import create_database, read_database
+from xrefine_sfm.colmap.database import create_database, read_database
 from xrefine_sfm.refine import REFERENCE_MODES, RefineOptions, refine_database
-from xrefine_sfm.tracks import Tracks, edges_from_pairs
+from xrefine_sfm.refinement.tracks import Tracks, edges_from_pairs
 
 
 def scene_tracks(scene, tmp_path) -> Tracks:

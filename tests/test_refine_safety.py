@@ -16,7 +16,7 @@ import pycolmap
 import pytest
 
 from xrefine_sfm import XRefineError
-from xrefine_sfm.database import create_database
+from xrefine_sfm.colmap.database import create_database
 from xrefine_sfm.refine import RefineOptions, refine_database
 
 

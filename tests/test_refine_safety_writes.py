@@ -19,12 +19,12 @@ import numpy as np
 import pytest
 
 from xrefine_sfm import XRefineError
-from xrefine_sfm import database as database_module
 from xrefine_sfm import refine as refine_module
-from xrefine_sfm.atomic import DatabaseUpdate
 from xrefine_sfm.cli import main
+from xrefine_sfm.colmap import database as database_module
+from xrefine_sfm.colmap.atomic import DatabaseUpdate
+from xrefine_sfm.network.weights import shipped_weights
 from xrefine_sfm.refine import DEFAULT_WEIGHTS, refine_database
-from xrefine_sfm.weights import shipped_weights
 
 
 def refine(capsys, database: Path, image_dir: Path, *extra) -> tuple[int, list[str], str]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from xrefine_sfm.tracks import Tracks, edges_from_pairs
+from xrefine_sfm.refinement.tracks import Tracks, edges_from_pairs
 
 
 def as_sets(tracks: Tracks) -> set[frozenset]:

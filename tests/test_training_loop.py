@@ -10,13 +10,13 @@ import pytest
 import torch
 
 from xrefine_sfm import XRefineError
-from xrefine_sfm.model import XRefineNet
+from xrefine_sfm.network.model import XRefineNet
+from xrefine_sfm.network.weights import load_weights
 from xrefine_sfm.training.batches import gather
 from xrefine_sfm.training.homography import view_pair_from_homographies
 from xrefine_sfm.training.init import initialise
 from xrefine_sfm.training.pairs import SampleCounts, build_samples
 from xrefine_sfm.training.trainer import TrainConfig, lr_at, objective, train
-from xrefine_sfm.weights import load_weights
 
 
 @pytest.fixture(scope="module")

@@ -9,14 +9,14 @@ import pytest
 from eval_eth3d.evaluate import evaluate
 from eval_eth3d.inputs import load_reconstruction, load_scans
 from xrefine_sfm import XRefineError
-from xrefine_sfm import triangulate as tri
+from xrefine_sfm.sfm import triangulation as tri
 from xrefine_sfm.synthetic.ground_truth import SceneGroundTruth
 
 
 def ground_truth_database(scene_dir, path, noise_px: float = 0.0, seed: int = 0) -> SceneGroundTruth:
     """Keypoints on a grid in every image and their exact correspondences in the other images as matches."""
     gt = SceneGroundTruth.load(scene_dir)
-    model = tri.load_model(scene_dir / "dslr_calibration_undistorted")
+    model = tri.read_reconstruction(scene_dir / "dslr_calibration_undistorted")
     tri.create_database_from_model(model, path)
     ids = {im.name: im.image_id for im in model.images.values()}
     names = sorted(ids)
@@ -82,7 +82,7 @@ def test_known_pose_verification_rejects_wrong_matches(synthetic_scene_small, tm
         bad = matches[0][: len(matches[0]) // 2, 1]
         kp[bad] += np.float32([20, -20])
         d.update_keypoints(j, kp)
-    model = tri.load_model(synthetic_scene_small / "dslr_calibration_undistorted")
+    model = tri.read_reconstruction(synthetic_scene_small / "dslr_calibration_undistorted")
     work = tmp_path / "verified.db"
     tri.prepare_database(model, db, work, "known-pose", tmp_path)
     with pycolmap.Database.open(work) as d:
@@ -94,10 +94,10 @@ def test_known_pose_verification_rejects_wrong_matches(synthetic_scene_small, tm
 
 def test_bad_inputs_are_named(tmp_path):
     with pytest.raises(XRefineError, match="reference model folder not found"):
-        tri.load_model(tmp_path / "missing")
+        tri.read_reconstruction(tmp_path / "missing")
     (tmp_path / "empty").mkdir()
     with pytest.raises(XRefineError, match="empty: not a COLMAP model"):
-        tri.load_model(tmp_path / "empty")
+        tri.read_reconstruction(tmp_path / "empty")
     with pytest.raises(XRefineError, match="nope.db: database not found"):
         tri.main(tmp_path / "empty", tmp_path / "nope.db", tmp_path, tmp_path / "out")
 
@@ -133,7 +133,7 @@ def three_view_scene(folder, database_names=NAMES, model_names=NAMES):
         for k, c in enumerate(centres)
     }
     keypoints.update({k + 1: keypoints[1] for k in range(len(centres), len(database_names))})
-    from xrefine_sfm.database import create_database
+    from xrefine_sfm.colmap.database import create_database
 
     camera = pycolmap.Camera.create_from_model_id(1, pycolmap.CameraModelId.PINHOLE, FOCAL, WIDTH, HEIGHT)
     database = folder / "database.db"

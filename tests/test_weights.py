@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from xrefine_sfm import XRefineError
-from xrefine_sfm.model import XRefineNet
-from xrefine_sfm.weights import load_weights, save_weights
+from xrefine_sfm.network.model import XRefineNet
+from xrefine_sfm.network.weights import load_weights, save_weights
 
 
 def test_our_format_round_trip(tmp_path):
@@ -95,7 +95,7 @@ def test_checkpoint_with_code_is_refused(tmp_path):
 
 
 def test_shipped_weights_load_and_stay_small():
-    from xrefine_sfm.weights import shipped_weights
+    from xrefine_sfm.network.weights import shipped_weights
 
     shipped = shipped_weights()
     assert set(shipped) >= {"xrefine_small_second", "xrefine_small_twoview"}

@@ -26,7 +26,7 @@ import sqlite3
 import tempfile
 from pathlib import Path
 
-from . import XRefineError, logger
+from .. import XRefineError, logger
 from .database import finish_copy, is_wal, open_checked, read_runs, snapshot
 
 TMP_SUFFIX = ".xrefine-tmp"

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from . import XRefineError, logger
+from .. import XRefineError, logger
 
 REQUIRED_TABLES = ("cameras", "images", "keypoints", "matches", "two_view_geometries")
 MATCH_SOURCES = {

@@ -22,8 +22,8 @@ import h5py
 import numpy as np
 import pycolmap
 
-from . import XRefineError
-from .images import READ_FLAGS
+from .. import XRefineError
+from ..network.images import READ_FLAGS
 
 HLOC_TO_COLMAP = 0.5  # added to hloc keypoints to get COLMAP's
 

@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 from .. import XRefineError, logger
-from ..features import DETECTORS
+from ..sfm.features import DETECTORS
 from .dataset import TRAINING_SCENES, find_scenes
 from .report import explanation, write_reports
 from .runner import REFINE_METHODS, RunConfig, check_method, run_scene
@@ -21,7 +21,7 @@ def main(
     for method in config.methods:
         check_method(method)
     if any(m != "none" for m in config.methods) and not config.weights:
-        from ..weights import shipped_weights
+        from ..network.weights import shipped_weights
 
         if not shipped_weights():
             raise XRefineError(

@@ -28,9 +28,9 @@ from eval_eth3d.evaluate import DEFAULT_TOLERANCES, evaluate
 from eval_eth3d.inputs import load_reconstruction, load_scans
 
 from .. import XRefineError, logger
-from .. import triangulate as tri
-from ..features import detector_spec, extract_features
-from ..matching import exhaustive_pairs, match_mutual_nn
+from ..sfm import triangulation as tri
+from ..sfm.features import detector_spec, extract_features
+from ..sfm.matching import exhaustive_pairs, match_mutual_nn
 from .dataset import Scene
 
 REFINE_METHODS = ("none", "xrefine")  # also "xrefine-<mode>" for any refine.REFERENCE_MODES mode
@@ -67,7 +67,7 @@ class RunConfig:
 
 def build_matches_database(scene: Scene, features: str, path: Path, config: RunConfig) -> None:
     """Step 1: detect, match exhaustively, verify; written to a temporary name, then renamed."""
-    model = tri.load_model(scene.calibration_dir)
+    model = tri.read_reconstruction(scene.calibration_dir)
     names = scene.image_names()
     known = {im.name for im in model.images.values()}
     unknown = [n for n in names if n not in known]

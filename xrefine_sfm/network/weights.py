@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import XRefineError
+from .. import XRefineError
 from .model import HEADS, PATCH_SIZE, VARIANT_CONFIGS, XRefineNet
 
-SHIPPED_DIR = Path(__file__).parent / "weights"
+SHIPPED_DIR = Path(__file__).parent.parent / "weights"
 OFFICIAL_SECOND_ONLY_SUFFIX = "_adjust_only_second_keypoint"
 FORMAT_VERSION = 1
 

@@ -16,14 +16,14 @@ import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from . import XRefineError, logger
-from .database import read_database
-from .model import XRefineNet
-from .model_tracks import bundle_adjust as run_bundle_adjustment
-from .model_tracks import retriangulate_tracks, update_points2D
-from .refine import RefineOptions, refine_database
-from .report import RefinementReport
-from .triangulate import load_model, private_copy
+from .. import XRefineError, logger
+from ..colmap.database import read_database
+from ..network.model import XRefineNet
+from ..refine import RefineOptions, refine_database
+from ..report import RefinementReport
+from ..sfm.reconstruction_tracks import bundle_adjust as run_bundle_adjustment
+from ..sfm.reconstruction_tracks import retriangulate_tracks, update_points2D
+from ..sfm.triangulation import private_copy, read_reconstruction
 
 
 @dataclass
@@ -164,7 +164,7 @@ def write_refined_model(
 ) -> ModelUpdate:
     """The model of ``tracks_from`` with the keypoints of ``refined_database`` as 2D points, optionally
     re-triangulated and bundle-adjusted, written to ``output_model`` (with ``reconstruction.ply``)."""
-    rec = load_model(tracks_from)
+    rec = read_reconstruction(tracks_from)
     error_input = rec.compute_mean_reprojection_error()
     with tempfile.TemporaryDirectory() as tmp:
         contents = read_database(private_copy(refined_database, Path(tmp)), refined_database)

@@ -23,11 +23,11 @@ import h5py
 import numpy as np
 import pycolmap
 
-from . import XRefineError, logger, refine_cli
-from .database import create_database, read_database
-from .hloc_io import image_size, import_into_database, open_h5, read_hloc, to_hloc
-from .refine import refine_database
-from .report import RefinementReport, check_report_path
+from .. import XRefineError, logger, refine_cli
+from ..colmap.database import create_database, read_database
+from ..colmap.hloc_files import image_size, import_into_database, open_h5, read_hloc, to_hloc
+from ..refine import refine_database
+from ..report import RefinementReport, check_report_path
 from .tracks import MODEL_STRATEGIES, REFERENCE_STRATEGIES
 
 # --reference choices that need no reconstruction (refine-hloc has no --tracks-from)

@@ -15,7 +15,7 @@ import tempfile
 
 import numpy as np
 
-from .model import PATCH_SIZE
+from ..network.model import PATCH_SIZE
 
 
 class PatchStore:

@@ -22,7 +22,7 @@ import pycolmap
 import torch
 from tqdm import tqdm
 
-from . import XRefineError
+from .. import XRefineError
 
 Detector = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 

@@ -24,10 +24,17 @@ from pathlib import Path
 
 import pycolmap
 
-from . import XRefineError, logger
-from . import triangulate as tri
-from .hloc_io import check_pairs, import_into_database, keypoint_noise, open_h5, read_hloc, read_pairs
-from .refine_hloc import refine_hloc_features
+from .. import XRefineError, logger
+from ..colmap.hloc_files import (
+    check_pairs,
+    import_into_database,
+    keypoint_noise,
+    open_h5,
+    read_hloc,
+    read_pairs,
+)
+from ..refinement.hloc import refine_hloc_features
+from . import triangulation as tri
 
 DATABASE = "database.db"
 REFINED_FEATURES = "refined_features.h5"
@@ -86,7 +93,7 @@ def main(
     check_sfm_dir(sfm_dir, [features, matches, pairs], refine, overwrite)
     if not image_dir.is_dir():
         raise XRefineError(f"{image_dir}: image folder not found")
-    model = tri.load_model(reference_model)
+    model = tri.read_reconstruction(reference_model)
     id_by_name = {im.name: im.image_id for im in model.images.values()}
     check_pairs(pairs, read_pairs(pairs), sorted(id_by_name))
     for path, what in ((features, "features"), (matches, "matches")):

@@ -4,8 +4,8 @@ A COLMAP model's 3D points already say which keypoints show the same scene point
 match graph (they passed triangulation and bundle adjustment). ``read_observations`` takes them from a model
 whose 2D points are the database's keypoints (same image names, same order, as COLMAP writes them), and
 checks that they are. ``refine.refine_database`` turns them into ``Tracks`` with ``RefineOptions.tracks_from``;
-``refine_model.main`` then writes the refined 2D points, optionally re-triangulated and bundle-adjusted, to a
-new model.
+``refinement.along_reconstruction.main`` then writes the refined 2D points, optionally re-triangulated and
+bundle-adjusted, to a new model.
 """
 
 from __future__ import annotations
@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from . import XRefineError, logger
-from .database import DatabaseContents
-from .tracks import Tracks
-from .triangulate import load_model
+from .. import XRefineError, logger
+from ..colmap.database import DatabaseContents
+from ..refinement.tracks import Tracks
+from .triangulation import read_reconstruction
 
 MATCH_TOLERANCE_PX = 1e-3  # model 2D point vs database keypoint: float32 keypoints written as float64
 
@@ -89,7 +89,7 @@ def read_observations(
     view geometry is NaN.
     """
     model_dir = Path(model_dir)
-    model = load_model(model_dir)
+    model = read_reconstruction(model_dir)
     db_id = {im.name: im.image_id for im in contents.images}
     columns: list[list[np.ndarray]] = [[], [], [], []]
     for image in sorted(model.images.values(), key=lambda im: im.image_id):

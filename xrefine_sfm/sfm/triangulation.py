@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from . import XRefineError, logger
-from .database import open_checked, snapshot
+from .. import XRefineError, logger
+from ..colmap.database import open_checked, snapshot
 
 VERIFICATIONS = ("ransac", "known-pose", "none")
 RANSAC_MAX_ERROR = 4.0  # px, COLMAP's default
@@ -56,7 +56,7 @@ class TriangulationSummary:
         )
 
 
-def load_model(path: Path) -> pycolmap.Reconstruction:
+def read_reconstruction(path: Path) -> pycolmap.Reconstruction:
     """COLMAP text or binary model (binary preferred when both exist, as COLMAP does)."""
     path = Path(path)
     if not path.is_dir():
@@ -327,7 +327,7 @@ def main(
         raise XRefineError(f"{database}: database not found")
     if not image_dir.is_dir():
         raise XRefineError(f"{image_dir}: image folder not found")
-    model = load_model(reference_model)
+    model = read_reconstruction(reference_model)
     check_names(model, database_image_names(database), database, Path(reference_model))
     try:
         work_dir = tempfile.TemporaryDirectory(

@@ -15,9 +15,9 @@ import numpy as np
 import torch
 
 from .. import XRefineError, logger
-from ..features import DETECTORS
 from ..inference import resolve_device
-from ..model import HEADS, VARIANTS
+from ..network.model import HEADS, VARIANTS
+from ..sfm.features import DETECTORS
 from .cache import CacheConfig, build_cache, load_split, recorded_config
 from .pairs import MEMBER_RULES, MemberRule, SampleCounts
 from .samples import SampleSet

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ..model import XRefineNet
+from ..network.model import XRefineNet
 
 POSITIONAL_STD = 0.02  # small random positional encodings break the symmetry between token positions
 

@@ -14,8 +14,8 @@ from functools import lru_cache
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..features import Detector, detector_spec, l2_normalised
-from ..matching import match_mutual_nn
+from ..sfm.features import Detector, detector_spec, l2_normalised
+from ..sfm.matching import match_mutual_nn
 
 NOISE_SIGMA = 1.5  # px, per coordinate (the paper's choice)
 NOISE_LIMIT = 5.0  # px: values this large are redrawn (the patch radius)

@@ -31,8 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import XRefineError
-from ..features import DETECTORS
-from ..patches import extract_patches, extract_patches_bilinear
+from ..network.patches import extract_patches, extract_patches_bilinear
+from ..sfm.features import DETECTORS
 from .keypoints import NOISE_SIGMA, gaussian_noise, nearest_detections, quantise, random_positions
 from .samples import KINDS, SampleSet
 

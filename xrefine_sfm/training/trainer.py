@@ -20,8 +20,8 @@ from tqdm import tqdm
 
 from .. import XRefineError, logger
 from ..inference import resolve_device
-from ..model import XRefineNet
-from ..weights import load_weights, save_weights
+from ..network.model import XRefineNet
+from ..network.weights import load_weights, save_weights
 from .batches import training_batch
 from .checkpoint import CHECKPOINT_NAME, TrainState, generator_from_state, load_checkpoint, save_checkpoint
 from .curves import plot, write_csv

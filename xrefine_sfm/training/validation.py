@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..model import XRefineNet
+from ..network.model import XRefineNet
 from .batches import gather
 from .samples import DETECTED_KINDS, KINDS, SampleSet
 
