@@ -222,7 +222,7 @@ def test_gates_count_over_all_passes(sift_scene, default_model, tmp_path, read_d
             for n in members
         ]
     )
-    assert report.passes == 2 and "in 2 passes" in report.summary()
+    assert report.options["passes"] == 2 and "in 2 passes" in report.summary()
     assert 0 < report.keypoints_gated == unchanged.sum() < len(members)
     assert report.keypoints_refined == (~unchanged).sum()
 

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from xrefine_sfm.refinement.options import at_least, option, positive
+
 from . import XRefineError
 from .model import XRefineNet
 from .patches import extract_patches, patch_base, patches_to_tensor
@@ -52,12 +54,33 @@ class InferenceOptions:
     """How to run the network; batch size, device and threads never change the result beyond float rounding,
     a low ``precision`` changes it by about a hundredth of a pixel."""
 
-    batch_size: int | None = None  # member keypoints per forward pass; None: a good size for the device
-    device: str = "cpu"  # "cpu", "cuda" or "auto" (cuda when available)
-    threads: int | None = None  # torch intra-op threads on CPU; None keeps torch's default
-    # Precision of the encoder's convolutions (attention and soft-argmax always run in fp32). "auto": bf16 on
-    # CPUs with AMX, else fp32. Only "fp32" reproduces the official model to float rounding.
-    precision: str = "auto"
+    batch_size: int | None = option(
+        None,
+        type=int,
+        check=positive,
+        help=f"keypoints per network call; unset: {CPU_TOKENS_PER_BATCH // 9} (small model) or "
+        f"{CPU_TOKENS_PER_BATCH // 25} (large) on CPU, {DEFAULT_BATCH_SIZE_CUDA} on CUDA",
+    )
+    device: str = option(
+        "cpu",
+        choices=("cpu", "cuda", "auto"),
+        check_choices=False,  # the library also takes cuda:N (resolve_device checks it)
+        help="where the network runs (auto: cuda when available)",
+    )
+    threads: int | None = option(
+        None,
+        type=int,
+        check=at_least(1, "must be at least 1 (leave it out for torch's choice)"),
+        help="torch CPU threads (at least 1); unset: torch's choice",
+    )
+    # Attention and soft-argmax always run in fp32; only "fp32" reproduces the official model to float rounding.
+    precision: str = option(
+        "auto",
+        choices=PRECISIONS,
+        help="precision of the network's convolutions (attention always fp32). auto: bf16 on "
+        "CPUs with AMX (about 4x faster convolutions, deltas change by ~0.01 px), else fp32; "
+        "fp32 reproduces the official model exactly; fp16 is for CUDA",
+    )
 
     def resolve_device(self) -> torch.device:
         return resolve_device(self.device)

@@ -20,7 +20,7 @@ import json
 import os
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, replace
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -28,12 +28,23 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from xrefine_sfm.refinement.options import (
+    as_record,
+    at_least,
+    between,
+    nested,
+    option,
+    positive,
+    with_changes,
+)
+from xrefine_sfm.refinement.options import check as check_options
+
 from . import XRefineError, __version__, logger
 from .atomic import DatabaseUpdate
 from .database import MATCH_SOURCES, RUNS_TABLE, DatabaseContents, ImageInfo, read_database, write_keypoints
 from .images import load_image, missing_images, working_size
 from .inference import InferenceOptions, refine_tracks
-from .model import RGB_TO_GRAY, XRefineNet
+from .model import HEADS, RGB_TO_GRAY, XRefineNet
 from .model_tracks import GEOMETRY_STRATEGIES, ModelObservations, read_observations
 from .patch_store import PatchStore
 from .patches import extract_patches, extract_patches_bilinear, patch_base
@@ -59,65 +70,106 @@ DECODE_WORKERS = 2  # images decoded ahead of the network (OpenCV releases the G
 CHUNK_BATCHES = 8  # tracks go to the network in chunks of at least this many batches (whole tracks)
 
 
+def _max_edge_problem(value: int) -> str | None:
+    return None if value == 0 or value >= 16 else "use 0 (full resolution) or at least 16 pixels"
+
+
 @dataclass
 class RefineOptions:
-    """Everything that changes what or how ``refine_database`` refines (the CLI's options)."""
+    """Everything that changes what or how ``refine_database`` refines: the library's keyword arguments and
+    the CLI's flags (``options.add_arguments``); ``cli`` marks the flags only ``refine`` has."""
 
-    weights: str | Path | None = None  # shipped name, our .pt, or an official .pth
-    head: str | None = None  # override the head the weights file implies
-    max_edge: int = DEFAULT_MAX_EDGE  # long edge of the working resolution; 0 = full resolution
-    reference: str = "degree"  # see tracks.REFERENCE_STRATEGIES
-    reference_mode: str = DEFAULT_REFERENCE_MODE  # see REFERENCE_MODES
-    min_confidence: float = 0.0  # members the network is less sure about keep their position
-    max_shift: float | None = (
-        None  # members that would move farther (working-resolution px) keep their position
+    weights: str | Path | None = option(
+        None,
+        help="shipped weights name (default: xrefine_small_second), or the path of an official "
+        "*_adjust_only_second_keypoint.pth checkpoint or of weights in our .pt format",
     )
-    passes: int = 1  # refinement passes; each later one re-cuts member patches at the refined positions
-    matches: str = "verified"  # see database.MATCH_SOURCES
-    min_track_length: int = 2
-    skip_missing: bool = False  # refine the other images when some are missing on disk
-    tracks_from: str | Path | None = None  # a COLMAP model of this database: its 3D points are the tracks
-    dry_run: bool = False  # build tracks and report, write nothing
-    backup: bool = True  # keep NAME.bak (or NAME.bak.N when that exists) when refining in place
-    overwrite: bool = False  # replace an existing output file
-    refine_again: bool = False  # refine a database that an earlier run of this package refined
-    quiet: bool = False  # no progress bars
-    inference: InferenceOptions = field(default_factory=InferenceOptions)
+    head: str | None = option(
+        None,
+        choices=HEADS,
+        check_choices=False,  # load_weights checks it against the weights file
+        help="override the head the weights imply (second = refine towards a fixed reference)",
+    )
+    max_edge: int = option(
+        DEFAULT_MAX_EDGE,
+        check=_max_edge_problem,
+        help="refine at a working resolution with this long edge (px); 0 = full resolution",
+    )
+    reference: str = option(
+        "degree", choices=REFERENCE_STRATEGIES, help="how each track's fixed reference keypoint is chosen"
+    )
+    reference_mode: str = option(
+        DEFAULT_REFERENCE_MODE, choices=REFERENCE_MODES, help="how members are aligned with the reference"
+    )
+    min_confidence: float = option(
+        0.0,
+        check=between(0, 1),
+        help="keep a member where it was when the network's confidence (how peaked its score "
+        "map is: 0 flat .. 1 as sharp as it can be) is below this",
+    )
+    max_shift: float | None = option(
+        None,
+        type=float,
+        check=positive,
+        help="keep a member where it was when it would move farther than this many pixels "
+        "(at the working resolution)",
+    )
+    passes: int = option(
+        1,
+        check=between(1, 5, "use 1 to 5"),
+        help="refinement passes: a second pass re-cuts the member patches at the refined "
+        "positions, for twice the time (measured with the shipped weights on rendered "
+        "ETH3D-protocol scenes: accuracy at 1 cm +0.6 points with SIFT, +2.0 with XFeat)",
+    )
+    min_track_length: int = option(
+        2,
+        check=at_least(2, "a track needs at least 2 keypoints"),
+        help="tracks with fewer keypoints are left alone",
+    )
+    inference: InferenceOptions = nested(InferenceOptions)
+    quiet: bool = option(False, help="only warnings and the final summary")
+    skip_missing: bool = option(
+        False,
+        help="refine the other images when some are missing under --image-path (their keypoints "
+        "stay unchanged)",
+    )
+    # Only `refine` (refine-hloc sets these itself).
+    overwrite: bool = option(
+        False,
+        cli="refine",
+        help="let --output, --report and --output-model replace what already exists there",
+    )
+    refine_again: bool = option(
+        False,
+        cli="refine",
+        help="refine a database that xrefine-sfm already refined (each run is recorded in its "
+        "xrefine_runs table, which COLMAP ignores): its refined keypoints move once more",
+    )
+    matches: str = option(
+        "verified", cli="refine", choices=MATCH_SOURCES, help="which correspondences form tracks"
+    )
+    dry_run: bool = option(
+        False, cli="refine", help="build the tracks and print their statistics; refine and write nothing"
+    )
+    backup: bool = option(
+        True,
+        cli="refine",
+        flag="--no-backup",
+        help="do not keep a backup (NAME.bak) of the database when refining in place",
+    )
+    tracks_from: str | Path | None = option(
+        None,
+        cli="tracks",
+        type=Path,
+        help="COLMAP model made from this database (its 2D points are the database's keypoints): "
+        "its 3D points are the tracks, instead of the database's matches",
+    )
 
     def check(self) -> None:
-        if self.max_edge < 0 or 0 < self.max_edge < 16:
-            raise XRefineError(f"--max-edge {self.max_edge}: use 0 (full resolution) or at least 16 pixels")
-        if self.min_track_length < 2:
-            raise XRefineError(
-                f"--min-track-length {self.min_track_length}: a track needs at least 2 keypoints"
-            )
-        if self.reference_mode not in REFERENCE_MODES:
-            raise XRefineError(
-                f"unknown reference mode {self.reference_mode!r}; choose from {', '.join(REFERENCE_MODES)}"
-            )
-        if not 0.0 <= self.min_confidence <= 1.0:
-            raise XRefineError(f"--min-confidence {self.min_confidence}: must be between 0 and 1")
-        if not 1 <= self.passes <= 5:
-            raise XRefineError(f"--passes {self.passes}: use 1 to 5")
-        if self.max_shift is not None and self.max_shift <= 0:
-            raise XRefineError(f"--max-shift {self.max_shift}: must be positive")
-        if self.reference not in REFERENCE_STRATEGIES:
-            raise XRefineError(
-                f"unknown reference strategy {self.reference!r}; choose from "
-                f"{', '.join(REFERENCE_STRATEGIES)}"
-            )
+        """Each option's own check (``options.check``), then the rule between two of them."""
+        check_options(self)
         if self.reference in MODEL_STRATEGIES and self.tracks_from is None:
             raise XRefineError(f"--reference {self.reference}: needs a reconstruction (--tracks-from)")
-        if self.matches not in MATCH_SOURCES:
-            raise XRefineError(
-                f"unknown match source {self.matches!r}; choose from {', '.join(MATCH_SOURCES)}"
-            )
-        if self.inference.batch_size is not None and self.inference.batch_size < 1:
-            raise XRefineError(f"--batch-size {self.inference.batch_size}: must be positive")
-        if self.inference.threads is not None and self.inference.threads < 1:
-            raise XRefineError(
-                f"--threads {self.inference.threads}: must be at least 1 (leave it out for torch's choice)"
-            )
 
 
 def place_members(
@@ -200,10 +252,7 @@ def refine_database(
     (``refine_database(db, images, weights=path, threads=1)``); ``model`` overrides ``options.weights``
     (for callers that refine several databases with one network).
     """
-    inference_names = {f.name for f in fields(InferenceOptions)}
-    inference_changes = {k: option_changes.pop(k) for k in list(option_changes) if k in inference_names}
-    options = replace(options or RefineOptions(), **option_changes)
-    options = replace(options, inference=replace(options.inference, **inference_changes))
+    options = with_changes(options or RefineOptions(), **option_changes)
     options.check()
     database, image_path = Path(database), Path(image_path)
     output = Path(output) if output is not None else None
@@ -224,19 +273,10 @@ def refine_database(
         database=str(database),
         output=str(output) if output else None,
         image_path=str(image_path),
+        options=as_record(options),
         weights=None if model is None else str(model.metadata.get("source", options.weights)),
-        dry_run=options.dry_run,
-        reference=options.reference,
-        reference_mode=options.reference_mode,
-        min_confidence=options.min_confidence,
-        max_shift=options.max_shift,
-        matches=options.matches,
-        max_edge=options.max_edge,
-        min_track_length=options.min_track_length,
-        passes=options.passes,
         device=device,
         precision=precision,
-        tracks_from=str(options.tracks_from) if options.tracks_from is not None else None,
     )
     with update:
         report.previous_runs = len(update.runs)

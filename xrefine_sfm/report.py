@@ -1,4 +1,10 @@
-"""What a refinement run did, as a dataclass, a JSON file (``--report``) and a short printed summary."""
+"""What a refinement run did, as a dataclass, a JSON file (``--report``) and a short printed summary.
+
+Compatibility: reports written before issue 25 held the options at its top level (``reference``, ``passes``,
+``matches``...); they are now under ``options``, every option of ``RefineOptions`` (inference's flattened
+in), so that a new option is recorded without an edit here. ``weights``, ``device`` and ``precision`` stay
+at the top: what the run resolved them to.
+"""
 
 from __future__ import annotations
 
@@ -28,19 +34,10 @@ class RefinementReport:
     database: str
     output: str | None
     image_path: str
-    weights: str | None
-    dry_run: bool
-    reference: str
-    reference_mode: str
-    min_confidence: float
-    max_shift: float | None
-    matches: str
-    max_edge: int
-    min_track_length: int
-    passes: int
-    device: str
-    precision: str  # of the encoder's convolutions: fp32, bf16 or fp16
-    tracks_from: str | None = None  # the model whose 3D points were the tracks (else: the database's matches)
+    options: dict  # the run's options as given (RefineOptions, options.as_record)
+    weights: str | None  # the file the network came from (None in a dry run)
+    device: str  # where the network ran ("auto" decided)
+    precision: str  # of the encoder's convolutions: fp32, bf16 or fp16 ("auto" decided)
     model_update: dict | None = None  # with --output-model: what was written (refine_model.ModelUpdate)
     num_images: int = 0
     images_skipped: list[str] = field(default_factory=list)
@@ -64,6 +61,15 @@ class RefinementReport:
     backup: str | None = None  # where the database before this run was kept (in place)
     written: bool = False  # False: a dry run, or a run in place that refined nothing (nothing was written)
     previous_runs: int = 0  # refinements recorded in the input database (its xrefine_runs table)
+
+    @property
+    def dry_run(self) -> bool:
+        return self.options["dry_run"]
+
+    @property
+    def tracks_from(self) -> str | None:
+        """The model whose 3D points were the tracks (None: the database's matches)."""
+        return self.options["tracks_from"]
 
     def set_shifts(self, shifts: np.ndarray) -> None:
         if len(shifts):
@@ -106,10 +112,11 @@ class RefinementReport:
         if self.dry_run:
             lines.append("dry run: nothing refined or written")
         else:
-            passes = f" in {self.passes} passes" if self.passes > 1 else ""
+            passes = self.options["passes"]
+            passes = f" in {passes} passes" if passes > 1 else ""
             lines.append(
                 f"refined {self.keypoints_refined} keypoints{passes}, {self.keypoints_unchanged} unchanged "
-                f"(reference mode {self.reference_mode}; {self.keypoints_gated} kept by the confidence/"
+                f"(reference mode {self.options['reference_mode']}; {self.keypoints_gated} kept by the confidence/"
                 f"shift gates; {self.references_moved} references moved)"
             )
             if self.keypoints_outside:

@@ -62,7 +62,17 @@ class RunConfig:
     verification: str = "ransac"
     overwrite: bool = False
     quiet: bool = False
-    refine_options: dict = field(default_factory=dict)  # extra keyword arguments for refine_database
+    refine_options: dict = field(default_factory=dict)  # RefineOptions fields by name, for refine_database
+
+    def __post_init__(self) -> None:
+        """Refuse an unknown or wrong refine option now, not after every scene's features were matched."""
+        from ..refine import RefineOptions
+        from ..refinement.options import with_changes
+
+        try:
+            with_changes(RefineOptions(), **self.refine_options).check()
+        except TypeError as err:
+            raise XRefineError(f"refine_options {self.refine_options}: {err}") from None
 
 
 def build_matches_database(scene: Scene, features: str, path: Path, config: RunConfig) -> None:
