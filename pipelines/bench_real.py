@@ -516,8 +516,11 @@ def sift_database(
     )
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = threads or -1
-    pycolmap.set_random_seed(0)
-    pycolmap.match_exhaustive(database, matching_options=matching, device=pycolmap.Device.cpu)
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = 0  # else each worker thread seeds its RANSAC from the clock
+    pycolmap.match_exhaustive(
+        database, matching_options=matching, verification_options=verification, device=pycolmap.Device.cpu
+    )
 
 
 def grid_database(sift_db: Path, database: Path, scratch: Path) -> None:
