@@ -50,6 +50,19 @@ def test_subcommand_help_imports_only_its_own_module():
     assert "--reconstruction_ply_path" in stdout
 
 
+@pytest.mark.parametrize("command", sorted(SUBCOMMANDS))
+def test_every_subcommand_module_is_thin_and_describes_itself(command):
+    """Each command module lives in xrefine_sfm.cli (refine until refine_cli moves) and its --help description
+    is its library's docstring, as before the split."""
+    module_name = SUBCOMMANDS[command][0]
+    assert module_name.startswith("xrefine_sfm.cli.") or module_name == "xrefine_sfm.refine_cli"
+    parser = build_parser(command)
+    subparser = parser._subparsers._group_actions[0].choices[command]
+    module = subparser.get_default("_module")
+    assert module.__name__ == module_name and callable(module.add_arguments) and callable(module.run)
+    assert subparser.description == (getattr(module, "DESCRIPTION", None) or module.__doc__).strip()
+
+
 def test_chosen_command_is_the_first_word():
     assert chosen_command(["refine", "--database", "x"]) == "refine"
     assert chosen_command(["--version"]) is None

@@ -26,14 +26,8 @@ def files(synthetic_scene_small, tmp_path_factory):
 
 
 @pytest.fixture
-def command(monkeypatch):
-    """``command(*args) -> exit code`` of `xrefine-sfm triangulate-hloc` (registered here until cli.py has
-    it)."""
-    monkeypatch.setitem(
-        cli.SUBCOMMANDS,
-        "triangulate-hloc",
-        ("xrefine_sfm.sfm.hloc_triangulation", "Triangulate hloc's features and matches"),
-    )
+def command():
+    """``command(*args) -> exit code`` of `xrefine-sfm triangulate-hloc`."""
     return lambda *args: cli.main(["triangulate-hloc", *map(str, args)])
 
 

@@ -39,6 +39,7 @@ MOVED: dict[str, str] = {
         "triangulate": "sfm.triangulation",
         "hloc_triangulation": "sfm.hloc_triangulation",
         "model_tracks": "sfm.reconstruction_tracks",
+        "training.cli": "cli.train",
     }.items()
 }
 

@@ -1,7 +1,8 @@
 """The `xrefine-sfm` command: parses arguments and hands them to each step's module.
 
-Each subcommand lives in its own module, which exposes `add_arguments(parser)` and `run(args) -> int`;
-this file only wires them together, so library use and CLI use share one code path. Only the chosen
+Each subcommand lives in its own thin module in this package, which exposes `add_arguments(parser)` and
+`run(args) -> int` and calls its step's library; this file only wires them together, so library use and CLI
+use share one code path. Only the chosen
 subcommand's module is imported: torch, pycolmap and open3d load in seconds, and `--help` / `--version`
 must not wait for them.
 """
@@ -13,32 +14,39 @@ import importlib
 import os
 import sys
 
-from . import XRefineError, __version__, logger
+from .. import XRefineError, __version__, logger
 
-# name -> (module, one-line help).
+# name -> (module, one-line help). Absolute names: the modules live in this package, in ``refine_cli`` (until
+# it moves here) and in the stand-alone evaluator's package.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "demo": (".demo", "Render the default synthetic scene and compare raw vs refined triangulation"),
-    "synth": (".synthetic.generate", "Render a synthetic ETH3D-format scene with exact ground truth"),
+    "demo": (
+        f"{__name__}.demo",
+        "Render the default synthetic scene and compare raw vs refined triangulation",
+    ),
+    "synth": (f"{__name__}.synth", "Render a synthetic ETH3D-format scene with exact ground truth"),
     "refine": (
-        ".refine_cli",
+        "xrefine_sfm.refine_cli",
         "Refine a COLMAP database's keypoints along its feature tracks (n-view XRefine)",
     ),
     "refine-hloc": (
-        ".refine_hloc",
+        f"{__name__}.refine_hloc",
         "Refine hloc features.h5 keypoints along its matches into a new features file",
     ),
     "triangulate": (
-        ".triangulate",
+        f"{__name__}.triangulate",
         "Triangulate a database's matches with the known poses of a reference model",
     ),
     "triangulate-hloc": (
-        ".hloc_triangulation",
+        f"{__name__}.triangulate_hloc",
         "Triangulate hloc features.h5/matches.h5 with known poses, as "
         "hloc.triangulation does (works on pycolmap 4.2)",
     ),
-    "eth3d": (".eth3d.cli", "Run the ETH3D triangulation benchmark (raw vs refined keypoints)"),
-    "eval-eth3d": ("eval_eth3d.cli", "Score a point cloud against ETH3D laser scans (accuracy/completeness)"),
-    "train": (".training.cli", "Train XRefine weights from scratch on synthetic scenes and photo warps"),
+    "eth3d": (f"{__name__}.eth3d", "Run the ETH3D triangulation benchmark (raw vs refined keypoints)"),
+    "eval-eth3d": (
+        f"{__name__}.eval_eth3d",
+        "Score a point cloud against ETH3D laser scans (accuracy/completeness)",
+    ),
+    "train": (f"{__name__}.train", "Train XRefine weights from scratch on synthetic scenes and photo warps"),
 }
 
 
@@ -81,8 +89,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         if name != command:
             sub.add_parser(name, help=help_text, add_help=False)
             continue
-        module = importlib.import_module(module_name, __package__)
-        description = (module.__doc__ or help_text).strip()
+        module = importlib.import_module(module_name)
+        # A thin command module shows its library's docstring (DESCRIPTION): it tells what the steps do.
+        description = (getattr(module, "DESCRIPTION", None) or module.__doc__ or help_text).strip()
         p = sub.add_parser(name, help=help_text, description=description, formatter_class=HelpFormatter)
         module.add_arguments(p)
         p.set_defaults(_module=module)

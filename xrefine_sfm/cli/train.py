@@ -18,10 +18,10 @@ from .. import XRefineError, logger
 from ..inference import resolve_device
 from ..network.model import HEADS, VARIANTS
 from ..sfm.features import DETECTORS
-from .cache import CacheConfig, build_cache, load_split, recorded_config
-from .pairs import MEMBER_RULES, MemberRule, SampleCounts
-from .samples import SampleSet
-from .trainer import FAR_DETECTION_PX, LOSSES, REFERENCE_TARGETS, TrainConfig, train
+from ..training.cache import CacheConfig, build_cache, load_split, recorded_config
+from ..training.pairs import MEMBER_RULES, MemberRule, SampleCounts
+from ..training.samples import SampleSet
+from ..training.trainer import FAR_DETECTION_PX, LOSSES, REFERENCE_TARGETS, TrainConfig, train
 
 DEFAULT_CACHE = Path("/tmp/xrefine_train_cache")
 DEFAULTS = TrainConfig()

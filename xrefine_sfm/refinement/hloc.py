@@ -13,7 +13,6 @@ above 256 px and 1 px above 1024, coarser than the refinement itself (hloc reads
 
 from __future__ import annotations
 
-import argparse
 import os
 import shutil
 import tempfile
@@ -23,11 +22,11 @@ import h5py
 import numpy as np
 import pycolmap
 
-from .. import XRefineError, logger, refine_cli
+from .. import XRefineError, logger
 from ..colmap.database import create_database, read_database
 from ..colmap.hloc_files import image_size, import_into_database, open_h5, read_hloc, to_hloc
 from ..refine import refine_database
-from ..report import RefinementReport, check_report_path
+from ..report import RefinementReport
 from .tracks import MODEL_STRATEGIES, REFERENCE_STRATEGIES
 
 # --reference choices that need no reconstruction (refine-hloc has no --tracks-from)
@@ -181,53 +180,3 @@ def check_features_output(output: Path, inputs: list[Path], overwrite: bool) -> 
         raise XRefineError(
             f"{output}: already exists; pass --overwrite to replace it, or choose another name"
         )
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--features", type=Path, required=True, help="hloc features.h5 (only read)")
-    parser.add_argument("--matches", type=Path, required=True, help="hloc matches.h5 (only read)")
-    parser.add_argument(
-        "--pairs",
-        type=Path,
-        required=True,
-        help="pairs file ('name0 name1' per line): whose matches form the tracks",
-    )
-    parser.add_argument(
-        "--image-path", type=Path, required=True, help="folder of the images (hloc's image_dir)"
-    )
-    parser.add_argument(
-        "--output",
-        type=Path,
-        required=True,
-        help="new features file: a copy of --features with the refined keypoints (float16 "
-        "keypoints become float32, which the refinement needs)",
-    )
-    parser.add_argument(
-        "--min-match-score",
-        type=float,
-        default=None,
-        help="ignore matches whose matching_scores0 is below this; unset: use all",
-    )
-    parser.add_argument(
-        "--overwrite", action="store_true", help="replace an existing --output or --report file"
-    )
-    refine_cli.add_refinement_arguments(parser, REFERENCES)
-
-
-def run(args: argparse.Namespace) -> int:
-    options = refine_cli.options_from_args(args)
-    check_report_path(args.report, args.overwrite, [args.features, args.matches, args.output])
-    report = refine_hloc_features(
-        args.features,
-        args.matches,
-        args.pairs,
-        args.image_path,
-        args.output,
-        args.min_match_score,
-        overwrite=args.overwrite,
-        options=options,
-    )
-    if args.report:
-        report.to_json(args.report)
-    print(report.summary())
-    return 0

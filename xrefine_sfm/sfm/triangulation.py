@@ -13,7 +13,6 @@ As hloc's triangulation step, written for pycolmap 4.2.1:
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import tempfile
@@ -360,54 +359,3 @@ def main(
         output_dir,
     )
     return summary
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--reference-model",
-        type=Path,
-        required=True,
-        help="COLMAP model with the known poses (text or binary), e.g. "
-        "ETH3D's dslr_calibration_undistorted/; its own 3D points are ignored",
-    )
-    parser.add_argument(
-        "--database",
-        type=Path,
-        required=True,
-        help="COLMAP database with keypoints and raw matches (only read; matched to the model by image name)",
-    )
-    parser.add_argument("--image-path", type=Path, required=True, help="image folder (for point colours)")
-    parser.add_argument(
-        "--output",
-        type=Path,
-        required=True,
-        help="output folder: the model (.bin), reconstruction.ply, database.db, summary.json",
-    )
-    parser.add_argument(
-        "--verification",
-        choices=VERIFICATIONS,
-        default="ransac",
-        help="geometric verification: RANSAC essential matrix (4 px, >= 15 inliers, COLMAP's "
-        "defaults), an epipolar check with the known poses (4 px), or none",
-    )
-    parser.add_argument("--threads", type=int, default=-1, help="triangulation threads (-1: all cores)")
-    parser.add_argument(
-        "--overwrite",
-        action="store_true",
-        help="replace the files of an earlier triangulation in a non-empty --output folder",
-    )
-    parser.add_argument("--quiet", action="store_true", help="only warnings and the final summary")
-
-
-def run(args: argparse.Namespace) -> int:
-    summary = main(
-        args.reference_model,
-        args.database,
-        args.image_path,
-        args.output,
-        args.verification,
-        args.threads,
-        args.overwrite,
-    )
-    print(json.dumps(asdict(summary), indent=2))
-    return 0

@@ -1,0 +1,64 @@
+"""`xrefine-sfm refine-hloc`: refine hloc's features.h5 along its matches (``refinement.hloc``)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from .. import refine_cli
+from ..refinement import hloc
+from ..refinement.hloc import REFERENCES
+
+DESCRIPTION = hloc.__doc__  # --help tells how, as the library does
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--features", type=Path, required=True, help="hloc features.h5 (only read)")
+    parser.add_argument("--matches", type=Path, required=True, help="hloc matches.h5 (only read)")
+    parser.add_argument(
+        "--pairs",
+        type=Path,
+        required=True,
+        help="pairs file ('name0 name1' per line): whose matches form the tracks",
+    )
+    parser.add_argument(
+        "--image-path", type=Path, required=True, help="folder of the images (hloc's image_dir)"
+    )
+    parser.add_argument(
+        "--output",
+        type=Path,
+        required=True,
+        help="new features file: a copy of --features with the refined keypoints (float16 "
+        "keypoints become float32, which the refinement needs)",
+    )
+    parser.add_argument(
+        "--min-match-score",
+        type=float,
+        default=None,
+        help="ignore matches whose matching_scores0 is below this; unset: use all",
+    )
+    parser.add_argument(
+        "--overwrite", action="store_true", help="replace an existing --output or --report file"
+    )
+    refine_cli.add_refinement_arguments(parser, REFERENCES)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..report import check_report_path
+
+    options = refine_cli.options_from_args(args)
+    check_report_path(args.report, args.overwrite, [args.features, args.matches, args.output])
+    report = hloc.refine_hloc_features(
+        args.features,
+        args.matches,
+        args.pairs,
+        args.image_path,
+        args.output,
+        args.min_match_score,
+        overwrite=args.overwrite,
+        options=options,
+    )
+    if args.report:
+        report.to_json(args.report)
+    print(report.summary())
+    return 0
