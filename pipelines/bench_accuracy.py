@@ -19,9 +19,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pycolmap
 
-from xrefine_sfm.colmap.database import open_checked, read_database, snapshot
+from xrefine_sfm.colmap.database import open_checked, open_database, read_database, snapshot
 from xrefine_sfm.eth3d.cli import main as run_eth3d
 from xrefine_sfm.eth3d.dataset import Scene
 from xrefine_sfm.eth3d.runner import RunConfig, build_matches_database
@@ -95,7 +94,7 @@ def write_start(db: Path, out: Path, start: str, gt: SceneGroundTruth, scratch: 
         for n, node in enumerate(members):
             if valid[n]:
                 keypoints[tracks.image_id[node]][tracks.keypoint[node], :2] = noisy[n]
-    with pycolmap.Database.open(out) as d:
+    with open_database(out) as d:
         for i, k in keypoints.items():
             w, h = next((im.width, im.height) for im in contents.images if im.image_id == i)
             k[:, 0] = np.clip(k[:, 0], 0.01, w - 0.01)

@@ -40,6 +40,7 @@ from eval_eth3d.accuracy import PointLabel
 from eval_eth3d.evaluate import DEFAULT_TOLERANCES, evaluate
 from eval_eth3d.inputs import load_scans
 from xrefine_sfm import XRefineError, logger
+from xrefine_sfm.colmap.database import open_database
 from xrefine_sfm.eth3d.dataset import Scene
 from xrefine_sfm.eth3d.report import tolerance_label
 from xrefine_sfm.synthetic import SceneGroundTruth
@@ -59,7 +60,7 @@ class Pooled:
 
 def read_keypoints(path: Path) -> dict[int, np.ndarray]:
     """image id -> (N, 2) keypoint positions of a COLMAP database."""
-    db = pycolmap.Database.open(str(path))
+    db = open_database(str(path))
     try:
         return {
             image.image_id: db.read_keypoints(image.image_id)[:, :2].astype(np.float64)
@@ -71,7 +72,7 @@ def read_keypoints(path: Path) -> dict[int, np.ndarray]:
 
 def read_verified_matches(path: Path) -> tuple[dict[int, str], list[tuple[int, int, np.ndarray]]]:
     """Image names and (image1, image2, (M, 2) inlier keypoint indices) of every two-view geometry."""
-    db = pycolmap.Database.open(str(path))
+    db = open_database(str(path))
     try:
         names = {image.image_id: image.name for image in db.read_all_images()}
         pairs = []

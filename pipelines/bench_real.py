@@ -41,7 +41,7 @@ import numpy as np
 import pycolmap
 
 from xrefine_sfm import XRefineError, logger
-from xrefine_sfm.colmap.database import create_database, open_checked, read_database, snapshot
+from xrefine_sfm.colmap.database import create_database, open_checked, open_database, read_database, snapshot
 from xrefine_sfm.inference import InferenceOptions
 from xrefine_sfm.refine import RefineOptions, load_model, refine_database
 from xrefine_sfm.sfm.features import DETECTORS, extract_features, l2_normalised, sift_detector
@@ -528,7 +528,7 @@ def grid_database(sift_db: Path, database: Path, scratch: Path) -> None:
     (descriptor matching does not see positions); verification comes with the known-pose triangulation."""
     copy_database(sift_db, database)
     keypoints = read_keypoints(sift_db, scratch)
-    with pycolmap.Database.open(database) as db:
+    with open_database(database) as db:
         ids = {im.name: im.image_id for im in db.read_all_images()}
         for name, kps in keypoints.items():
             kps = kps.copy()

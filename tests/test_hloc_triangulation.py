@@ -13,6 +13,7 @@ import pytest
 
 from hloc_files import write_hloc_files
 from xrefine_sfm import XRefineError, cli
+from xrefine_sfm.colmap.database import create_database_from_reconstruction
 from xrefine_sfm.colmap.hloc_files import import_into_database, read_hloc
 from xrefine_sfm.sfm import hloc_triangulation as pipeline
 from xrefine_sfm.sfm import triangulation as tri
@@ -89,7 +90,7 @@ def test_undefined_two_view_geometries_give_no_points(synthetic_scene_small, fil
     two-view geometries without a configuration, which COLMAP 4.2 skips."""
     model = tri.read_reconstruction(synthetic_scene_small / "dslr_calibration_undistorted")
     database = tmp_path / "hloc.db"
-    tri.create_database_from_model(model, database)
+    create_database_from_reconstruction(model, database)
     id_by_name = {im.name: im.image_id for im in model.images.values()}
     data = read_hloc(files.features, files.matches, files.pairs, sorted(id_by_name))
     import_into_database(database, id_by_name, data)

@@ -9,6 +9,7 @@ import pytest
 from eval_eth3d.evaluate import evaluate
 from eval_eth3d.inputs import load_reconstruction, load_scans
 from xrefine_sfm import XRefineError
+from xrefine_sfm.colmap.database import create_database_from_reconstruction
 from xrefine_sfm.sfm import triangulation as tri
 from xrefine_sfm.synthetic.ground_truth import SceneGroundTruth
 
@@ -17,7 +18,7 @@ def ground_truth_database(scene_dir, path, noise_px: float = 0.0, seed: int = 0)
     """Keypoints on a grid in every image and their exact correspondences in the other images as matches."""
     gt = SceneGroundTruth.load(scene_dir)
     model = tri.read_reconstruction(scene_dir / "dslr_calibration_undistorted")
-    tri.create_database_from_model(model, path)
+    create_database_from_reconstruction(model, path)
     ids = {im.name: im.image_id for im in model.images.values()}
     names = sorted(ids)
     rng = np.random.default_rng(seed)

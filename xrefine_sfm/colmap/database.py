@@ -7,6 +7,8 @@ creates COLMAP's tables in any SQLite file, and switches it to WAL mode):
   (``read_runs``). ``snapshot`` copies it with SQLite's backup API (consistent even with a WAL file next to it).
 - ``read_database`` / ``write_keypoints`` use pycolmap on that private copy, never on the user's file;
   ``finish_copy`` then records the run in the copy (the ``xrefine_runs`` table) and restores its journal mode.
+  ``open_database`` is the package's one pycolmap handle: the other steps (triangulation, hloc import, the
+  benchmark) open the databases they build or privately copied through it.
 
 Never open the same file through ``sqlite3`` and pycolmap in one process at the same time: they link
 different SQLite libraries whose POSIX locks do not see each other.
@@ -216,8 +218,14 @@ def check_blobs(path: Path, label: Path, match_table: str) -> None:
         )
 
 
+def open_database(path: Path) -> pycolmap.Database:
+    """pycolmap's handle on ``path`` (use it as a context manager). It writes to the file it opens: only for
+    a database this package creates or a private copy (``snapshot``), never the user's file."""
+    return pycolmap.Database.open(path)
+
+
 def _read(path: Path, label: Path, matches: str) -> DatabaseContents:
-    with pycolmap.Database.open(path) as db:
+    with open_database(path) as db:
         cameras = {c.camera_id: c for c in db.read_all_cameras()}
         images = []
         for im in sorted(db.read_all_images(), key=lambda im: im.image_id):
@@ -301,7 +309,7 @@ def validate(contents: DatabaseContents, label: Path) -> None:
 
 def write_keypoints(path: Path, keypoints: dict[int, np.ndarray]) -> None:
     """Replace the keypoints of the given images in ``path``, in one transaction; counts and order kept."""
-    with pycolmap.Database.open(path) as db:
+    with open_database(path) as db:
         with pycolmap.DatabaseTransaction(db):
             for image_id, kps in keypoints.items():
                 db.update_keypoints(image_id, np.ascontiguousarray(kps, np.float32))
@@ -323,7 +331,7 @@ def create_database(
     path = Path(path)
     if path.exists():
         raise XRefineError(f"{path}: already exists (refusing to overwrite)")
-    with pycolmap.Database.open(path) as db:
+    with open_database(path) as db:
         for camera in cameras:
             db.write_camera(camera, use_camera_id=True)
             rig = pycolmap.Rig(rig_id=camera.camera_id)
@@ -361,3 +369,19 @@ def create_database(
                         config=pycolmap.TwoViewGeometryConfiguration.CALIBRATED,
                     ),
                 )
+
+
+def create_database_from_reconstruction(reconstruction: pycolmap.Reconstruction, path: Path) -> None:
+    """An empty database holding the reconstruction's cameras (with prior focal length), rigs, frames and
+    images, with their ids: known-pose triangulation needs the database's ids to be the reconstruction's."""
+    path.unlink(missing_ok=True)
+    with open_database(path) as db:
+        for camera in reconstruction.cameras.values():
+            camera.has_prior_focal_length = True
+            db.write_camera(camera, use_camera_id=True)
+        for rig in reconstruction.rigs.values():
+            db.write_rig(rig, use_rig_id=True)
+        for frame in reconstruction.frames.values():
+            db.write_frame(frame, use_frame_id=True)
+        for image in reconstruction.images.values():
+            db.write_image(image, use_image_id=True)

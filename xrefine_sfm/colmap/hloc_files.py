@@ -24,6 +24,7 @@ import pycolmap
 
 from .. import XRefineError
 from ..network.images import READ_FLAGS
+from .database import open_database
 
 HLOC_TO_COLMAP = 0.5  # added to hloc keypoints to get COLMAP's
 
@@ -195,7 +196,7 @@ def import_into_database(database: Path, id_by_name: dict[str, int], data: HlocD
     """Write the keypoints (+0.5) and non-empty matches into a database that already holds the images;
     returns the number of pairs with matches."""
     num_pairs = 0
-    with pycolmap.Database.open(database) as db:
+    with open_database(database) as db:
         with pycolmap.DatabaseTransaction(db):
             for name, kps in data.keypoints.items():
                 db.write_keypoints(id_by_name[name], to_colmap(kps))

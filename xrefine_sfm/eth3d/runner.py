@@ -20,7 +20,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pycolmap
 from tqdm import tqdm
 
 from eval_eth3d.errors import EvalError
@@ -28,6 +27,7 @@ from eval_eth3d.evaluate import DEFAULT_TOLERANCES, evaluate
 from eval_eth3d.inputs import load_reconstruction, load_scans
 
 from .. import XRefineError, logger
+from ..colmap.database import create_database_from_reconstruction, open_database
 from ..sfm import triangulation as tri
 from ..sfm.features import detector_spec, extract_features
 from ..sfm.matching import exhaustive_pairs, match_mutual_nn
@@ -84,11 +84,11 @@ def build_matches_database(scene: Scene, features: str, path: Path, config: RunC
     if unknown:
         raise XRefineError(f"{scene.calibration_dir / 'images.txt'}: has no pose for {unknown[:3]}")
     tmp = path.with_name(path.name + ".tmp")
-    tri.create_database_from_model(model, tmp)
+    create_database_from_reconstruction(model, tmp)
     spec = detector_spec(features)
     feats = extract_features(scene.image_dir, names, features, config.max_edge, config.quiet)
     id_by_name = {im.name: im.image_id for im in model.images.values()}
-    with pycolmap.Database.open(tmp) as db:
+    with open_database(tmp) as db:
         for name, f in feats.items():
             db.write_keypoints(id_by_name[name], f.keypoints)
         for a, b in tqdm(exhaustive_pairs(names), desc="matching", disable=config.quiet):

@@ -22,6 +22,7 @@ from pathlib import Path
 import pycolmap
 
 from .. import XRefineError, logger
+from ..colmap.database import create_database_from_reconstruction
 from ..colmap.hloc_files import (
     check_pairs,
     import_into_database,
@@ -119,7 +120,7 @@ def main(
             )
             features = refined
         database = staging / DATABASE
-        tri.create_database_from_model(model, database)
+        create_database_from_reconstruction(model, database)
         data = read_hloc(features, matches, pairs, sorted(id_by_name), min_match_score)
         num_pairs = import_into_database(database, id_by_name, data)
         logger.info(

@@ -23,7 +23,7 @@ import numpy as np
 import pycolmap
 
 from .. import XRefineError, logger
-from ..colmap.database import open_checked, snapshot
+from ..colmap.database import create_database_from_reconstruction, open_checked, open_database, snapshot
 
 VERIFICATIONS = ("ransac", "known-pose", "none")
 RANSAC_MAX_ERROR = 4.0  # px, COLMAP's default
@@ -69,21 +69,6 @@ def read_reconstruction(path: Path) -> pycolmap.Reconstruction:
         raise XRefineError(f"{path}: cannot read the COLMAP model: {str(err).splitlines()[0]}") from None
 
 
-def create_database_from_model(model: pycolmap.Reconstruction, database_path: Path) -> None:
-    """An empty database holding the model's cameras (with prior focal length), rigs, frames and images."""
-    database_path.unlink(missing_ok=True)
-    with pycolmap.Database.open(database_path) as db:
-        for camera in model.cameras.values():
-            camera.has_prior_focal_length = True
-            db.write_camera(camera, use_camera_id=True)
-        for rig in model.rigs.values():
-            db.write_rig(rig, use_rig_id=True)
-        for frame in model.frames.values():
-            db.write_frame(frame, use_frame_id=True)
-        for image in model.images.values():
-            db.write_image(image, use_image_id=True)
-
-
 def private_copy(source_db: Path, work_dir: Path) -> Path:
     """A snapshot of the user's database to read from: pycolmap writes to every file it opens."""
     conn = open_checked(source_db, writable=False)
@@ -102,11 +87,11 @@ def import_features_and_matches(source_db: Path, target_db: Path, model: pycolma
     ``source_db`` is opened with pycolmap, so pass a private copy of a user's file.
     """
     id_by_name = {im.name: im.image_id for im in model.images.values()}
-    with pycolmap.Database.open(source_db) as src:
+    with open_database(source_db) as src:
         source_names = {im.image_id: im.name for im in src.read_all_images()}
         keypoints = {source_names[i]: src.read_keypoints(i) for i in source_names if src.exists_keypoints(i)}
         pair_ids, matches = src.read_all_matches()
-    with pycolmap.Database.open(target_db) as dst:
+    with open_database(target_db) as dst:
         for name, kps in keypoints.items():
             if name in id_by_name:
                 dst.write_keypoints(id_by_name[name], kps)
@@ -123,7 +108,7 @@ def import_features_and_matches(source_db: Path, target_db: Path, model: pycolma
 
 def write_pairs_file(database_path: Path, path: Path) -> int:
     """The matched pairs of a database as a COLMAP pairs file (image names), for ``verify_matches``."""
-    with pycolmap.Database.open(database_path) as db:
+    with open_database(database_path) as db:
         names = {im.image_id: im.name for im in db.read_all_images()}
         pair_ids, _ = db.read_all_matches()
     lines = [" ".join(names[i] for i in pycolmap.pair_id_to_image_pair(p)) for p in pair_ids]
@@ -171,7 +156,7 @@ def epipolar_inliers(
 
 
 def verify_known_pose(database_path: Path, model: pycolmap.Reconstruction, max_error_px: float) -> None:
-    with pycolmap.Database.open(database_path) as db:
+    with open_database(database_path) as db:
         pair_ids, all_matches = db.read_all_matches()
         cache: dict[int, np.ndarray] = {}
         for pair_id, matches in zip(pair_ids, all_matches):
@@ -193,14 +178,14 @@ def write_verified(db: pycolmap.Database, i: int, j: int, inliers: np.ndarray) -
 
 
 def verify_none(database_path: Path) -> None:
-    with pycolmap.Database.open(database_path) as db:
+    with open_database(database_path) as db:
         pair_ids, all_matches = db.read_all_matches()
         for pair_id, matches in zip(pair_ids, all_matches):
             write_verified(db, *pycolmap.pair_id_to_image_pair(pair_id), matches)
 
 
 def count_verified_pairs(database_path: Path) -> int:
-    with pycolmap.Database.open(database_path) as db:
+    with open_database(database_path) as db:
         return db.num_verified_image_pairs()
 
 
@@ -210,7 +195,7 @@ def prepare_database(
     """Database for triangulation with the model's ids, verified; returns the number of verified pairs."""
     if verification not in VERIFICATIONS:
         raise XRefineError(f"unknown verification {verification!r}; choose from {', '.join(VERIFICATIONS)}")
-    create_database_from_model(model, database_path)
+    create_database_from_reconstruction(model, database_path)
     num_pairs = import_features_and_matches(private_copy(source_db, work_dir), database_path, model)
     logger.info("triangulation 2/3: verifying the matches of %d image pairs (%s)", num_pairs, verification)
     if verification == "ransac":
