@@ -5,7 +5,9 @@ module and registers the same module object under the old name too, so monkeypat
 one module. An import from outside the package warns with a DeprecationWarning that names the new path;
 imports from inside the package do not, because the modules still awaiting their move import old names.
 The check is explicit (not Python's default hiding of DeprecationWarnings outside ``__main__``) since
-pytest and ``-W default`` show every DeprecationWarning, wherever it comes from.
+pytest and ``-W default`` show every DeprecationWarning, wherever it comes from. An old name warns once, at
+its first import: one made silently from inside the package first (refine.py's ``from .database import``)
+leaves none for a later outside import, until those modules have moved too.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from types import FrameType, ModuleType
 
 PACKAGE = __name__.rpartition(".")[0]
 
-# Old name -> new name, both absolute. Listed in the README as deprecated.
+# Old name -> new name, both absolute: the deprecated names that users' code may still import.
 MOVED: dict[str, str] = {
     f"{PACKAGE}.{old}": f"{PACKAGE}.{new}"
     for old, new in {
