@@ -217,3 +217,47 @@ def test_inference_chunks_stay_bounded_when_all_tracks_complete_at_the_last_imag
         chunk + 6
     )
     assert _chunk_stop(track_ends, 0, chunk, 17) == 17  # never beyond what is ready
+
+
+def test_images_decode_in_order_with_a_bounded_queue(monkeypatch):
+    """The engine's decoding step keeps at most DECODE_WORKERS + 1 images pending (their pixels in memory),
+    and hands them back in ``by_image`` order whatever order the threads finish in."""
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+    from types import SimpleNamespace
+
+    from xrefine_sfm import refine
+
+    def fake_decode_and_cut(layout, image, nodes, image_path, max_edge, store):
+        time.sleep(0.01 * (image % 3))  # finish out of order
+        return image
+
+    monkeypatch.setattr(refine, "decode_and_cut", fake_decode_and_cut)
+    layout = SimpleNamespace(by_image=[(i, np.array([i])) for i in range(10)])
+    with ThreadPoolExecutor(refine.DECODE_WORKERS) as pool:
+        decoder = refine.ImageDecoder(pool, layout, {i: i for i in range(10)}, None, 0, None)
+        got = []
+        for _ in range(10):
+            assert len(decoder.pending) <= refine.DECODE_WORKERS + 1
+            got.append(decoder.next())
+            decoder.fill()
+    assert got == list(range(10)) and not decoder.pending
+
+
+def test_inference_reads_the_store_one_chunk_of_whole_tracks_at_a_time(monkeypatch):
+    """The inference step reads slot ranges that end on track ends and records every chunk's placement."""
+    from types import SimpleNamespace
+
+    from xrefine_sfm import refine
+
+    reads, recorded = [], []
+    store = SimpleNamespace(read=lambda a, b: reads.append((a, b)) or np.zeros(b - a))
+    monkeypatch.setattr(refine, "infer_chunk", lambda layout, nodes, *rest: (nodes, None))
+    monkeypatch.setattr(refine, "place_chunk", lambda layout, nodes, delta, conf, options: delta)
+    track_ends = np.array([3, 5, 9, 12, 20])
+    layout = SimpleNamespace(track_ends=track_ends, order=np.arange(20) + 100)
+    result = SimpleNamespace(record=lambda chunk: recorded.append(chunk.tolist()))
+    options = SimpleNamespace(inference=None)
+    refine._infer_slots(layout, store, 3, 20, 4, None, None, options, result)
+    assert reads == [(3, 9), (9, 20)]  # first track end at least 4 slots on, at most 20
+    assert recorded == [list(range(103, 109)), list(range(109, 120))]

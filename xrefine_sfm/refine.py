@@ -1,16 +1,18 @@
 """N-view refinement of a COLMAP database: every track member moves towards its track's fixed reference.
 
-``refine_database`` runs the whole job:
+``refine_database`` runs the whole job, each step a function with its inputs and outputs explicit:
 1. check and lock the database, work on a private copy (``atomic.DatabaseUpdate``);
-2. read images, keypoints and matches (``database``), build tracks and pick references (``tracks``);
-3. decode each image once, in threads, at the working resolution, cut the patches of its track members into
-   an on-disk store (``images``, ``patch_store``); tracks whose last image is decoded go to the network,
-   while later images keep decoding only if that leaves the network its cores (GPU, or spare CPU cores);
-4. one ``refine_tracks`` call per chunk of whole tracks (``inference``);
-5. write x, y of the refined members back; references, keypoints in no track, all other columns, descriptors
-   and matches stay bit-identical; record the run in the copy (``xrefine_runs``) and commit it atomically.
-   A database that an earlier run refined is refused unless ``refine_again``; a run in place that refines
-   nothing writes nothing.
+2. read images, keypoints and matches, build tracks and pick references (``_read_tracks``);
+3. per pass (``refine_pass``, its fixed inputs in a ``PassLayout``): ``decode`` each image once, in threads
+   (``ImageDecoder``), at the working resolution, ``cut_patches`` of its track members into an on-disk
+   store (``patch_store``); tracks whose last image is decoded go to the network, while later images keep
+   decoding only if that leaves the network its cores (GPU, or spare CPU cores);
+4. ``infer_chunk``: one ``refine_tracks`` call per chunk of whole tracks; ``place_chunk``: the network's
+   offsets as keypoints (``place_members``), gathered in a ``PassResult``;
+5. ``_write_refined``: x, y of the refined members back; references, keypoints in no track, all other
+   columns, descriptors and matches stay bit-identical; record the run in the copy (``xrefine_runs``) and
+   commit it atomically. A database that an earlier run refined is refused unless ``refine_again``; a run
+   in place that refines nothing writes nothing.
 """
 
 from __future__ import annotations
@@ -263,82 +265,139 @@ def refine_database(
     )  # checks targets
     if model is None and not options.dry_run:
         model = load_model(options)  # before any heavy work: a wrong path should fail at once
+    report = _new_report(database, output, image_path, options, model)
+    with update:
+        report.previous_runs = len(update.runs)
+        if not options.dry_run and not options.refine_again:
+            _refuse_refined(database, update.runs)
+        contents, images, tracks, scales = _read_tracks(
+            update.work_path, database, image_path, options, report
+        )
+        if options.dry_run:
+            report.keypoints_unchanged = report.keypoints_total
+            return report
+        refinement = _refine_passes(tracks, contents, images, image_path, scales, model, options, report)
+        refinement.count(report, tracks)
+        if len(refinement.moved) == 0 and output is None:
+            return report  # nothing to write: the database and its backups stay as they are
+        with report.timed("write"):
+            _write_refined(update, tracks, contents, refinement, report, options)
+        report.written = True
+        report.backup = str(update.backup_path) if update.backup_path else None
+    return report
+
+
+def _new_report(
+    database: Path, output: Path | None, image_path: Path, options: RefineOptions, model: XRefineNet | None
+) -> RefinementReport:
+    """The report of a run that is about to start: its options, and the weights, device and precision they
+    resolve to (a missing GPU is refused here)."""
     try:
         torch_device = options.inference.resolve_device()
         precision = options.inference.resolved_precision(torch_device)
     except (RuntimeError, ValueError) as err:
         raise XRefineError(str(err)) from None
-    device = str(torch_device)
-    report = RefinementReport(
+    return RefinementReport(
         database=str(database),
         output=str(output) if output else None,
         image_path=str(image_path),
         options=as_record(options),
         weights=None if model is None else str(model.metadata.get("source", options.weights)),
-        device=device,
+        device=str(torch_device),
         precision=precision,
     )
-    with update:
-        report.previous_runs = len(update.runs)
-        if not options.dry_run and not options.refine_again:
-            _refuse_refined(database, update.runs)
-        with report.timed("read"):
-            contents = read_database(update.work_path, database, options.matches)
-        images = {im.image_id: im for im in contents.images}
-        report.num_images = len(images)
-        report.num_pairs = len(contents.pairs)
-        report.keypoints_total = sum(len(k) for k in contents.keypoints.values())
-        with report.timed("tracks"):
-            observations = (
-                read_observations(
-                    Path(options.tracks_from),
-                    contents,
-                    view_geometry=options.reference in GEOMETRY_STRATEGIES,
-                )
-                if options.tracks_from is not None
-                else None
+
+
+def _read_tracks(
+    work_path: Path, database: Path, image_path: Path, options: RefineOptions, report: RefinementReport
+) -> tuple[DatabaseContents, dict[int, ImageInfo], Tracks, np.ndarray]:
+    """Read the working copy, check the images and build the tracks (references chosen); counted in
+    ``report``. Returns the contents, the images by id, the tracks and each node's working scale."""
+    with report.timed("read"):
+        contents = read_database(work_path, database, options.matches)
+    images = {im.image_id: im for im in contents.images}
+    report.num_images = len(images)
+    report.num_pairs = len(contents.pairs)
+    report.keypoints_total = sum(len(k) for k in contents.keypoints.values())
+    with report.timed("tracks"):
+        observations = (
+            read_observations(
+                Path(options.tracks_from),
+                contents,
+                view_geometry=options.reference in GEOMETRY_STRATEGIES,
             )
-        skipped = _check_images(contents, image_path, options.skip_missing, observations)
-        report.images_skipped = [images[i].name for i in sorted(skipped)]
-        with report.timed("tracks"):
-            tracks, scales, report.keypoints_outside = _build_tracks(
-                contents, images, skipped, options, observations
-            )
-        report.num_tracks = tracks.num_tracks
-        report.track_length_histogram = tracks.length_histogram()
-        report.keypoints_in_tracks = len(tracks)
-        if options.dry_run:
-            report.keypoints_unchanged = report.keypoints_total
-            return report
-        current = contents
-        kept = np.ones(len(tracks), bool)  # by the gates in every pass, so still where the database had them
-        for _ in range(options.passes):  # a later pass re-cuts the member patches at the refined positions
-            moved, new_xy, confidence, gated = _refine(
-                tracks, current, images, image_path, scales, model, options, report
-            )
-            kept &= gated
-            if options.passes > 1:  # one pass writes its result directly below
-                refined, _ = _updated_keypoints(tracks, current, moved, new_xy)
-                current = replace(current, keypoints={**current.keypoints, **refined})
-        if options.passes > 1:  # what moved and where to, against the database's keypoints
-            moved = _changed_nodes(tracks, contents, current)
-            new_xy = _node_xy(tracks, current, moved)
-        report.keypoints_refined = len(moved)
-        report.keypoints_gated = int(kept.sum())
-        report.references_moved = int(tracks.is_reference[moved].sum())
-        report.keypoints_unchanged = report.keypoints_total - len(moved)
-        report.set_confidence(confidence)
-        if len(moved) == 0 and output is None:
-            return report  # nothing to write: the database and its backups stay as they are
-        with report.timed("write"):
-            refined, shifts = _updated_keypoints(tracks, contents, moved, new_xy)
-            report.set_shifts(shifts)
-            logger.info("writing %d refined keypoints of %d images", len(moved), len(refined))
-            write_keypoints(update.work_path, refined)
-            update.commit(_run_record(report, options))
-        report.written = True
-        report.backup = str(update.backup_path) if update.backup_path else None
-    return report
+            if options.tracks_from is not None
+            else None
+        )
+    skipped = _check_images(contents, image_path, options.skip_missing, observations)
+    report.images_skipped = [images[i].name for i in sorted(skipped)]
+    with report.timed("tracks"):
+        tracks, scales, report.keypoints_outside = _build_tracks(
+            contents, images, skipped, options, observations
+        )
+    report.num_tracks = tracks.num_tracks
+    report.track_length_histogram = tracks.length_histogram()
+    report.keypoints_in_tracks = len(tracks)
+    return contents, images, tracks, scales
+
+
+@dataclass
+class Refinement:
+    """What all passes did, against the database's keypoints."""
+
+    moved: np.ndarray  # [K] nodes that move
+    new_xy: np.ndarray  # [K, 2] their new positions (full resolution)
+    confidence: np.ndarray  # [members] of the last pass
+    kept: np.ndarray  # [N] bool: members the gates kept in place in every pass
+
+    def count(self, report: RefinementReport, tracks: Tracks) -> None:
+        report.keypoints_refined = len(self.moved)
+        report.keypoints_gated = int(self.kept.sum())
+        report.references_moved = int(tracks.is_reference[self.moved].sum())
+        report.keypoints_unchanged = report.keypoints_total - len(self.moved)
+        report.set_confidence(self.confidence)
+
+
+def _refine_passes(
+    tracks: Tracks,
+    contents: DatabaseContents,
+    images: dict[int, ImageInfo],
+    image_path: Path,
+    scales: np.ndarray,
+    model: XRefineNet,
+    options: RefineOptions,
+    report: RefinementReport,
+) -> Refinement:
+    """``options.passes`` passes; a later pass re-cuts the member patches at the refined positions."""
+    current = contents
+    kept = np.ones(len(tracks), bool)  # by the gates in every pass, so still where the database had them
+    for _ in range(options.passes):
+        result = refine_pass(tracks, current, images, image_path, scales, model, options, report)
+        moved, new_xy = result.moved, result.new_xy[result.moved]
+        kept &= result.gated
+        if options.passes > 1:  # one pass is its own result
+            refined, _ = _updated_keypoints(tracks, current, moved, new_xy)
+            current = replace(current, keypoints={**current.keypoints, **refined})
+    if options.passes > 1:  # what moved and where to, against the database's keypoints
+        moved = _changed_nodes(tracks, contents, current)
+        new_xy = _node_xy(tracks, current, moved)
+    return Refinement(moved, new_xy, result.confidence[~tracks.is_reference], kept)
+
+
+def _write_refined(
+    update: DatabaseUpdate,
+    tracks: Tracks,
+    contents: DatabaseContents,
+    refinement: Refinement,
+    report: RefinementReport,
+    options: RefineOptions,
+) -> None:
+    """Write the moved keypoints into the working copy and commit it, with this run's record."""
+    refined, shifts = _updated_keypoints(tracks, contents, refinement.moved, refinement.new_xy)
+    report.set_shifts(shifts)
+    logger.info("writing %d refined keypoints of %d images", len(refinement.moved), len(refined))
+    write_keypoints(update.work_path, refined)
+    update.commit(_run_record(report, options))
 
 
 def _refuse_refined(database: Path, runs: list[dict]) -> None:
@@ -456,7 +515,7 @@ def _build_tracks(
 
 def _outside_keypoints(contents: DatabaseContents, images: dict[int, ImageInfo], max_edge: int):
     """``outside(image_id [E], keypoint [E]) -> bool [E]``: the keypoints whose patch cannot be cut as the
-    network was trained, because they lie outside [0, w) x [0, h) at the working resolution (as ``_refine``
+    network was trained, because they lie outside [0, w) x [0, h) at the working resolution (as ``decode``
     computes it). There the patch's centre pixel is clamped into the image while the delta's base,
     floor(x) + 0.5, is not: the refined position would be off by a pixel or more. Detectors put keypoints
     there by rounding (hloc's SIFT up to 0.5 px past the border once imported); ``database.validate``
@@ -564,7 +623,237 @@ def _nodes_by_image(tracks: Tracks) -> list[tuple[int, np.ndarray]]:
     return [(int(i), nodes) for i, nodes in zip(ids, np.split(order, starts[1:]))]
 
 
-def _refine(
+@dataclass(frozen=True)
+class PassLayout:
+    """What one pass knows of the nodes before it starts; every step reads it, none writes it.
+
+    ``order``, ``slot``, ``ready_after`` and ``track_ends`` place the patches in the store so that the
+    network reads whole tracks sequentially (``_processing_order``).
+    """
+
+    tracks: Tracks
+    by_image: list[tuple[int, np.ndarray]]  # the nodes of each image, in decoding order
+    xy_work: np.ndarray  # [N, 2] node positions at the working resolution
+    scales: np.ndarray  # [N, 2] working / full resolution of each node's image
+    image_size: np.ndarray  # [N, 2] full-resolution (width, height) of each node's image
+    reference: np.ndarray  # [N] the reference node of each node's track
+    order: np.ndarray
+    slot: np.ndarray
+    ready_after: np.ndarray
+    track_ends: np.ndarray
+    resample: bool  # reference patches are cut at their sub-pixel positions, outside the store
+
+    @classmethod
+    def build(
+        cls,
+        tracks: Tracks,
+        contents: DatabaseContents,
+        images: dict[int, ImageInfo],
+        scales: np.ndarray,
+        reference_mode: str,
+    ) -> PassLayout:
+        by_image = _nodes_by_image(tracks)
+        return cls(
+            tracks,
+            by_image,
+            _node_xy(tracks, contents, np.arange(len(tracks))) * scales,
+            scales,
+            _per_node(tracks, images, lambda im: (im.width, im.height)),
+            tracks.reference_of_node(),
+            *_processing_order(tracks, by_image),
+            reference_mode == "resample",
+        )
+
+
+def decode(image: ImageInfo, image_path: Path, max_edge: int) -> np.ndarray:
+    """The image's pixels at the working resolution."""
+    work = working_size(image.width, image.height, max_edge)
+    return load_image(image_path / image.name, (image.width, image.height), work)
+
+
+def cut_patches(
+    layout: PassLayout, pixels: np.ndarray, nodes: np.ndarray, store: PatchStore
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Write the patches of one image's ``nodes`` into their store slots (disjoint per image, so images are
+    cut in parallel). Returns, in the ``resample`` mode, the tracks of the image's references and their
+    patches cut at the sub-pixel positions, which do not go to the store."""
+    is_ref = layout.tracks.is_reference[nodes]
+    stored = nodes[~is_ref] if layout.resample else nodes
+    store.write(layout.slot[stored], extract_patches(pixels, layout.xy_work[stored]))
+    if not layout.resample:
+        return None
+    refs = nodes[is_ref]
+    return layout.tracks.track[refs], reference_patches_resampled(pixels, layout.xy_work[refs])
+
+
+def decode_and_cut(
+    layout: PassLayout,
+    image: ImageInfo,
+    nodes: np.ndarray,
+    image_path: Path,
+    max_edge: int,
+    store: PatchStore,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """One decoding thread's job: ``decode`` then ``cut_patches``."""
+    return cut_patches(layout, decode(image, image_path, max_edge), nodes, store)
+
+
+class ImageDecoder:
+    """Images decoding ahead of the network, ``DECODE_WORKERS`` in flight and one more queued, in
+    ``layout.by_image`` order."""
+
+    def __init__(
+        self,
+        pool: ThreadPoolExecutor,
+        layout: PassLayout,
+        images: dict[int, ImageInfo],
+        image_path: Path,
+        max_edge: int,
+        store: PatchStore,
+    ):
+        self.pool, self.layout, self.images = pool, layout, images
+        self.image_path, self.max_edge, self.store = image_path, max_edge, store
+        self.pending: deque = deque()
+        self.submitted = 0
+        self.fill()
+
+    def fill(self) -> None:
+        """Queue images until ``DECODE_WORKERS + 1`` are pending (or none are left)."""
+        while len(self.pending) < DECODE_WORKERS + 1 and self.submitted < len(self.layout.by_image):
+            image_id, nodes = self.layout.by_image[self.submitted]
+            self.pending.append(
+                self.pool.submit(
+                    decode_and_cut,
+                    self.layout,
+                    self.images[image_id],
+                    nodes,
+                    self.image_path,
+                    self.max_edge,
+                    self.store,
+                )
+            )
+            self.submitted += 1
+
+    def next(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Wait for the oldest pending image; what ``decode_and_cut`` returned for it."""
+        return self.pending.popleft().result()
+
+    def wait_all(self) -> None:
+        for future in self.pending:
+            future.result()
+
+    def cancel(self) -> None:
+        for future in self.pending:
+            future.cancel()
+
+
+@dataclass
+class ChunkPlacement:
+    """Where one chunk's network output puts its members (full resolution) and, in ``snap``, references."""
+
+    members: np.ndarray  # [M] nodes
+    placed: np.ndarray  # [M, 2]
+    accepted: np.ndarray  # [M] bool: moved (passed the gates and stayed inside the image)
+    gated: np.ndarray  # [M] bool: kept in place by the confidence/shift gates
+    confidence: np.ndarray  # [M]
+    references: np.ndarray  # [R] nodes
+    snapped: np.ndarray | None  # [R, 2], or None when references stay where they are
+
+
+def infer_chunk(
+    layout: PassLayout,
+    nodes: np.ndarray,
+    patches: np.ndarray,
+    resampled: np.ndarray,
+    model: XRefineNet,
+    inference: InferenceOptions,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The network's deltas and confidences of the members among ``nodes`` (whole tracks, store order),
+    from their ``patches`` read from the store and, in ``resample``, the ``resampled`` reference patches."""
+    is_ref = layout.tracks.is_reference[nodes]
+    track = layout.tracks.track[nodes]
+    local_track = np.cumsum(np.r_[True, track[1:] != track[:-1]]) - 1
+    refs = nodes[is_ref]
+    ref_patches = (
+        resampled[layout.tracks.track[refs]].astype(np.float32) if layout.resample else patches[is_ref]
+    )
+    return refine_tracks(model, ref_patches, patches[~is_ref], local_track[~is_ref], inference)
+
+
+def place_chunk(
+    layout: PassLayout, nodes: np.ndarray, delta: np.ndarray, confidence: np.ndarray, options: RefineOptions
+) -> ChunkPlacement:
+    """The chunk's new keypoints at full resolution, by ``place_members`` and ``place_references``."""
+    is_ref = layout.tracks.is_reference[nodes]
+    refs, members = nodes[is_ref], nodes[~is_ref]
+    xy = layout.xy_work
+    placed, accept = place_members(xy[layout.reference[members]], xy[members], delta, confidence, options)
+    placed /= layout.scales[members]
+    # A keypoint pushed out of its image stays where it was: its patch was mostly padding.
+    inside = (placed >= 0).all(axis=1) & (placed <= layout.image_size[members]).all(axis=1)
+    snapped = place_references(xy[refs], options)
+    return ChunkPlacement(
+        members,
+        placed,
+        accept & inside,
+        ~accept,
+        confidence,
+        refs,
+        None if snapped is None else snapped / layout.scales[refs],
+    )
+
+
+@dataclass
+class PassResult:
+    """Every node's outcome of one pass, filled chunk by chunk."""
+
+    new_xy: np.ndarray  # [N, 2] full resolution, where ``accepted``
+    accepted: np.ndarray  # [N] bool: the node moves
+    gated: np.ndarray  # [N] bool: the gates kept the member in place
+    confidence: np.ndarray  # [N] float32, NaN for references
+
+    @classmethod
+    def empty(cls, num: int) -> PassResult:
+        return cls(
+            np.empty((num, 2)), np.zeros(num, bool), np.zeros(num, bool), np.full(num, np.nan, np.float32)
+        )
+
+    def record(self, chunk: ChunkPlacement) -> None:
+        self.new_xy[chunk.members] = chunk.placed
+        self.accepted[chunk.members] = chunk.accepted
+        self.gated[chunk.members] = chunk.gated
+        self.confidence[chunk.members] = chunk.confidence
+        if chunk.snapped is not None:
+            self.new_xy[chunk.references] = chunk.snapped
+            self.accepted[chunk.references] = True
+
+    @property
+    def moved(self) -> np.ndarray:
+        return np.flatnonzero(self.accepted)
+
+
+def _infer_slots(
+    layout: PassLayout,
+    store: PatchStore,
+    start: int,
+    stop: int,
+    chunk: int,
+    resampled: np.ndarray,
+    model: XRefineNet,
+    options: RefineOptions,
+    result: PassResult,
+) -> None:
+    """Infer and place the tracks in store slots ``start:stop`` into ``result``, chunk by chunk (whole
+    tracks) even when many tracks complete at once."""
+    while start < stop:
+        end = _chunk_stop(layout.track_ends, start, chunk, stop)
+        nodes = layout.order[start:end]
+        delta, conf = infer_chunk(layout, nodes, store.read(start, end), resampled, model, options.inference)
+        result.record(place_chunk(layout, nodes, delta, conf, options))
+        start = end
+
+
+def refine_pass(
     tracks: Tracks,
     contents: DatabaseContents,
     images: dict[int, ImageInfo],
@@ -573,88 +862,37 @@ def _refine(
     model: XRefineNet,
     options: RefineOptions,
     report: RefinementReport,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+) -> PassResult:
     """Decode images in threads, cut patches into a store, and run the network on every track whose images
-    are all decoded. Returns the moved nodes, their new positions [K, 2] (full resolution), the confidence of
-    every member and which nodes [N] bool the confidence/shift gates kept in place."""
-    by_image = _nodes_by_image(tracks)
-    xy_work = _node_xy(tracks, contents, np.arange(len(tracks))) * scales
-    image_size = _per_node(tracks, images, lambda im: (im.width, im.height))
-    order, slot, ready_after, track_ends = _processing_order(tracks, by_image)
-    reference = tracks.reference_of_node()
-    members = np.flatnonzero(~tracks.is_reference)
-    new_xy = np.empty((len(tracks), 2))
-    accepted = np.zeros(len(tracks), bool)
-    gated = np.zeros(len(tracks), bool)
-    confidence = np.full(len(tracks), np.nan, np.float32)
+    are all decoded, chunk by chunk; only one chunk of patches is ever read from the store."""
+    layout = PassLayout.build(tracks, contents, images, scales, options.reference_mode)
+    result = PassResult.empty(len(tracks))
+    resampled = np.zeros((tracks.num_tracks if layout.resample else 0, 1, 11, 11), np.float16)
     chunk = CHUNK_BATCHES * options.inference.resolved_batch_size(options.inference.resolve_device(), model)
-    resample = options.reference_mode == "resample"
-    resampled = np.zeros((tracks.num_tracks if resample else 0, 1, 11, 11), np.float16)
-
-    def cut(rank: int) -> None:
-        image_id, nodes = by_image[rank]
-        im = images[image_id]
-        work = working_size(im.width, im.height, options.max_edge)
-        pixels = load_image(image_path / im.name, (im.width, im.height), work)
-        is_ref = tracks.is_reference[nodes]
-        stored = nodes[~is_ref] if resample else nodes  # resample: references are cut at sub-pixel positions
-        store.write(slot[stored], extract_patches(pixels, xy_work[stored]))
-        if resample:
-            refs = nodes[is_ref]
-            resampled[tracks.track[refs]] = reference_patches_resampled(pixels, xy_work[refs])
-
-    def infer(start: int, stop: int) -> None:
-        nodes = order[start:stop]
-        patches = store.read(start, stop)
-        is_ref = tracks.is_reference[nodes]
-        local_track = np.cumsum(np.r_[True, tracks.track[nodes][1:] != tracks.track[nodes][:-1]]) - 1
-        refs, chunk_members = nodes[is_ref], nodes[~is_ref]
-        ref_patches = resampled[tracks.track[refs]].astype(np.float32) if resample else patches[is_ref]
-        delta, conf = refine_tracks(
-            model, ref_patches, patches[~is_ref], local_track[~is_ref], options.inference
-        )
-        placed, accept = place_members(
-            xy_work[reference[chunk_members]], xy_work[chunk_members], delta, conf, options
-        )
-        placed /= scales[chunk_members]
-        # A keypoint pushed out of its image stays where it was: its patch was mostly padding.
-        inside = (placed >= 0).all(axis=1) & (placed <= image_size[chunk_members]).all(axis=1)
-        new_xy[chunk_members] = placed
-        accepted[chunk_members] = accept & inside
-        gated[chunk_members] = ~accept
-        confidence[chunk_members] = conf
-        snapped = place_references(xy_work[refs], options)
-        if snapped is not None:
-            new_xy[refs] = snapped / scales[refs]
-            accepted[refs] = True
-
-    done = 0
     overlap = decoding_overlaps_inference(options.inference)
+    last = len(layout.by_image) - 1
+    done = 0
     with PatchStore(len(tracks)) as store, ThreadPoolExecutor(DECODE_WORKERS) as pool:
-        pending = deque(pool.submit(cut, r) for r in range(min(len(by_image), DECODE_WORKERS + 1)))
+        decoder = ImageDecoder(pool, layout, images, image_path, options.max_edge, store)
         try:
-            for rank in tqdm(range(len(by_image)), desc="refine", unit="img", disable=options.quiet):
+            for rank in tqdm(range(last + 1), desc="refine", unit="img", disable=options.quiet):
                 with report.timed("decode_patches"):
-                    pending.popleft().result()
-                if rank + DECODE_WORKERS + 1 < len(by_image):
-                    pending.append(pool.submit(cut, rank + DECODE_WORKERS + 1))
-                ready = int(ready_after[rank])
-                if ready - done >= chunk or (rank == len(by_image) - 1 and ready > done):
+                    references = decoder.next()
+                decoder.fill()
+                if references is not None:
+                    resampled[references[0]] = references[1]
+                ready = int(layout.ready_after[rank])
+                if ready - done >= chunk or (rank == last and ready > done):
                     if not overlap:  # images in flight would compete with the network for the cores
                         with report.timed("decode_patches"):
-                            for future in pending:
-                                future.result()
+                            decoder.wait_all()
                     with report.timed("inference"):
-                        while done < ready:  # chunk by chunk, even when many tracks complete at once
-                            stop = _chunk_stop(track_ends, done, chunk, ready)
-                            infer(done, stop)
-                            done = stop
+                        _infer_slots(layout, store, done, ready, chunk, resampled, model, options, result)
+                    done = ready
         except BaseException:
-            for future in pending:
-                future.cancel()
+            decoder.cancel()
             raise
-    moved = np.flatnonzero(accepted)
-    return moved, new_xy[moved], confidence[members], gated
+    return result
 
 
 def decoding_overlaps_inference(inference: InferenceOptions) -> bool:
