@@ -24,9 +24,14 @@ from xrefine_sfm.colmap.database import open_checked, open_database, read_databa
 from xrefine_sfm.eth3d.cli import main as run_eth3d
 from xrefine_sfm.eth3d.dataset import Scene
 from xrefine_sfm.eth3d.runner import RunConfig, build_matches_database
-from xrefine_sfm.inference import InferenceOptions
+from xrefine_sfm.network.inference import InferenceOptions
 from xrefine_sfm.network.weights import load_weights
-from xrefine_sfm.refine import DEFAULT_REFERENCE_MODE, REFERENCE_MODES, RefineOptions, refine_database
+from xrefine_sfm.refinement.engine import (
+    DEFAULT_REFERENCE_MODE,
+    REFERENCE_MODES,
+    RefineOptions,
+    refine_database,
+)
 from xrefine_sfm.refinement.tracks import Tracks, edges_from_pairs
 from xrefine_sfm.sfm.features import DETECTORS
 from xrefine_sfm.synthetic import SceneGroundTruth, generate_scene

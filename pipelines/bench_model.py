@@ -25,7 +25,7 @@ import torch
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
-from xrefine_sfm.inference import InferenceOptions, refine_tracks
+from xrefine_sfm.network.inference import InferenceOptions, refine_tracks
 from xrefine_sfm.network.model import XRefineNet
 from xrefine_sfm.network.weights import load_weights
 

@@ -42,8 +42,8 @@ import pycolmap
 
 from xrefine_sfm import XRefineError, logger
 from xrefine_sfm.colmap.database import create_database, open_checked, open_database, read_database, snapshot
-from xrefine_sfm.inference import InferenceOptions
-from xrefine_sfm.refine import RefineOptions, load_model, refine_database
+from xrefine_sfm.network.inference import InferenceOptions
+from xrefine_sfm.refinement.engine import RefineOptions, load_network, refine_database
 from xrefine_sfm.sfm.features import DETECTORS, extract_features, l2_normalised, sift_detector
 from xrefine_sfm.sfm.matching import exhaustive_pairs, match_mutual_nn
 from xrefine_sfm.sfm.reconstruction_tracks import bundle_adjust, update_points2D
@@ -171,7 +171,7 @@ class Refiner:
         options = replace(method.options, **changes)
         key = f"{options.weights}|{options.head}"
         if key not in self._models:
-            self._models[key] = load_model(options)
+            self._models[key] = load_network(options)
         return self._models[key]
 
     def run(self, method: Method, database: Path, image_dir: Path, output: Path) -> Path:

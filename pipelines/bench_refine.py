@@ -30,9 +30,9 @@ import numpy as np
 import pycolmap
 
 from xrefine_sfm.colmap.database import create_database
-from xrefine_sfm.inference import InferenceOptions, refine_tracks
+from xrefine_sfm.network.inference import InferenceOptions, refine_tracks
 from xrefine_sfm.network.weights import load_weights
-from xrefine_sfm.refine import RefineOptions, refine_database
+from xrefine_sfm.refinement.engine import RefineOptions, refine_database
 
 WIDTH, HEIGHT = 640, 480
 LENGTHS = (2, 4, 8, 16, 32, 64)

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from xrefine_sfm.inference import InferenceOptions, image_to_tensor, refine_pair, refine_tracks
+from xrefine_sfm.network.inference import InferenceOptions, image_to_tensor, refine_pair, refine_tracks
 from xrefine_sfm.network.patches import extract_patches, extract_patches_bilinear, patch_base
 from xrefine_sfm.network.weights import load_weights
 from xrefine_sfm.sfm.matching import match_mutual_nn

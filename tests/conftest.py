@@ -316,7 +316,7 @@ def default_weights() -> Path:
     """The shipped second-only network's file, what ``refine`` uses without ``--weights``: it is in every
     clone, so tests of the engine, hloc, runner and CLI need no reference dir (only parity tests do)."""
     from xrefine_sfm.network.weights import shipped_weights
-    from xrefine_sfm.refine import DEFAULT_WEIGHTS
+    from xrefine_sfm.refinement.engine import DEFAULT_WEIGHTS
 
     return shipped_weights()[DEFAULT_WEIGHTS]
 

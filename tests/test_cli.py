@@ -52,10 +52,10 @@ def test_subcommand_help_imports_only_its_own_module():
 
 @pytest.mark.parametrize("command", sorted(SUBCOMMANDS))
 def test_every_subcommand_module_is_thin_and_describes_itself(command):
-    """Each command module lives in xrefine_sfm.cli (refine until refine_cli moves) and its --help description
+    """Each command module lives in xrefine_sfm.cli and its --help description
     is its library's docstring, as before the split."""
     module_name = SUBCOMMANDS[command][0]
-    assert module_name.startswith("xrefine_sfm.cli.") or module_name == "xrefine_sfm.refine_cli"
+    assert module_name.startswith("xrefine_sfm.cli.")
     parser = build_parser(command)
     subparser = parser._subparsers._group_actions[0].choices[command]
     module = subparser.get_default("_module")

@@ -16,7 +16,7 @@ import pytest
 from hloc_files import write_hloc_files
 from xrefine_sfm import XRefineError, logger
 from xrefine_sfm.cli import main as cli_main
-from xrefine_sfm.refine import refine_database
+from xrefine_sfm.refinement.engine import refine_database
 from xrefine_sfm.refinement.hloc import build_database, refine_hloc_features
 from xrefine_sfm.refinement.tracks import MODEL_STRATEGIES
 

@@ -12,7 +12,7 @@ import pycolmap
 
 from xrefine_sfm.cli import main as cli_main
 from xrefine_sfm.colmap.database import DatabaseContents, ImageInfo
-from xrefine_sfm.refine import RefineOptions, _build_tracks
+from xrefine_sfm.refinement.engine import RefineOptions, _build_tracks
 from xrefine_sfm.sfm.reconstruction_tracks import ModelObservations
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from xrefine_sfm.inference import InferenceOptions, refine_tracks
+from xrefine_sfm.network.inference import InferenceOptions, refine_tracks
 from xrefine_sfm.network.model import XRefineNet
 from xrefine_sfm.network.patches import patches_to_tensor
 from xrefine_sfm.network.weights import load_weights

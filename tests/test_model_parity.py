@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from xrefine_sfm.inference import image_to_tensor, refine_pair
+from xrefine_sfm.network.inference import image_to_tensor, refine_pair
 from xrefine_sfm.network.patches import extract_patches, patches_to_tensor
 from xrefine_sfm.network.weights import load_weights
 

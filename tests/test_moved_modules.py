@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import ast
 import importlib
+import importlib.util
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
+import xrefine_sfm
 from xrefine_sfm._moved import MOVED
 
 
@@ -62,10 +66,25 @@ def test_an_outside_import_warns_with_the_new_path():
     assert caught[0]["filename"] == "<string>"  # points at the importing line, not at the import machinery
 
 
-def test_imports_inside_the_package_do_not_warn():
-    # refine.py still imports `.database`, `.tracks`, ... until it moves: users must not see that.
-    caught = _imports_in_fresh_process("import xrefine_sfm.refine")
-    assert [w for w in caught if w["category"] == "DeprecationWarning"] == []
+def test_the_package_itself_imports_no_deprecated_name():
+    """The finder keeps internal imports of old names silent, so only reading the sources can catch one."""
+    package = Path(xrefine_sfm.__file__).parent
+    found = []
+    for path in package.rglob("*.py"):
+        module = ".".join(path.relative_to(package.parent).with_suffix("").parts)
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                base = importlib.util.resolve_name(
+                    "." * node.level + (node.module or ""),
+                    module.rpartition(".")[0] if path.name != "__init__.py" else module,
+                )
+                names = [base] + [f"{base}.{alias.name}" for alias in node.names]
+            elif isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            else:
+                continue
+            found += [(module, name) for name in names if name in MOVED]
+    assert found == []
 
 
 def test_new_names_do_not_warn():

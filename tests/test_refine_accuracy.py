@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from xrefine_sfm.colmap.database import read_database
-from xrefine_sfm.refine import RefineOptions, refine_database
+from xrefine_sfm.refinement.engine import RefineOptions, refine_database
 from xrefine_sfm.refinement.tracks import Tracks, edges_from_pairs
 
 

@@ -119,7 +119,7 @@ def test_missing_images_named(capsys, grid_db, tmp_path, weights):
 
 
 def test_skip_missing_refines_the_others(grid_db, tmp_path, default_model, read_db):
-    from xrefine_sfm.refine import RefineOptions, refine_database
+    from xrefine_sfm.refinement.engine import RefineOptions, refine_database
 
     images = tmp_path / "some_images"
     images.mkdir()

@@ -15,7 +15,7 @@ import pycolmap
 import pytest
 
 from xrefine_sfm.colmap.database import create_database, read_database
-from xrefine_sfm.refine import REFERENCE_MODES, RefineOptions, refine_database
+from xrefine_sfm.refinement.engine import REFERENCE_MODES, RefineOptions, refine_database
 from xrefine_sfm.refinement.tracks import Tracks, edges_from_pairs
 
 

@@ -10,10 +10,10 @@ from pathlib import Path
 import pytest
 
 from xrefine_sfm import XRefineError
-from xrefine_sfm.inference import InferenceOptions
-from xrefine_sfm.refine import REFERENCE_MODES, RefineOptions
-from xrefine_sfm.refine_cli import add_arguments, add_refinement_arguments, options_from_args
+from xrefine_sfm.cli.refine import add_arguments, add_refinement_arguments, options_from_args
+from xrefine_sfm.network.inference import InferenceOptions
 from xrefine_sfm.refinement import options
+from xrefine_sfm.refinement.engine import REFERENCE_MODES, RefineOptions
 
 
 @dataclasses.dataclass

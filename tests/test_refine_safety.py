@@ -17,7 +17,7 @@ import pytest
 
 from xrefine_sfm import XRefineError
 from xrefine_sfm.colmap.database import create_database
-from xrefine_sfm.refine import RefineOptions, refine_database
+from xrefine_sfm.refinement.engine import RefineOptions, refine_database
 
 
 def same_keypoints(a: dict, b: dict) -> bool:

@@ -19,12 +19,12 @@ import numpy as np
 import pytest
 
 from xrefine_sfm import XRefineError
-from xrefine_sfm import refine as refine_module
 from xrefine_sfm.cli import main
 from xrefine_sfm.colmap import database as database_module
 from xrefine_sfm.colmap.atomic import DatabaseUpdate
 from xrefine_sfm.network.weights import shipped_weights
-from xrefine_sfm.refine import DEFAULT_WEIGHTS, refine_database
+from xrefine_sfm.refinement import engine as refine_module
+from xrefine_sfm.refinement.engine import DEFAULT_WEIGHTS, refine_database
 
 
 def refine(capsys, database: Path, image_dir: Path, *extra) -> tuple[int, list[str], str]:
@@ -161,7 +161,7 @@ def test_outputs_are_checked_before_any_work(capsys, grid_db, tmp_path, monkeypa
     def no_work(*_):
         raise AssertionError("the network was loaded before the outputs were checked")
 
-    monkeypatch.setattr(refine_module, "load_model", no_work)
+    monkeypatch.setattr(refine_module, "load_network", no_work)
     text = tmp_path / "notes.txt"
     text.write_text("keep me")
     (tmp_path / "alias.db").symlink_to(grid_db.database)

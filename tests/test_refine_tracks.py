@@ -175,8 +175,8 @@ def test_a_million_edges_in_seconds():
 
 def test_decoding_overlaps_the_network_only_with_cores_to_spare(monkeypatch):
     """Decoding threads next to torch's threads on too few cores slowed short tracks by 15-40% (2 cores)."""
-    from xrefine_sfm.inference import InferenceOptions
-    from xrefine_sfm.refine import DECODE_WORKERS, decoding_overlaps_inference
+    from xrefine_sfm.network.inference import InferenceOptions
+    from xrefine_sfm.refinement.passes import DECODE_WORKERS, decoding_overlaps_inference
 
     monkeypatch.setattr("os.cpu_count", lambda: 2)
     assert not decoding_overlaps_inference(InferenceOptions(threads=2))
@@ -189,7 +189,7 @@ def test_decoding_overlaps_the_network_only_with_cores_to_spare(monkeypatch):
 def test_inference_chunks_stay_bounded_when_all_tracks_complete_at_the_last_image():
     """Tracks that all end in the last decoded image must still go to the network chunk by chunk, on track
     boundaries, covering every slot once (otherwise the whole patch store is read into memory at once)."""
-    from xrefine_sfm.refine import _chunk_stop, _nodes_by_image, _processing_order
+    from xrefine_sfm.refinement.passes import _chunk_stop, _nodes_by_image, _processing_order
 
     rng = np.random.default_rng(1)
     edges, lengths = [], []
@@ -226,19 +226,19 @@ def test_images_decode_in_order_with_a_bounded_queue(monkeypatch):
     from concurrent.futures import ThreadPoolExecutor
     from types import SimpleNamespace
 
-    from xrefine_sfm import refine
+    from xrefine_sfm.refinement import passes
 
     def fake_decode_and_cut(layout, image, nodes, image_path, max_edge, store):
         time.sleep(0.01 * (image % 3))  # finish out of order
         return image
 
-    monkeypatch.setattr(refine, "decode_and_cut", fake_decode_and_cut)
+    monkeypatch.setattr(passes, "decode_and_cut", fake_decode_and_cut)
     layout = SimpleNamespace(by_image=[(i, np.array([i])) for i in range(10)])
-    with ThreadPoolExecutor(refine.DECODE_WORKERS) as pool:
-        decoder = refine.ImageDecoder(pool, layout, {i: i for i in range(10)}, None, 0, None)
+    with ThreadPoolExecutor(passes.DECODE_WORKERS) as pool:
+        decoder = passes.ImageDecoder(pool, layout, {i: i for i in range(10)}, None, 0, None)
         got = []
         for _ in range(10):
-            assert len(decoder.pending) <= refine.DECODE_WORKERS + 1
+            assert len(decoder.pending) <= passes.DECODE_WORKERS + 1
             got.append(decoder.next())
             decoder.fill()
     assert got == list(range(10)) and not decoder.pending
@@ -248,16 +248,16 @@ def test_inference_reads_the_store_one_chunk_of_whole_tracks_at_a_time(monkeypat
     """The inference step reads slot ranges that end on track ends and records every chunk's placement."""
     from types import SimpleNamespace
 
-    from xrefine_sfm import refine
+    from xrefine_sfm.refinement import passes
 
     reads, recorded = [], []
     store = SimpleNamespace(read=lambda a, b: reads.append((a, b)) or np.zeros(b - a))
-    monkeypatch.setattr(refine, "infer_chunk", lambda layout, nodes, *rest: (nodes, None))
-    monkeypatch.setattr(refine, "place_chunk", lambda layout, nodes, delta, conf, options: delta)
+    monkeypatch.setattr(passes, "infer_chunk", lambda layout, nodes, *rest: (nodes, None))
+    monkeypatch.setattr(passes, "place_chunk", lambda layout, nodes, delta, conf, options: delta)
     track_ends = np.array([3, 5, 9, 12, 20])
     layout = SimpleNamespace(track_ends=track_ends, order=np.arange(20) + 100)
     result = SimpleNamespace(record=lambda chunk: recorded.append(chunk.tolist()))
     options = SimpleNamespace(inference=None)
-    refine._infer_slots(layout, store, 3, 20, 4, None, None, options, result)
+    passes._infer_slots(layout, store, 3, 20, 4, None, None, options, result)
     assert reads == [(3, 9), (9, 20)]  # first track end at least 4 slots on, at most 20
     assert recorded == [list(range(103, 109)), list(range(109, 120))]

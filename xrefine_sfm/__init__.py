@@ -33,7 +33,7 @@ _moved.install()  # the flat package's module names (xrefine_sfm.database, ...) 
 def __getattr__(name: str):
     # `xrefine_sfm.refine_database(...)` without importing torch for every `xrefine-sfm --help`.
     if name == "refine_database":
-        from .refine import refine_database
+        from .refinement.engine import refine_database
 
         return refine_database
     raise AttributeError(f"module 'xrefine_sfm' has no attribute {name!r}")

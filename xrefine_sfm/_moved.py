@@ -3,11 +3,9 @@
 One table and one meta-path finder instead of a shim file per module. Importing an old name imports the new
 module and registers the same module object under the old name too, so monkeypatching either name patches
 one module. An import from outside the package warns with a DeprecationWarning that names the new path;
-imports from inside the package do not, because the modules still awaiting their move import old names.
+imports from inside the package do not (the package itself uses only the new names).
 The check is explicit (not Python's default hiding of DeprecationWarnings outside ``__main__``) since
-pytest and ``-W default`` show every DeprecationWarning, wherever it comes from. An old name warns once, at
-its first import: one made silently from inside the package first (refine.py's ``from .database import``)
-leaves none for a later outside import, until those modules have moved too.
+pytest and ``-W default`` show every DeprecationWarning, wherever it comes from.
 """
 
 from __future__ import annotations
@@ -42,6 +40,10 @@ MOVED: dict[str, str] = {
         "hloc_triangulation": "sfm.hloc_triangulation",
         "model_tracks": "sfm.reconstruction_tracks",
         "training.cli": "cli.train",
+        "refine": "refinement.engine",
+        "report": "refinement.report",
+        "inference": "network.inference",
+        "refine_cli": "cli.refine",
     }.items()
 }
 

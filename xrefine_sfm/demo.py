@@ -15,7 +15,7 @@ from .eth3d.cli import main as run_benchmark
 from .eth3d.report import explanation
 from .eth3d.runner import RunConfig
 from .network.weights import shipped_weights
-from .refine import DEFAULT_WEIGHTS
+from .refinement.engine import DEFAULT_WEIGHTS
 from .synthetic import generate_scene
 
 SCENE = {"preset": "indoor", "num_images": 12, "width": 1200, "seed": 0}

@@ -16,8 +16,7 @@ import sys
 
 from .. import XRefineError, __version__, logger
 
-# name -> (module, one-line help). Absolute names: the modules live in this package, in ``refine_cli`` (until
-# it moves here) and in the stand-alone evaluator's package.
+# name -> (module, one-line help): one thin module per subcommand in this package.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "demo": (
         f"{__name__}.demo",
@@ -25,7 +24,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     ),
     "synth": (f"{__name__}.synth", "Render a synthetic ETH3D-format scene with exact ground truth"),
     "refine": (
-        "xrefine_sfm.refine_cli",
+        f"{__name__}.refine",
         "Refine a COLMAP database's keypoints along its feature tracks (n-view XRefine)",
     ),
     "refine-hloc": (

@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .. import refine_cli
 from ..refinement import hloc
 from ..refinement.hloc import REFERENCES
+from .refine import add_refinement_arguments, options_from_args
 
 DESCRIPTION = hloc.__doc__  # --help tells how, as the library does
 
@@ -40,13 +40,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--overwrite", action="store_true", help="replace an existing --output or --report file"
     )
-    refine_cli.add_refinement_arguments(parser, REFERENCES)
+    add_refinement_arguments(parser, REFERENCES)
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..report import check_report_path
+    from ..refinement.report import check_report_path
 
-    options = refine_cli.options_from_args(args)
+    options = options_from_args(args)
     check_report_path(args.report, args.overwrite, [args.features, args.matches, args.output])
     report = hloc.refine_hloc_features(
         args.features,

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from .. import XRefineError, logger
-from ..inference import resolve_device
+from ..network.inference import resolve_device
 from ..network.model import HEADS, VARIANTS
 from ..sfm.features import DETECTORS
 from ..training.cache import CacheConfig, build_cache, load_split, recorded_config

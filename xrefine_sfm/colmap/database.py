@@ -31,7 +31,7 @@ MATCH_SOURCES = {
     "raw": "the raw matches table (before geometric verification)",
 }
 LOCK_TIMEOUT_S = 2.0  # how long to wait for another process's lock before reporting it
-# Each refinement that wrote a database, recorded in it: a refined database is recognised (see refine.py).
+# Each refinement that wrote a database, recorded in it: a refined database is recognised (see refinement/engine.py).
 RUNS_TABLE = "xrefine_runs"
 RUNS_SCHEMA = (
     "run_id INTEGER PRIMARY KEY, time TEXT NOT NULL, version TEXT NOT NULL, options TEXT NOT NULL, "

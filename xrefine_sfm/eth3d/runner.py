@@ -38,7 +38,7 @@ REFINE_METHODS = ("none", "xrefine")  # also "xrefine-<mode>" for any refine.REF
 
 def check_method(method: str) -> str | None:
     """The reference mode a method name asks for (None for "none"), or an error naming the choices."""
-    from ..refine import DEFAULT_REFERENCE_MODE, REFERENCE_MODES
+    from ..refinement.engine import DEFAULT_REFERENCE_MODE, REFERENCE_MODES
 
     if method == "none":
         return None
@@ -66,7 +66,7 @@ class RunConfig:
 
     def __post_init__(self) -> None:
         """Refuse an unknown or wrong refine option now, not after every scene's features were matched."""
-        from ..refine import RefineOptions
+        from ..refinement.engine import RefineOptions
         from ..refinement.options import with_changes
 
         try:
@@ -106,7 +106,7 @@ def method_database(scene: Scene, matches_db: Path, method: str, path: Path, con
     mode = check_method(method)
     if mode is None:
         return {}
-    from ..refine import refine_database
+    from ..refinement.engine import refine_database
 
     options = {"reference_mode": mode, **config.refine_options}
     report = refine_database(

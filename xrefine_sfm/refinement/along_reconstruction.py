@@ -19,11 +19,11 @@ from pathlib import Path
 from .. import XRefineError, logger
 from ..colmap.database import read_database
 from ..network.model import XRefineNet
-from ..refine import RefineOptions, refine_database
-from ..report import RefinementReport
 from ..sfm.reconstruction_tracks import bundle_adjust as run_bundle_adjustment
 from ..sfm.reconstruction_tracks import retriangulate_tracks, update_points2D
 from ..sfm.triangulation import private_copy, read_reconstruction
+from .engine import RefineOptions, refine_database
+from .report import RefinementReport
 
 
 @dataclass

@@ -25,8 +25,8 @@ import pycolmap
 from .. import XRefineError, logger
 from ..colmap.database import create_database, read_database
 from ..colmap.hloc_files import image_size, import_into_database, open_h5, read_hloc, to_hloc
-from ..refine import refine_database
-from ..report import RefinementReport
+from .engine import refine_database
+from .report import RefinementReport
 from .tracks import MODEL_STRATEGIES, REFERENCE_STRATEGIES
 
 # --reference choices that need no reconstruction (refine-hloc has no --tracks-from)

@@ -19,7 +19,7 @@ import torch
 from tqdm import tqdm
 
 from .. import XRefineError, logger
-from ..inference import resolve_device
+from ..network.inference import resolve_device
 from ..network.model import XRefineNet
 from ..network.weights import load_weights, save_weights
 from .batches import training_batch

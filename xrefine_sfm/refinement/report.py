@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import XRefineError
+from .. import XRefineError
 
 CONFIDENCE_BINS = 10  # equal bins over [0, 1]
 PHASES = ("read", "tracks", "decode_patches", "inference", "write")

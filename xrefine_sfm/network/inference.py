@@ -14,9 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from xrefine_sfm.refinement.options import at_least, option, positive
-
-from . import XRefineError
+from .. import XRefineError
+from ..refinement.options import at_least, option, positive
 from .model import XRefineNet
 from .patches import extract_patches, patch_base, patches_to_tensor
 

@@ -11,13 +11,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from xrefine_sfm.refinement import options
-
-from .refine import RefineOptions, refine_database
-from .refine_model import check_model_options
-from .refine_model import main as refine_model
-from .report import check_report_path
-from .tracks import REFERENCE_STRATEGIES
+from ..refinement import options
+from ..refinement.along_reconstruction import check_model_options
+from ..refinement.along_reconstruction import main as refine_model
+from ..refinement.engine import RefineOptions, refine_database
+from ..refinement.report import check_report_path
+from ..refinement.tracks import REFERENCE_STRATEGIES
 
 
 def add_refinement_arguments(
