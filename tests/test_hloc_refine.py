@@ -38,6 +38,12 @@ def refined(files, default_model, tmp_path_factory):
     return output, report, digests
 
 
+def hloc_argv(files, output) -> list[str]:
+    """``xrefine-sfm refine-hloc`` with the test files as inputs and ``output``."""
+    inputs = ["--features", files.features, "--matches", files.matches, "--pairs", files.pairs]
+    return ["refine-hloc", *map(str, inputs), "--image-path", str(files.image_dir), "--output", str(output)]
+
+
 def h5_items(path):
     """name -> (dtype, shape, bytes, attrs) of every dataset; group name -> attrs of every group."""
     items = {}
@@ -116,17 +122,7 @@ def test_cli(files, default_weights, tmp_path, capsys):
     output = tmp_path / "cli.h5"
     code = cli_main(
         [
-            "refine-hloc",
-            "--features",
-            str(files.features),
-            "--matches",
-            str(files.matches),
-            "--pairs",
-            str(files.pairs),
-            "--image-path",
-            str(files.image_dir),
-            "--output",
-            str(output),
+            *hloc_argv(files, str(output)),
             "--weights",
             str(default_weights),
             "--quiet",
@@ -275,17 +271,7 @@ def test_reference_choices_need_no_reconstruction(files, tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_code:
         cli_main(
             [
-                "refine-hloc",
-                "--features",
-                str(files.features),
-                "--matches",
-                str(files.matches),
-                "--pairs",
-                str(files.pairs),
-                "--image-path",
-                str(files.image_dir),
-                "--output",
-                str(tmp_path / "o.h5"),
+                *hloc_argv(files, str(tmp_path / "o.h5")),
                 "--reference",
                 "lowest-error",
             ]
@@ -314,17 +300,7 @@ def test_outputs_are_refused_before_any_work(files, tmp_path, capsys, monkeypatc
     )
     code = cli_main(
         [
-            "refine-hloc",
-            "--features",
-            str(files.features),
-            "--matches",
-            str(files.matches),
-            "--pairs",
-            str(files.pairs),
-            "--image-path",
-            str(files.image_dir),
-            "--output",
-            str(output),
+            *hloc_argv(files, str(output)),
             "--report",
             str(report),
             "--quiet",
