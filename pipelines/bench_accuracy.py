@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from xrefine_sfm.colmap.database import open_checked, open_database, read_database, snapshot
-from xrefine_sfm.eth3d.cli import main as run_eth3d
+from xrefine_sfm.eth3d.benchmark import main as run_eth3d
 from xrefine_sfm.eth3d.dataset import Scene
 from xrefine_sfm.eth3d.runner import RunConfig, build_matches_database
 from xrefine_sfm.network.inference import InferenceOptions

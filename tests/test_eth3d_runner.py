@@ -9,7 +9,7 @@ import pytest
 
 from xrefine_sfm import XRefineError
 from xrefine_sfm.cli import main as cli_main
-from xrefine_sfm.eth3d.cli import main as run_benchmark
+from xrefine_sfm.eth3d.benchmark import main as run_benchmark
 from xrefine_sfm.eth3d.dataset import Scene, find_scenes
 from xrefine_sfm.eth3d.runner import RunConfig
 

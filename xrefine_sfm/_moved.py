@@ -44,6 +44,7 @@ MOVED: dict[str, str] = {
         "report": "refinement.report",
         "inference": "network.inference",
         "refine_cli": "cli.refine",
+        "eth3d.cli": "eth3d.benchmark",
     }.items()
 }
 

@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 
 from . import logger
-from .eth3d.cli import main as run_benchmark
+from .eth3d.benchmark import main as run_benchmark
 from .eth3d.report import explanation
 from .eth3d.runner import RunConfig
 from .network.weights import shipped_weights

@@ -1,11 +1,11 @@
-"""`xrefine-sfm eth3d`: the ETH3D triangulation benchmark (``eth3d.cli.main``)."""
+"""`xrefine-sfm eth3d`: the ETH3D triangulation benchmark (``eth3d.benchmark.main``)."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-from ..eth3d import cli as benchmark
+from ..eth3d import benchmark
 from ..eth3d.dataset import TRAINING_SCENES
 from ..eth3d.runner import REFINE_METHODS
 from ..sfm.features import DETECTORS
