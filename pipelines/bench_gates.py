@@ -13,7 +13,11 @@ they keep:
   (pixel-centred, as a member's) the member; the network's answer is where r "should" be given the refined m.
   Keep m where it was when that is more than TAU px from r (the two directions disagree);
 - ``scaled=K``: a scale-aware shift limit, max_shift = K x the start's uncertainty radius (the farthest the
-  truth may be from a detection of that kind; ``UNCERTAINTY_PX``).
+  truth may be from a detection of that kind; ``UNCERTAINTY_PX``);
+- ``scaled=1|fb=TAU``: move when the shift is within the start's uncertainty OR the backward run agrees;
+- ``sym``: not a gate but an estimate the check gives for free, the member moved back by half the backward
+  disagreement (``symmetric``), alone and under the gates ``sym+RULE`` (shift rules judge its own shift);
+- ``raw``: every member kept at its start (the input).
 
 Two data sets, each with the starts quantised to the pixel grid, SIFT, and truth + N(0, 1 px):
 - the motorcycle stereo pair with dense ground truth, set up by ``pipelines/bench_real.py`` (the same
@@ -21,7 +25,8 @@ Two data sets, each with the starts quantised to the pixel grid, SIFT, and truth
 - a synthetic check with exact truth, so that nothing is chosen on real photos alone: the rendered planar
   scenes of the tests (``tests/conftest.py``'s ``build_planar_scene``: views of a textured plane related by
   known homographies, 0.45-0.6 zoom, so views differ in scale by up to 1.3x); view 1's SIFT keypoints are the
-  references, each other view's members start from the truth as above.
+  references, each other view's members start from the truth as above (its SIFT start is SIFT detected in
+  the clean render and matched to the truth: within ~0.15 px, far better than on photos).
 
 Every table also gives each gate's change of the mean error against ``none`` with its paired standard error,
 the yardstick for "no worse than ungated beyond noise".
@@ -134,6 +139,7 @@ def run_pairs(
 def gate_names() -> list[str]:
     """Every gate compared, in table order."""
     return [
+        "raw",
         "none",
         *(f"max_shift={s:g}" for s in MAX_SHIFTS),
         *(f"min_confidence={c:g}" for c in MIN_CONFIDENCES),
@@ -159,7 +165,7 @@ def gate_accepts(run: Pass, uncertainty: float) -> dict[str, tuple[np.ndarray, n
     shift = np.hypot(*(run.placed - run.start).T)
     fb = np.hypot(*run.back.T)
     ok = run.inside
-    rules = {"none": ok}
+    rules = {"raw": np.zeros_like(ok), "none": ok}
     rules |= {f"max_shift={s:g}": ok & (shift <= s) for s in MAX_SHIFTS}
     rules |= {f"min_confidence={c:g}": ok & (run.confidence >= c) for c in MIN_CONFIDENCES}
     rules |= {f"fb={t:g}": ok & (fb <= t) for t in FB_TAUS}
@@ -318,7 +324,8 @@ def markdown(result: dict) -> str:
         f"# bench_gates ({cpu['model_name']}, AMX {'yes' if cpu['amx'] else 'no'}, {result['wall_s']:.0f} s)",
         "",
         f"Command: `{result['command']}`. Shipped weights {DEFAULT_WEIGHTS}, resample placement, one pass; "
-        "`none` is the shipped default. Raw = the start (gate that keeps everything).",
+        "`none` is the shipped default, `raw` the input. Δmean: paired change of the mean error against `none` "
+        "(same keypoints) and its standard error.",
         "",
         "## Stereo (motorcycle), error to the truth in px",
         "",

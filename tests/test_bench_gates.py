@@ -32,6 +32,7 @@ def test_gates_keep_the_members_their_rule_distrusts(bench_gates):
     accepts = bench_gates.gate_accepts(constructed_pass(bench_gates), uncertainty=0.71)
     moved = {name: accept.tolist() for name, (_, accept) in accepts.items()}
     assert set(moved) == set(bench_gates.gate_names())
+    assert moved["raw"] == [False] * 5
     assert moved["none"] == [True, True, True, True, False]
     assert moved["max_shift=1.5"] == [True, True, False, False, False]
     assert moved["min_confidence=0.4"] == [True, False, True, False, False]
