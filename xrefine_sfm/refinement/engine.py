@@ -51,7 +51,7 @@ from .options import (
     with_changes,
 )
 from .options import check as check_options
-from .passes import _node_xy, _nodes_by_image, _per_node, refine_pass
+from .passes import _node_xy, _nodes_by_image, _per_node, refine_pass, symmetric_pass, ungated
 from .report import RefinementReport
 from .tracks import MODEL_STRATEGIES, REFERENCE_STRATEGIES, Tracks, edges_from_pairs
 
@@ -123,6 +123,13 @@ class RefineOptions:
         "ETH3D-protocol scenes: accuracy at 1 cm +0.4 points with SIFT, +3.0 with XFeat; on real "
         "stereo it made the harmful tail worse; see docs/refinement.md)",
     )
+    symmetric: bool = option(
+        False,
+        help="run the network a second time with the roles swapped (the refined member's patch as the "
+        "reference, the reference's as the member) and place each member halfway between the two "
+        "directions; the gates then judge that position. Twice the time; needs --reference-mode resample "
+        "(measured on real stereo with --max-shift 0.71 and on rendered planes: pipelines/bench_gates.py)",
+    )
     min_track_length: int = option(
         2,
         check=at_least(2, "a track needs at least 2 keypoints"),
@@ -172,6 +179,11 @@ class RefineOptions:
         check_options(self)
         if self.reference in MODEL_STRATEGIES and self.tracks_from is None:
             raise XRefineError(f"--reference {self.reference}: needs a reconstruction (--tracks-from)")
+        if self.symmetric and self.reference_mode != "resample":
+            raise XRefineError(
+                f"--symmetric: needs --reference-mode resample, not {self.reference_mode} (the swapped run "
+                "aligns the reference to the refined member itself)"
+            )
 
 
 def load_network(options: RefineOptions) -> XRefineNet:
@@ -325,11 +337,17 @@ def _refine_passes(
     options: RefineOptions,
     report: RefinementReport,
 ) -> Refinement:
-    """``options.passes`` passes; a later pass re-cuts the member patches at the refined positions."""
+    """``options.passes`` passes; a later pass re-cuts the member patches at the refined positions. With
+    ``symmetric`` each pass runs ungated and ``symmetric_pass`` gates its own estimate."""
     current = contents
     kept = np.ones(len(tracks), bool)  # by the gates in every pass, so still where the database had them
+    forward = ungated(options) if options.symmetric else options
     for _ in range(options.passes):
-        result = refine_pass(tracks, current, images, image_path, scales, model, options, report)
+        result = refine_pass(tracks, current, images, image_path, scales, model, forward, report)
+        if options.symmetric:
+            result = symmetric_pass(
+                tracks, current, images, image_path, scales, model, options, report, result
+            )
         moved, new_xy = result.moved, result.new_xy[result.moved]
         kept &= result.gated
         if options.passes > 1:  # one pass is its own result

@@ -5,7 +5,8 @@ Each step is a function with its inputs and outputs explicit; the fixed inputs o
 writes the members' patches into an on-disk store (``patch_store``); tracks whose last image is decoded go to
 the network (``infer_chunk``, one ``refine_tracks`` call per chunk of whole tracks), while later images keep
 decoding only if that leaves the network its cores (GPU, or spare CPU cores); ``place_chunk`` turns the
-network's offsets into keypoints (``place_members``), gathered in a ``PassResult``.
+network's offsets into keypoints (``place_members``), gathered in a ``PassResult``. ``--symmetric`` adds a
+second pass of the same kind with the roles swapped (``symmetric_pass``).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from __future__ import annotations
 import os
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -55,10 +56,24 @@ def place_members(
     placed = patch_base(member_xy) + delta
     if options.reference_mode == "offset":
         placed += reference_xy - patch_base(reference_xy)
+    return placed, gate_members(placed, member_xy, confidence, options)
+
+
+def gate_members(
+    placed: np.ndarray, member_xy: np.ndarray, confidence: np.ndarray, options: RefineOptions
+) -> np.ndarray:
+    """[M] bool: the members the gates let move from ``member_xy`` to ``placed`` (working pixels): confidence
+    at least ``min_confidence`` and a shift of at most ``max_shift``."""
     accept = confidence >= options.min_confidence
     if options.max_shift is not None:
         accept &= np.hypot(*(placed - member_xy).T) <= options.max_shift
-    return placed, accept
+    return accept
+
+
+def inside_image(placed: np.ndarray, image_size: np.ndarray) -> np.ndarray:
+    """[M] bool: ``placed`` (full resolution) lies in its image. A keypoint pushed out of its image stays
+    where it was: its patch was mostly padding."""
+    return (placed >= 0).all(axis=1) & (placed <= image_size).all(axis=1)
 
 
 def place_references(reference_xy: np.ndarray, options: RefineOptions) -> np.ndarray | None:
@@ -271,8 +286,7 @@ def place_chunk(
     xy = layout.xy_work
     placed, accept = place_members(xy[layout.reference[members]], xy[members], delta, confidence, options)
     placed /= layout.scales[members]
-    # A keypoint pushed out of its image stays where it was: its patch was mostly padding.
-    inside = (placed >= 0).all(axis=1) & (placed <= layout.image_size[members]).all(axis=1)
+    inside = inside_image(placed, layout.image_size[members])
     snapped = place_references(xy[refs], options)
     return ChunkPlacement(
         members,
@@ -375,6 +389,83 @@ def refine_pass(
             decoder.cancel()
             raise
     return result
+
+
+def symmetric_pass(
+    tracks: Tracks,
+    contents: DatabaseContents,
+    images: dict[int, ImageInfo],
+    image_path: Path,
+    scales: np.ndarray,
+    model: XRefineNet,
+    options: RefineOptions,
+    report: RefinementReport,
+    forward: PassResult,
+) -> PassResult:
+    """``--symmetric``: the members of an ungated ``forward`` pass placed halfway between the two directions.
+
+    The network is run again with the roles swapped (``backward_tracks``, one more ``refine_pass``): the
+    refined member's patch, cut bilinearly at its refined position p, is the reference, and the reference's
+    pixel-centred patch the member. If the refined member is off by e, the swapped run moves the reference
+    by about +e, so p - back / 2 splits the difference (measured on the real stereo pair and rendered planes:
+    pipelines/bench_gates.py). The gates then judge that estimate (working pixels) and every member pushed
+    out of its image stays where it was.
+    """
+    members = np.flatnonzero(forward.accepted & ~tracks.is_reference)
+    refs = tracks.reference_of_node()[members]
+    start, ref_xy = _node_xy(tracks, contents, members), _node_xy(tracks, contents, refs)
+    back_tracks, back_contents = backward_tracks(tracks, contents, members, refs, forward.new_xy[members])
+    back_scales = np.stack([scales[members], scales[refs]], axis=1).reshape(-1, 2)
+    backward = refine_pass(
+        back_tracks, back_contents, images, image_path, back_scales, model, ungated(options), report
+    )
+    back = (backward.new_xy[1::2] - ref_xy) * scales[refs]  # where the reference would move (working px)
+    member_scale = scales[members]
+    placed = forward.new_xy[members] * member_scale - 0.5 * back
+    accept = gate_members(placed, start * member_scale, forward.confidence[members], options)
+    placed /= member_scale
+    size = _per_node(tracks, images, lambda im: (im.width, im.height))[members]
+    result = PassResult.empty(len(tracks))
+    result.confidence[:] = forward.confidence
+    result.new_xy[members] = placed
+    result.accepted[members] = accept & inside_image(placed, size)
+    result.gated[members] = ~accept
+    report.symmetric_checked = len(members)
+    report.symmetric_shift_px_median = float(np.median(np.hypot(*back.T))) / 2 if len(members) else None
+    return result
+
+
+def ungated(options: RefineOptions) -> RefineOptions:
+    """``options`` without the confidence and shift gates: the passes of ``--symmetric`` (its estimate is
+    gated once both directions are known)."""
+    return replace(options, min_confidence=0.0, max_shift=None)
+
+
+def backward_tracks(
+    tracks: Tracks, contents: DatabaseContents, members: np.ndarray, refs: np.ndarray, refined_xy: np.ndarray
+) -> tuple[Tracks, DatabaseContents]:
+    """The swapped runs of ``symmetric_pass`` as tracks of two nodes: member ``members[j]`` at
+    ``refined_xy[j]`` (full resolution) as the reference of track j, its reference ``refs[j]`` as the member.
+
+    A reference serves every member of its track, so its node repeats; each node gets its own keypoint index
+    in a ``DatabaseContents`` holding only these positions (float64, the refined ones unrounded).
+    """
+    num = len(members)
+    image_id = np.stack([tracks.image_id[members], tracks.image_id[refs]], axis=1).ravel()
+    xy = np.stack([refined_xy, _node_xy(tracks, contents, refs)], axis=1).reshape(-1, 2)
+    back = Tracks(
+        image_id=image_id,
+        keypoint=np.zeros(2 * num, np.int64),
+        track=np.repeat(np.arange(num, dtype=np.int64), 2),
+        offsets=np.arange(0, 2 * num + 1, 2, dtype=np.int64),
+        degree=np.ones(2 * num, np.int64),
+        is_reference=np.tile([True, False], num),
+    )
+    keypoints = {}
+    for image, nodes in _nodes_by_image(back):
+        back.keypoint[nodes] = np.arange(len(nodes))
+        keypoints[image] = xy[nodes]
+    return back, replace(contents, keypoints=keypoints)
 
 
 def decoding_overlaps_inference(inference: InferenceOptions) -> bool:

@@ -51,6 +51,8 @@ class RefinementReport:
     keypoints_gated: int = 0  # members kept in place by --min-confidence / --max-shift (in every pass)
     references_moved: int = 0  # references snapped to their pixel centre (--reference-mode snap)
     keypoints_outside: int = 0  # matched keypoints outside their image (no patch to cut): left unrefined
+    symmetric_checked: int = 0  # --symmetric: members moved back by half the swapped run's offset (last pass)
+    symmetric_shift_px_median: float | None = None  # the median of that move (working px)
     shift_px_median: float | None = None
     shift_px_p95: float | None = None
     shift_px_max: float | None = None
@@ -119,6 +121,11 @@ class RefinementReport:
                 f"(reference mode {self.options['reference_mode']}; {self.keypoints_gated} kept by the confidence/"
                 f"shift gates; {self.references_moved} references moved)"
             )
+            if self.options.get("symmetric"):
+                lines.append(
+                    f"symmetric: {self.symmetric_checked} members moved back by half the swapped run's "
+                    f"offset (median {self.symmetric_shift_px_median or 0:.3f} px) before the gates"
+                )
             if self.keypoints_outside:
                 lines.append(f"{self.keypoints_outside} matched keypoints outside their image left unrefined")
             if self.shift_px_median is not None:
