@@ -43,6 +43,14 @@ def test_top_level_help_and_version_import_no_heavy_module(argv):
         assert all(name in stdout for name in SUBCOMMANDS)
 
 
+@pytest.mark.parametrize("command", ["refine", "refine-hloc"])
+def test_refine_help_loads_no_torch(command):
+    """The flags come from RefineOptions, which lives apart from the engine: torch loads when a run starts."""
+    rc, modules, stdout = imported_after([command, "--help"])
+    assert rc == 0 and "--reference-mode" in stdout
+    assert "torch" not in modules
+
+
 def test_subcommand_help_imports_only_its_own_module():
     rc, modules, stdout = imported_after(["eval-eth3d", "--help"])
     assert rc == 0

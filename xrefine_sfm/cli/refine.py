@@ -12,9 +12,7 @@ import argparse
 from pathlib import Path
 
 from ..refinement import options
-from ..refinement.along_reconstruction import check_model_options
-from ..refinement.along_reconstruction import main as refine_model
-from ..refinement.engine import RefineOptions, refine_database
+from ..refinement.refine_options import RefineOptions
 from ..refinement.report import check_report_path
 from ..refinement.tracks import REFERENCE_STRATEGIES
 
@@ -81,6 +79,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..refinement.along_reconstruction import check_model_options
+    from ..refinement.along_reconstruction import main as refine_model
+    from ..refinement.engine import refine_database  # torch: only when a run starts
+
     refine_options = options.from_args(RefineOptions, args, (True, "refine", "tracks"))
     refine_options.check()
     check_model_options(

@@ -26,10 +26,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from . import HEADS
+
 PATCH_SIZE = 11
 FEATURE_DIM = 64
 NUM_HEADS = 4
-HEADS = ("second", "two-view")
 VARIANTS = ("small", "large")
 # Soft-argmax normaliser epsilon of the published model (keeps the weights summing to slightly under 1).
 SOFTARGMAX_EPS = 1e-6

@@ -29,7 +29,6 @@ import numpy as np
 from .. import XRefineError, __version__, logger
 from ..colmap.atomic import DatabaseUpdate
 from ..colmap.database import (
-    MATCH_SOURCES,
     RUNS_TABLE,
     DatabaseContents,
     ImageInfo,
@@ -37,153 +36,20 @@ from ..colmap.database import (
     write_keypoints,
 )
 from ..network.images import missing_images, working_size
-from ..network.inference import InferenceOptions
-from ..network.model import HEADS, XRefineNet
+from ..network.model import XRefineNet
 from ..network.weights import load_weights, shipped_weights
 from ..sfm.reconstruction_tracks import GEOMETRY_STRATEGIES, ModelObservations, read_observations
 from .options import (
     as_record,
-    at_least,
-    between,
-    nested,
-    option,
-    positive,
     with_changes,
 )
-from .options import check as check_options
 from .passes import _node_xy, _nodes_by_image, _per_node, refine_pass, symmetric_pass, ungated
+from .refine_options import DEFAULT_MAX_EDGE as DEFAULT_MAX_EDGE
+from .refine_options import DEFAULT_REFERENCE_MODE as DEFAULT_REFERENCE_MODE
+from .refine_options import DEFAULT_WEIGHTS, RefineOptions
+from .refine_options import REFERENCE_MODES as REFERENCE_MODES
 from .report import RefinementReport
-from .tracks import MODEL_STRATEGIES, REFERENCE_STRATEGIES, Tracks, edges_from_pairs
-
-DEFAULT_MAX_EDGE = 1600
-DEFAULT_WEIGHTS = "xrefine_small_second"  # shipped in xrefine_sfm/weights/ (see its MODEL_CARD.md)
-# How a track's reference and the network's offsets become keypoints (see place_members).
-REFERENCE_MODES = {
-    "resample": "the reference patch is cut by bilinear sampling centred exactly on the sub-pixel reference, "
-    "so members are aligned to the reference itself; the reference stays where it is",
-    "offset": "members are aligned to the centre of the reference's pixel, then moved by the reference's "
-    "offset from that centre; the reference stays where it is",
-    "snap": "the reference is moved to the centre of its pixel, which is what the network aligns members to; "
-    "the track stays consistent, the reference moves by up to 0.5 px per axis",
-    "official": "as the published model: members aligned to the centre of the reference's pixel, the reference "
-    "left at its sub-pixel position (inconsistent by up to 0.5 px per axis)",
-}
-DEFAULT_REFERENCE_MODE = "resample"
-
-
-def _max_edge_problem(value: int) -> str | None:
-    return None if value == 0 or value >= 16 else "use 0 (full resolution) or at least 16 pixels"
-
-
-@dataclass
-class RefineOptions:
-    """Everything that changes what or how ``refine_database`` refines: the library's keyword arguments and
-    the CLI's flags (``options.add_arguments``); ``cli`` marks the flags only ``refine`` has."""
-
-    weights: str | Path | None = option(
-        None,
-        help="shipped weights name (default: xrefine_small_second), or the path of an official "
-        "*_adjust_only_second_keypoint.pth checkpoint or of weights in our .pt format",
-    )
-    head: str | None = option(
-        None,
-        choices=HEADS,
-        check_choices=False,  # load_weights checks it against the weights file
-        help="override the head the weights imply (second = refine towards a fixed reference)",
-    )
-    max_edge: int = option(
-        DEFAULT_MAX_EDGE,
-        check=_max_edge_problem,
-        help="refine at a working resolution with this long edge (px); 0 = full resolution",
-    )
-    reference: str = option(
-        "degree", choices=REFERENCE_STRATEGIES, help="how each track's fixed reference keypoint is chosen"
-    )
-    reference_mode: str = option(
-        DEFAULT_REFERENCE_MODE, choices=REFERENCE_MODES, help="how members are aligned with the reference"
-    )
-    min_confidence: float = option(
-        0.0,
-        check=between(0, 1),
-        help="keep a member where it was when the network's confidence (how peaked its score "
-        "map is: 0 flat .. 1 as sharp as it can be) is below this",
-    )
-    max_shift: float | None = option(
-        None,
-        type=float,
-        check=positive,
-        help="keep a member where it was when it would move farther than this many pixels "
-        "(at the working resolution)",
-    )
-    passes: int = option(
-        1,
-        check=between(1, 5, "use 1 to 5"),
-        help="refinement passes: a second pass re-cuts the member patches at the refined "
-        "positions, for twice the time (measured with the shipped weights on rendered "
-        "ETH3D-protocol scenes: accuracy at 1 cm +0.4 points with SIFT, +3.0 with XFeat; on real "
-        "stereo it made the harmful tail worse; see docs/refinement.md)",
-    )
-    symmetric: bool = option(
-        False,
-        help="run the network a second time with the roles swapped (the refined member's patch as the "
-        "reference, the reference's as the member) and place each member halfway between the two "
-        "directions; the gates then judge that position. Twice the time; needs --reference-mode resample "
-        "(measured on real stereo with --max-shift 0.71 and on rendered planes: pipelines/bench_gates.py)",
-    )
-    min_track_length: int = option(
-        2,
-        check=at_least(2, "a track needs at least 2 keypoints"),
-        help="tracks with fewer keypoints are left alone",
-    )
-    inference: InferenceOptions = nested(InferenceOptions)
-    quiet: bool = option(False, help="only warnings and the final summary")
-    skip_missing: bool = option(
-        False,
-        help="refine the other images when some are missing under --image-path (their keypoints "
-        "stay unchanged)",
-    )
-    # Only `refine` (refine-hloc sets these itself).
-    overwrite: bool = option(
-        False,
-        cli="refine",
-        help="let --output, --report and --output-model replace what already exists there",
-    )
-    refine_again: bool = option(
-        False,
-        cli="refine",
-        help="refine a database that xrefine-sfm already refined (each run is recorded in its "
-        "xrefine_runs table, which COLMAP ignores): its refined keypoints move once more",
-    )
-    matches: str = option(
-        "verified", cli="refine", choices=MATCH_SOURCES, help="which correspondences form tracks"
-    )
-    dry_run: bool = option(
-        False, cli="refine", help="build the tracks and print their statistics; refine and write nothing"
-    )
-    backup: bool = option(
-        True,
-        cli="refine",
-        flag="--no-backup",
-        help="do not keep a backup (NAME.bak) of the database when refining in place",
-    )
-    tracks_from: str | Path | None = option(
-        None,
-        cli="tracks",
-        type=Path,
-        help="COLMAP model made from this database (its 2D points are the database's keypoints): "
-        "its 3D points are the tracks, instead of the database's matches",
-    )
-
-    def check(self) -> None:
-        """Each option's own check (``options.check``), then the rule between two of them."""
-        check_options(self)
-        if self.reference in MODEL_STRATEGIES and self.tracks_from is None:
-            raise XRefineError(f"--reference {self.reference}: needs a reconstruction (--tracks-from)")
-        if self.symmetric and self.reference_mode != "resample":
-            raise XRefineError(
-                f"--symmetric: needs --reference-mode resample, not {self.reference_mode} (the swapped run "
-                "aligns the reference to the refined member itself)"
-            )
+from .tracks import MODEL_STRATEGIES, Tracks, edges_from_pairs
 
 
 def load_network(options: RefineOptions) -> XRefineNet:

@@ -25,7 +25,6 @@ import pycolmap
 from .. import XRefineError, logger
 from ..colmap.database import create_database, read_database
 from ..colmap.hloc_files import image_size, import_into_database, open_h5, read_hloc, to_hloc
-from .engine import refine_database
 from .report import RefinementReport
 from .tracks import MODEL_STRATEGIES, REFERENCE_STRATEGIES
 
@@ -129,6 +128,8 @@ def refine_hloc_features(
     tracks are always built from all tentative matches (there is no verification step in hloc's files).
     An existing ``output`` is replaced only with ``overwrite``.
     """
+    from .engine import refine_database  # torch: only when a run starts (keeps refine-hloc --help light)
+
     features, matches, pairs = Path(features), Path(matches), Path(pairs)
     image_dir, output = Path(image_dir), Path(output)
     check_features_output(output, [features, matches], overwrite)
