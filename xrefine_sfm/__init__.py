@@ -4,8 +4,8 @@ import logging
 import os
 
 # torch's OpenMP threads spin while they wait for work; on a 2-core machine that other work also uses, the
-# spinning threads starve each other (3.5-4.7x slower than one thread, pipelines/bench_refine.py section 4).
-# Passive waiting keeps the idle-machine speed. It must be set before torch loads; a user's value wins.
+# spinning threads starve each other. Passive waiting costs ~15 % on an idle machine and is ~1.8x faster with
+# two busy processes (pipelines/bench_refine.py section 4). Set before torch loads; a user's value wins.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import cv2  # noqa: F401  (must be imported before pycolmap in every process: the other order breaks cv2.imwrite)
