@@ -27,22 +27,25 @@ from xrefine_sfm.refinement import engine as refine_module
 from xrefine_sfm.refinement.engine import DEFAULT_WEIGHTS, refine_database
 
 
+def refine_argv(database: Path, image_dir: Path, *extra) -> list[str]:
+    """`refine` on one thread, quiet, with ``extra`` options."""
+    return [
+        "refine",
+        "--database",
+        str(database),
+        "--image-path",
+        str(image_dir),
+        "--threads",
+        "1",
+        "--quiet",
+        *map(str, extra),
+    ]
+
+
 def refine(capsys, database: Path, image_dir: Path, *extra) -> tuple[int, list[str], str]:
     """`xrefine-sfm refine` in this process: exit code, stderr lines, stdout."""
     capsys.readouterr()
-    code = main(
-        [
-            "refine",
-            "--database",
-            str(database),
-            "--image-path",
-            str(image_dir),
-            "--threads",
-            "1",
-            "--quiet",
-            *map(str, extra),
-        ]
-    )
+    code = main(refine_argv(database, image_dir, *extra))
     captured = capsys.readouterr()
     return code, captured.err.strip().splitlines(), captured.out
 
@@ -223,20 +226,7 @@ def unprivileged(command: list[str]) -> subprocess.CompletedProcess:
 
 
 def cli(database: Path, image_dir: Path, *extra) -> list[str]:
-    return [
-        sys.executable,
-        "-m",
-        "xrefine_sfm",
-        "refine",
-        "--database",
-        str(database),
-        "--image-path",
-        str(image_dir),
-        "--threads",
-        "1",
-        "--quiet",
-        *map(str, extra),
-    ]
+    return [sys.executable, "-m", "xrefine_sfm", *refine_argv(database, image_dir, *extra)]
 
 
 def test_read_only_databases(grid_db, tmp_path, read_db):
