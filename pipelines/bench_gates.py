@@ -5,7 +5,8 @@ to ONE forward pass of the shipped weights with the default placement (``resampl
 as ``refine_database`` places members: ``passes.place_members``), so the gates differ only in which members
 they keep:
 
-- ``none``: the shipped default (every member moves);
+- ``none``: every member moves (the engine with ``--no-symmetric --min-similarity -1``, the default
+  before issue 26's gates);
 - ``max_shift=S``: keep members that would move farther than S px;
 - ``min_confidence=C``: keep members whose confidence is below C;
 - ``fb=TAU``: forward-backward check. After refining member m towards reference r, run the network again
@@ -17,6 +18,8 @@ they keep:
 - ``scaled=1|fb=TAU``: move when the shift is within the start's uncertainty OR the backward run agrees;
 - ``sym``: not a gate but an estimate the check gives for free, the member moved back by half the backward
   disagreement (``symmetric``), alone and under the gates ``sym+RULE`` (shift rules judge its own shift);
+- ``sym+similarity=T``: the symmetric estimate, members whose refined patch correlates with the reference's
+  below T kept (``gates.patch_similarity``); ``sym+similarity=0.8`` is the engine's default;
 - ``raw``: every member kept at its start (the input).
 
 Two data sets, each with the starts quantised to the pixel grid, SIFT, and truth + N(0, 1 px):
@@ -53,6 +56,7 @@ from xrefine_sfm.network.model import XRefineNet
 from xrefine_sfm.network.patches import extract_patches, patch_base
 from xrefine_sfm.network.weights import load_weights
 from xrefine_sfm.refinement.engine import DEFAULT_WEIGHTS, RefineOptions
+from xrefine_sfm.refinement.gates import patch_similarity
 from xrefine_sfm.refinement.passes import place_members, reference_patches_resampled
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -72,6 +76,7 @@ SCALED_KS = (1.0, 1.5)
 COMBINED = ((0.5, 2.0),)  # (fb tau, max shift): both rules at once
 EITHER_TAUS = (0.25, 0.5)  # move when within the start's uncertainty OR confirmed by the backward run
 SYM_RULES = ("max_shift=1", "scaled=1", "fb=0.5")
+SIMILARITIES = (0.5, 0.8, 0.9, 0.95)  # min_similarity, after the symmetric estimate (0.8: the default)
 PLANAR_VIEWS, PLANAR_SEED, NOISE_SEED = 5, 2605, 0
 SIFT_WINDOW_PX = 2.0  # planar SIFT members farther than this (either axis) from the truth are not matches
 
@@ -97,6 +102,9 @@ class Pass:
     inside: np.ndarray  # [N] bool: placed inside the member's image (else the engine keeps it)
     confidence: np.ndarray  # [N]
     back: np.ndarray  # [N, 2] px: where the swapped run would move the reference, from the reference
+    similarity: (
+        np.ndarray
+    )  # [N] the reference's patch against the member's at ``placed`` (gates.patch_similarity)
 
 
 def run_pairs(
@@ -112,9 +120,10 @@ def run_pairs(
     ref_xy = np.asarray(ref_xy, np.float32).astype(np.float64)  # the database's precision
     mem_xy = np.asarray(mem_xy, np.float32).astype(np.float64)
     index = np.arange(len(ref_xy))
+    ref_patches = reference_patches_resampled(ref_pixels, ref_xy)
     delta, confidence = refine_tracks(
         model,
-        reference_patches_resampled(ref_pixels, ref_xy).astype(np.float32),
+        ref_patches.astype(np.float32),
         extract_patches(mem_pixels, mem_xy),
         index,
         inference,
@@ -122,15 +131,13 @@ def run_pairs(
     placed, _ = place_members(ref_xy, mem_xy, delta.astype(np.float64), confidence, RefineOptions())
     height, width = mem_pixels.shape[:2]
     inside = (placed >= 0).all(axis=1) & (placed <= (width, height)).all(axis=1)
+    mem_patches = reference_patches_resampled(mem_pixels, placed)
     back_delta, _ = refine_tracks(
-        model,
-        reference_patches_resampled(mem_pixels, placed).astype(np.float32),
-        extract_patches(ref_pixels, ref_xy),
-        index,
-        inference,
+        model, mem_patches.astype(np.float32), extract_patches(ref_pixels, ref_xy), index, inference
     )
     back = patch_base(ref_xy) + back_delta.astype(np.float64)
-    return Pass(mem_xy, placed, inside, confidence, back - ref_xy)
+    similarity = patch_similarity(ref_patches, mem_patches)
+    return Pass(mem_xy, placed, inside, confidence, back - ref_xy, similarity)
 
 
 # --- gates (pure) -----------------------------------------------------------------------------------------
@@ -149,6 +156,7 @@ def gate_names() -> list[str]:
         *(f"scaled=1|fb={t:g}" for t in EITHER_TAUS),
         "sym",
         *(f"sym+{rule}" for rule in SYM_RULES),
+        *(f"sym+similarity={t:g}" for t in SIMILARITIES),
     ]
 
 
@@ -181,6 +189,7 @@ def gate_accepts(run: Pass, uncertainty: float) -> dict[str, tuple[np.ndarray, n
         "sym+scaled=1": ok & (sym_shift <= uncertainty),
         "sym+fb=0.5": ok & (fb <= 0.5),
     }
+    sym_rules |= {f"sym+similarity={t:g}": ok & (run.similarity >= t) for t in SIMILARITIES}
     return out | {name: (sym, accept) for name, accept in sym_rules.items()}
 
 
@@ -324,7 +333,7 @@ def markdown(result: dict) -> str:
         f"# bench_gates ({cpu['model_name']}, AMX {'yes' if cpu['amx'] else 'no'}, {result['wall_s']:.0f} s)",
         "",
         f"Command: `{result['command']}`. Shipped weights {DEFAULT_WEIGHTS}, resample placement, one pass; "
-        "`none` is the shipped default, `raw` the input. Δmean: paired change of the mean error against `none` "
+        "`none` lets every member move, `sym+similarity=0.8` is the default, `raw` the input. Δmean: paired change of the mean error against `none` "
         "(same keypoints) and its standard error.",
         "",
         "## Stereo (motorcycle), error to the truth in px",

@@ -15,7 +15,8 @@ def bench_gates(load_pipeline):
 
 def constructed_pass(bench_gates):
     """Five members starting at (10, 10): moves of 0.5, 1.2, 1.8, 3.0 and 0.3 px to the right, backward
-    disagreements of 0.1, 0.45, 0.8, 0.1 and 0.0 px, the last one pushed outside its image."""
+    disagreements of 0.1, 0.45, 0.8, 0.1 and 0.0 px, patch similarities 0.95, 0.85, 0.3, 0.6 and 0.99, the
+    last one pushed outside its image."""
     start = np.full((5, 2), 10.0)
     moves = np.array([0.5, 1.2, 1.8, 3.0, 0.3])
     back = np.c_[[0.1, 0.45, 0.8, 0.1, 0.0], np.zeros(5)]
@@ -25,6 +26,7 @@ def constructed_pass(bench_gates):
         inside=np.array([True, True, True, True, False]),
         confidence=np.array([0.9, 0.1, 0.5, 0.3, 0.9]),
         back=back,
+        similarity=np.array([0.95, 0.85, 0.3, 0.6, 0.99]),
     )
 
 
@@ -41,6 +43,8 @@ def test_gates_keep_the_members_their_rule_distrusts(bench_gates):
     assert moved["scaled=1"] == [True, False, False, False, False]  # 0.71 px
     assert moved["scaled=1|fb=0.25"] == [True, False, False, True, False]
     assert moved["fb=0.5+max_shift=2"] == [True, True, False, False, False]
+    assert moved["sym+similarity=0.5"] == [True, True, False, True, False]
+    assert moved["sym+similarity=0.9"] == [True, False, False, False, False]
 
 
 def test_symmetric_estimate_splits_the_two_directions(bench_gates):

@@ -14,6 +14,7 @@ import pytest
 
 from xrefine_sfm.colmap.database import read_database
 from xrefine_sfm.refinement.engine import RefineOptions, refine_database
+from xrefine_sfm.refinement.refine_options import UNCHECKED
 from xrefine_sfm.refinement.tracks import Tracks, edges_from_pairs
 
 
@@ -39,8 +40,9 @@ def member_errors(scene, tracks: Tracks, keypoints: dict[int, np.ndarray]) -> np
 
 
 def test_pixel_quantised_keypoints_get_close_to_the_truth(grid_scene, default_model, tmp_path, read_db):
-    """Corner detections with 1 px noise, quantised to pixel centres: measured 1.82 -> 0.34 px mean with the
-    shipped network (the official one: 0.33), 99% of members closer."""
+    """Corner detections with 1 px noise, quantised to pixel centres: measured 1.82 -> 0.23 px mean with the
+    shipped network and the default checks (0.34 unchecked; the official network unchecked: 0.33), 99% of
+    members closer; the similarity gate keeps 1 member."""
     out = tmp_path / "refined.db"
     report = refine_database(
         grid_scene.database, grid_scene.image_dir, out, RefineOptions(quiet=True), default_model
@@ -48,8 +50,10 @@ def test_pixel_quantised_keypoints_get_close_to_the_truth(grid_scene, default_mo
     tracks = reference_tracks(grid_scene, tmp_path)
     before = member_errors(grid_scene, tracks, grid_scene.keypoints)
     after = member_errors(grid_scene, tracks, read_db(out).keypoints)
-    assert report.keypoints_refined == len(before) == int((~tracks.is_reference).sum())
-    assert before.mean() > 1.5
+    assert (
+        report.keypoints_refined + report.keypoints_gated == len(before) == int((~tracks.is_reference).sum())
+    )
+    assert report.keypoints_gated <= 3 and before.mean() > 1.5
     assert after.mean() < 0.3 * before.mean() and after.mean() < 0.5
     assert np.mean(after < before) > 0.9
 
@@ -75,9 +79,11 @@ def test_sift_keypoints_get_closer_to_the_truth(noisy_sift_scene, default_model,
 
 
 def test_only_member_positions_change(sift_scene, default_model, tmp_path, read_db):
-    """References, untracked keypoints, the affine columns, descriptors and matches stay bit-identical."""
+    """References, untracked keypoints, the affine columns, descriptors and matches stay bit-identical (the
+    network's move unchecked, so that every member moves)."""
     out = tmp_path / "refined.db"
-    refine_database(sift_scene.database, sift_scene.image_dir, out, RefineOptions(quiet=True), default_model)
+    options = RefineOptions(quiet=True, **UNCHECKED)
+    refine_database(sift_scene.database, sift_scene.image_dir, out, options, default_model)
     old, new = read_db(sift_scene.database), read_db(out)
     tracks = reference_tracks(sift_scene, tmp_path)
     assert old.images == new.images
@@ -167,7 +173,8 @@ def test_report_statistics(grid_scene, default_model, tmp_path, read_db):
         == data["keypoints_total"]
         == sum(len(k) for k in grid_scene.keypoints.values())
     )
-    assert sum(data["confidence_histogram"]["counts"]) == data["keypoints_refined"]
+    members = data["keypoints_refined"] + data["keypoints_gated"]  # every member has a confidence
+    assert sum(data["confidence_histogram"]["counts"]) == members == int((~tracks.is_reference).sum())
     old, new = grid_scene.keypoints, read_db(out).keypoints
     shifts = np.concatenate([np.hypot(*(new[i][:, :2] - old[i][:, :2]).T.astype(np.float64)) for i in old])
     shifts = shifts[shifts > 0]

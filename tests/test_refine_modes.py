@@ -16,6 +16,7 @@ import pytest
 
 from xrefine_sfm.colmap.database import create_database, read_database
 from xrefine_sfm.refinement.engine import REFERENCE_MODES, RefineOptions, refine_database
+from xrefine_sfm.refinement.refine_options import UNCHECKED
 from xrefine_sfm.refinement.tracks import Tracks, edges_from_pairs
 
 
@@ -72,7 +73,8 @@ def test_modes_on_accurate_subpixel_keypoints(clean_sift_scene, default_model, t
 
 def test_resample_equals_official_on_pixel_quantised_keypoints(grid_scene, default_model, tmp_path, read_db):
     """References on pixel centres: the resampled reference patch is the integer one, so both modes place
-    every member alike, up to the float16 rounding of resampled patches (measured <= 0.005 px, both networks).
+    every member alike, up to the float16 rounding of resampled patches (measured <= 0.005 px, both networks;
+    without the default checks, which only resample runs).
     (This test used to assert that resample's median error is lower: true by 0.0004 px of that rounding.)"""
     refined = {}
     for mode in ("official", "resample"):
@@ -81,7 +83,7 @@ def test_resample_equals_official_on_pixel_quantised_keypoints(grid_scene, defau
             grid_scene.database,
             grid_scene.image_dir,
             out,
-            RefineOptions(reference_mode=mode, quiet=True),
+            RefineOptions(reference_mode=mode, quiet=True, **UNCHECKED),
             default_model,
         )
         refined[mode] = read_db(out).keypoints
@@ -148,7 +150,7 @@ def test_confidence_gating_keeps_exactly_the_unsure_members(sift_scene, default_
         sift_scene.database,
         sift_scene.image_dir,
         tmp_path / "free.db",
-        RefineOptions(quiet=True),
+        RefineOptions(quiet=True, **UNCHECKED),
         default_model,
     )
     counts, edges = (
@@ -160,7 +162,7 @@ def test_confidence_gating_keeps_exactly_the_unsure_members(sift_scene, default_
         sift_scene.database,
         sift_scene.image_dir,
         tmp_path / "gated.db",
-        RefineOptions(min_confidence=threshold, quiet=True),
+        RefineOptions(min_confidence=threshold, quiet=True, **UNCHECKED),
         default_model,
     )
     old, moved, kept = (

@@ -1,5 +1,7 @@
 """A pin for refactors: ``refine`` with the shipped default network turns the grid scene (tests/conftest.py)
-into the very same float32 keypoints, bit for bit.
+into the very same float32 keypoints, bit for bit: with the default options, and with the network's move
+unchecked (``--no-symmetric --min-similarity -1 --max-scale-change 0``, pinned before the checks existed:
+the default of issue 25, so the checks changed nothing else).
 
 Pinned with one CPU thread, fp32 and the whole scene in one forward pass. Two threads or small batches change
 the last bit of some keypoints (measured: at most 1.5e-5 px with ``--threads 2``, 3e-5 px with
@@ -18,14 +20,25 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 
 # What the refinement reads: if one of these fails, the scene or the weights changed, not the refinement.
 SCENE_KEYPOINTS_SHA256 = "43df5126aef48a716c782ac343bdc72ca557f1ba856bc5fc2f6936a84f242433"
 SCENE_PIXELS_SHA256 = "959f33e739be96be5b857ac6d3575ae9d5f8b9445116123dc39e5f3cbdb4dc70"
 WEIGHTS_SHA256 = "96ca58203a7363f8be2807d608bfc46052e22c888986b32a5d32a3ffba1a3a11"  # xrefine_small_second.pt
-# What it writes.
-REFINED_SHA256 = "18ea5e9655d7f30384679cd931f5326ea06ff32604ee8550599cb5ee7167a9ef"
-REFINED_XY_SUMS = (185016.8665, 140869.1529)
+# What it writes: flags -> (sha256, coordinate sums).
+PINNED = {
+    "default": (
+        (),
+        "a0e09302e44f85f98da25d5b61d232ae283e3a7fc76bfacdfd6bb7862d9ab21c",
+        (185022.147, 140882.2783),
+    ),
+    "unchecked": (
+        ("--no-symmetric", "--min-similarity", "-1", "--max-scale-change", "0"),
+        "18ea5e9655d7f30384679cd931f5326ea06ff32604ee8550599cb5ee7167a9ef",
+        (185016.8665, 140869.1529),
+    ),
+}
 
 
 def keypoints_sha256(keypoints: dict[int, np.ndarray]) -> str:
@@ -46,7 +59,9 @@ def pixels_sha256(scene) -> str:
     return digest.hexdigest()
 
 
-def test_refined_keypoints_match_the_pinned_hash(grid_scene, default_weights: Path, read_db, tmp_path):
+@pytest.mark.parametrize("name", PINNED)
+def test_refined_keypoints_match_the_pinned_hash(grid_scene, default_weights: Path, read_db, tmp_path, name):
+    flags, pinned_sha256, pinned_sums = PINNED[name]
     assert keypoints_sha256(read_db(grid_scene.database).keypoints) == SCENE_KEYPOINTS_SHA256, "scene changed"
     assert pixels_sha256(grid_scene) == SCENE_PIXELS_SHA256, "scene images changed"
     assert hashlib.sha256(default_weights.read_bytes()).hexdigest() == WEIGHTS_SHA256, (
@@ -72,11 +87,12 @@ def test_refined_keypoints_match_the_pinned_hash(grid_scene, default_weights: Pa
             "--batch-size",
             "4096",
             "--quiet",
+            *flags,
         ],
         check=True,
         capture_output=True,
     )
     refined = read_db(out).keypoints
     sums = np.concatenate([refined[i] for i in sorted(refined)]).astype(np.float64).sum(axis=0)
-    np.testing.assert_allclose(sums, REFINED_XY_SUMS, rtol=0, atol=0.01)  # fails on behaviour, not rounding
-    assert keypoints_sha256(refined) == REFINED_SHA256
+    np.testing.assert_allclose(sums, pinned_sums, rtol=0, atol=0.01)  # fails on behaviour, not rounding
+    assert keypoints_sha256(refined) == pinned_sha256

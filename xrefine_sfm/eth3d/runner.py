@@ -34,19 +34,22 @@ from ..sfm.matching import exhaustive_pairs, match_mutual_nn
 from .dataset import Scene
 
 REFINE_METHODS = ("none", "xrefine")  # also "xrefine-<mode>" for any refine.REFERENCE_MODES mode
+UNCHECKED_METHOD = "xrefine-unchecked"  # the network's move without the default checks
 
 
-def check_method(method: str) -> str | None:
-    """The reference mode a method name asks for (None for "none"), or an error naming the choices."""
-    from ..refinement.engine import DEFAULT_REFERENCE_MODE, REFERENCE_MODES
+def check_method(method: str) -> dict | None:
+    """The refine options a method name asks for (None for "none"), or an error naming the choices."""
+    from ..refinement.refine_options import REFERENCE_MODES, UNCHECKED
 
     if method == "none":
         return None
     if method == "xrefine":
-        return DEFAULT_REFERENCE_MODE
+        return {}
+    if method == UNCHECKED_METHOD:
+        return dict(UNCHECKED)
     if method.startswith("xrefine-") and method[len("xrefine-") :] in REFERENCE_MODES:
-        return method[len("xrefine-") :]
-    choices = ", ".join(["none", "xrefine"] + [f"xrefine-{m}" for m in REFERENCE_MODES])
+        return {"reference_mode": method[len("xrefine-") :]}
+    choices = ", ".join(["none", "xrefine", UNCHECKED_METHOD] + [f"xrefine-{m}" for m in REFERENCE_MODES])
     raise XRefineError(f"unknown refinement method {method!r}; choose from {choices}")
 
 
@@ -103,12 +106,12 @@ def build_matches_database(scene: Scene, features: str, path: Path, config: RunC
 
 def method_database(scene: Scene, matches_db: Path, method: str, path: Path, config: RunConfig) -> dict:
     """Step 2: the database whose keypoints the method produced; returns the refinement report (or {})."""
-    mode = check_method(method)
-    if mode is None:
+    method_options = check_method(method)
+    if method_options is None:
         return {}
     from ..refinement.engine import refine_database
 
-    options = {"reference_mode": mode, **config.refine_options}
+    options = {**method_options, **config.refine_options}
     report = refine_database(
         matches_db,
         scene.image_dir,

@@ -39,11 +39,12 @@ from ..network.images import missing_images, working_size
 from ..network.model import XRefineNet
 from ..network.weights import load_weights, shipped_weights
 from ..sfm.reconstruction_tracks import GEOMETRY_STRATEGIES, ModelObservations, read_observations
+from .gates import scale_change_ok
 from .options import (
     as_record,
     with_changes,
 )
-from .passes import _node_xy, _nodes_by_image, _per_node, refine_pass, symmetric_pass, ungated
+from .passes import _node_xy, _nodes_by_image, _per_node, refine_pass, swapped_pass, ungated
 from .refine_options import DEFAULT_MAX_EDGE as DEFAULT_MAX_EDGE
 from .refine_options import DEFAULT_REFERENCE_MODE as DEFAULT_REFERENCE_MODE
 from .refine_options import DEFAULT_WEIGHTS, RefineOptions
@@ -204,16 +205,20 @@ def _refine_passes(
     report: RefinementReport,
 ) -> Refinement:
     """``options.passes`` passes; a later pass re-cuts the member patches at the refined positions. With
-    ``symmetric`` each pass runs ungated and ``symmetric_pass`` gates its own estimate."""
+    ``swapped_run`` each pass runs ungated and ``swapped_pass`` gates its own estimate. Members whose
+    detection scale differs too much from their reference's never move (``max_scale_change``)."""
     current = contents
     kept = np.ones(len(tracks), bool)  # by the gates in every pass, so still where the database had them
-    forward = ungated(options) if options.symmetric else options
+    forward = ungated(options) if options.swapped_run else options
+    detection = _detection_scales(tracks, contents, scales)
+    same_scale = scale_change_ok(detection, detection[tracks.reference_of_node()], options.max_scale_change)
+    report.keypoints_scale_changed = int((~same_scale & ~tracks.is_reference).sum())
     for _ in range(options.passes):
         result = refine_pass(tracks, current, images, image_path, scales, model, forward, report)
-        if options.symmetric:
-            result = symmetric_pass(
-                tracks, current, images, image_path, scales, model, options, report, result
-            )
+        result.accepted &= same_scale
+        if options.swapped_run:
+            result = swapped_pass(tracks, current, images, image_path, scales, model, options, report, result)
+        result.gated |= ~same_scale & ~tracks.is_reference
         moved, new_xy = result.moved, result.new_xy[result.moved]
         kept &= result.gated
         if options.passes > 1:  # one pass is its own result

@@ -5,8 +5,9 @@ Each step is a function with its inputs and outputs explicit; the fixed inputs o
 writes the members' patches into an on-disk store (``patch_store``); tracks whose last image is decoded go to
 the network (``infer_chunk``, one ``refine_tracks`` call per chunk of whole tracks), while later images keep
 decoding only if that leaves the network its cores (GPU, or spare CPU cores); ``place_chunk`` turns the
-network's offsets into keypoints (``place_members``), gathered in a ``PassResult``. ``--symmetric`` adds a
-second pass of the same kind with the roles swapped (``symmetric_pass``).
+network's offsets into keypoints (``place_members``), gathered in a ``PassResult``. In the ``resample`` mode a
+second pass of the same kind runs with the roles swapped (``swapped_pass``: ``--symmetric`` and
+``--min-similarity``).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from ..network.images import load_image, working_size
 from ..network.inference import InferenceOptions, refine_tracks
 from ..network.model import RGB_TO_GRAY, XRefineNet
 from ..network.patches import extract_patches, extract_patches_bilinear, patch_base
+from .gates import gate_members, patch_similarity
 from .patch_store import PatchStore
 from .report import RefinementReport
 from .tracks import Tracks
@@ -51,23 +53,13 @@ def place_members(
     measured from the centre of the member's pixel. What it aligned the member to depends on the reference
     mode: the reference's pixel centre (``official``, ``offset``, ``snap``) or the reference itself
     (``resample``, whose reference patch was cut at the sub-pixel position). Members whose confidence is
-    below ``min_confidence`` or that would move farther than ``max_shift`` keep their position.
+    below ``min_confidence`` or that would move farther than ``max_shift`` keep their position
+    (``gates.gate_members``).
     """
     placed = patch_base(member_xy) + delta
     if options.reference_mode == "offset":
         placed += reference_xy - patch_base(reference_xy)
     return placed, gate_members(placed, member_xy, confidence, options)
-
-
-def gate_members(
-    placed: np.ndarray, member_xy: np.ndarray, confidence: np.ndarray, options: RefineOptions
-) -> np.ndarray:
-    """[M] bool: the members the gates let move from ``member_xy`` to ``placed`` (working pixels): confidence
-    at least ``min_confidence`` and a shift of at most ``max_shift``."""
-    accept = confidence >= options.min_confidence
-    if options.max_shift is not None:
-        accept &= np.hypot(*(placed - member_xy).T) <= options.max_shift
-    return accept
 
 
 def inside_image(placed: np.ndarray, image_size: np.ndarray) -> np.ndarray:
@@ -307,6 +299,9 @@ class PassResult:
     accepted: np.ndarray  # [N] bool: the node moves
     gated: np.ndarray  # [N] bool: the gates kept the member in place
     confidence: np.ndarray  # [N] float32, NaN for references
+    # [T, 1, 11, 11] float16 each track's reference patch cut at the reference (``resample`` mode), for
+    # the swapped run's similarity check; None in the other modes
+    reference_patches: np.ndarray | None = None
 
     @classmethod
     def empty(cls, num: int) -> PassResult:
@@ -388,10 +383,12 @@ def refine_pass(
         except BaseException:
             decoder.cancel()
             raise
+    if layout.resample:
+        result.reference_patches = resampled
     return result
 
 
-def symmetric_pass(
+def swapped_pass(
     tracks: Tracks,
     contents: DatabaseContents,
     images: dict[int, ImageInfo],
@@ -402,14 +399,18 @@ def symmetric_pass(
     report: RefinementReport,
     forward: PassResult,
 ) -> PassResult:
-    """``--symmetric``: the members of an ungated ``forward`` pass placed halfway between the two directions.
+    """The members of an ungated ``forward`` pass checked by running the network with the roles swapped.
 
-    The network is run again with the roles swapped (``backward_tracks``, one more ``refine_pass``): the
-    refined member's patch, cut bilinearly at its refined position p, is the reference, and the reference's
-    pixel-centred patch the member. If the refined member is off by e, the swapped run moves the reference
-    by about +e, so p - back / 2 splits the difference (measured on the real stereo pair and rendered planes:
-    pipelines/bench_gates.py). The gates then judge that estimate (working pixels) and every member pushed
-    out of its image stays where it was.
+    The swapped run (``backward_tracks``, one more ``refine_pass``) takes the refined member's patch, cut
+    bilinearly at its refined position p, as the reference and the reference's pixel-centred patch as the
+    member. It gives two things:
+    - ``symmetric``: if the refined member is off by e, the swapped run moves the reference by about +e, so
+      p - back / 2 splits the difference between the two directions (measured on the real stereo pair and
+      rendered planes: pipelines/bench_gates.py); without it the member stays at p;
+    - the member's patch at p, whose similarity to the forward run's reference patch ``min_similarity``
+      judges (``gates.patch_similarity``).
+    The gates then judge the final estimate (working pixels) and every member pushed out of its image stays
+    where it was.
     """
     members = np.flatnonzero(forward.accepted & ~tracks.is_reference)
     refs = tracks.reference_of_node()[members]
@@ -419,10 +420,15 @@ def symmetric_pass(
     backward = refine_pass(
         back_tracks, back_contents, images, image_path, back_scales, model, ungated(options), report
     )
+    similarity = patch_similarity(
+        forward.reference_patches[tracks.track[members]], backward.reference_patches[: len(members)]
+    )
     back = (backward.new_xy[1::2] - ref_xy) * scales[refs]  # where the reference would move (working px)
     member_scale = scales[members]
-    placed = forward.new_xy[members] * member_scale - 0.5 * back
-    accept = gate_members(placed, start * member_scale, forward.confidence[members], options)
+    placed = forward.new_xy[members] * member_scale
+    if options.symmetric:
+        placed -= 0.5 * back
+    accept = gate_members(placed, start * member_scale, forward.confidence[members], options, similarity)
     placed /= member_scale
     size = _per_node(tracks, images, lambda im: (im.width, im.height))[members]
     result = PassResult.empty(len(tracks))
@@ -430,13 +436,16 @@ def symmetric_pass(
     result.new_xy[members] = placed
     result.accepted[members] = accept & inside_image(placed, size)
     result.gated[members] = ~accept
-    report.symmetric_checked = len(members)
-    report.symmetric_shift_px_median = float(np.median(np.hypot(*back.T))) / 2 if len(members) else None
+    report.swapped_checked = len(members)
+    report.keypoints_dissimilar = int((similarity < options.min_similarity).sum())
+    report.symmetric_shift_px_median = (
+        float(np.median(np.hypot(*back.T))) / 2 if options.symmetric and len(members) else None
+    )
     return result
 
 
 def ungated(options: RefineOptions) -> RefineOptions:
-    """``options`` without the confidence and shift gates: the passes of ``--symmetric`` (its estimate is
+    """``options`` without the confidence and shift gates: the passes of ``swapped_pass`` (its estimate is
     gated once both directions are known)."""
     return replace(options, min_confidence=0.0, max_shift=None)
 
@@ -444,7 +453,7 @@ def ungated(options: RefineOptions) -> RefineOptions:
 def backward_tracks(
     tracks: Tracks, contents: DatabaseContents, members: np.ndarray, refs: np.ndarray, refined_xy: np.ndarray
 ) -> tuple[Tracks, DatabaseContents]:
-    """The swapped runs of ``symmetric_pass`` as tracks of two nodes: member ``members[j]`` at
+    """The swapped runs of ``swapped_pass`` as tracks of two nodes: member ``members[j]`` at
     ``refined_xy[j]`` (full resolution) as the reference of track j, its reference ``refs[j]`` as the member.
 
     A reference serves every member of its track, so its node repeats; each node gets its own keypoint index

@@ -30,7 +30,17 @@ REFERENCE_MODES = {
     "official": "as the published model: members aligned to the centre of the reference's pixel, the reference "
     "left at its sub-pixel position (inconsistent by up to 0.5 px per axis)",
 }
+# Only ``resample`` runs the swapped check (--symmetric, --min-similarity): see RefineOptions.swapped_run.
 DEFAULT_REFERENCE_MODE = "resample"
+# The default gates (gates.py; chosen and measured in docs/refinement.md).
+DEFAULT_MIN_SIMILARITY = 0.5
+DEFAULT_MAX_SCALE_CHANGE = round(2**0.5, 3)
+# The network's move as it is, without those checks (what refine did before them): half the time.
+UNCHECKED = {"symmetric": False, "min_similarity": -1.0, "max_scale_change": 0.0}
+
+
+def _scale_change_problem(value: float) -> str | None:
+    return None if value == 0 or value >= 1 else "use 0 (off) or a factor of at least 1"
 
 
 def _max_edge_problem(value: int) -> str | None:
@@ -62,7 +72,10 @@ class RefineOptions:
         "degree", choices=REFERENCE_STRATEGIES, help="how each track's fixed reference keypoint is chosen"
     )
     reference_mode: str = option(
-        DEFAULT_REFERENCE_MODE, choices=REFERENCE_MODES, help="how members are aligned with the reference"
+        DEFAULT_REFERENCE_MODE,
+        choices=REFERENCE_MODES,
+        help="how members are aligned with the reference (only resample runs the swapped check of "
+        "--symmetric and --min-similarity)",
     )
     min_confidence: float = option(
         0.0,
@@ -86,11 +99,29 @@ class RefineOptions:
         "stereo it made the harmful tail worse; see docs/refinement.md)",
     )
     symmetric: bool = option(
-        False,
-        help="run the network a second time with the roles swapped (the refined member's patch as the "
-        "reference, the reference's as the member) and place each member halfway between the two "
-        "directions; the gates then judge that position. Twice the time; needs --reference-mode resample "
-        "(measured on real stereo with --max-shift 0.71 and on rendered planes: pipelines/bench_gates.py)",
+        True,
+        flag="--no-symmetric",
+        help="place each member where the network's first run put it, instead of halfway between its two "
+        "directions (by default the network runs a second time with the roles swapped: the refined member's "
+        "patch as the reference, the reference's as the member, and the member is moved back by half of "
+        "that run's offset; on real stereo this lowered the median error from 0.34 to 0.28 px; "
+        "docs/refinement.md). The swapped run still measures --min-similarity; "
+        "--no-symmetric --min-similarity 0 skips it, for half the time",
+    )
+    min_similarity: float = option(
+        DEFAULT_MIN_SIMILARITY,
+        check=between(-1, 1),
+        help="keep a member where it was when its patch at the refined position correlates with the "
+        "reference's patch (zero-mean normalised cross-correlation, -1 .. 1, flat patches 0) below this: "
+        "occlusion boundaries, textureless patches, views too different to align; -1 turns it off "
+        "(measured on real photos: docs/refinement.md)",
+    )
+    max_scale_change: float = option(
+        DEFAULT_MAX_SCALE_CHANGE,
+        check=_scale_change_problem,
+        help="keep a member where it was when its detection scale differs from its reference's by more than "
+        "this factor (keypoints with a scale: COLMAP SIFT's 4 or 6 columns; others are not checked); "
+        "0 turns it off",
     )
     min_track_length: int = option(
         2,
@@ -141,8 +172,10 @@ class RefineOptions:
         check_options(self)
         if self.reference in MODEL_STRATEGIES and self.tracks_from is None:
             raise XRefineError(f"--reference {self.reference}: needs a reconstruction (--tracks-from)")
-        if self.symmetric and self.reference_mode != "resample":
-            raise XRefineError(
-                f"--symmetric: needs --reference-mode resample, not {self.reference_mode} (the swapped run "
-                "aligns the reference to the refined member itself)"
-            )
+
+    @property
+    def swapped_run(self) -> bool:
+        """Whether the network runs a second time with the roles swapped (``passes.swapped_pass``): for the
+        symmetric estimate or the similarity gate. Only in the ``resample`` mode, where the reference patch
+        is cut at the reference itself; the other modes keep the published model's placement as it is."""
+        return self.reference_mode == "resample" and (self.symmetric or self.min_similarity > -1)

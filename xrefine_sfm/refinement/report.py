@@ -48,11 +48,13 @@ class RefinementReport:
     keypoints_in_tracks: int = 0
     keypoints_refined: int = 0
     keypoints_unchanged: int = 0  # references, keypoints in no track, keypoints of skipped images
-    keypoints_gated: int = 0  # members kept in place by --min-confidence / --max-shift (in every pass)
+    keypoints_gated: int = 0  # members kept in place by any gate (in every pass)
     references_moved: int = 0  # references snapped to their pixel centre (--reference-mode snap)
     keypoints_outside: int = 0  # matched keypoints outside their image (no patch to cut): left unrefined
-    symmetric_checked: int = 0  # --symmetric: members moved back by half the swapped run's offset (last pass)
-    symmetric_shift_px_median: float | None = None  # the median of that move (working px)
+    keypoints_scale_changed: int = 0  # members kept: detection scale too far from the reference's
+    swapped_checked: int = 0  # members the swapped run checked (last pass)
+    keypoints_dissimilar: int = 0  # of those, kept: patch similarity below --min-similarity
+    symmetric_shift_px_median: float | None = None  # --symmetric: median move back (working px, last pass)
     shift_px_median: float | None = None
     shift_px_p95: float | None = None
     shift_px_max: float | None = None
@@ -118,14 +120,18 @@ class RefinementReport:
             passes = f" in {passes} passes" if passes > 1 else ""
             lines.append(
                 f"refined {self.keypoints_refined} keypoints{passes}, {self.keypoints_unchanged} unchanged "
-                f"(reference mode {self.options['reference_mode']}; {self.keypoints_gated} kept by the confidence/"
-                f"shift gates; {self.references_moved} references moved)"
+                f"(reference mode {self.options['reference_mode']}; {self.keypoints_gated} members kept in "
+                f"place by the gates; {self.references_moved} references moved)"
             )
-            if self.options.get("symmetric"):
-                lines.append(
-                    f"symmetric: {self.symmetric_checked} members moved back by half the swapped run's "
-                    f"offset (median {self.symmetric_shift_px_median or 0:.3f} px) before the gates"
+            checks = [f"{self.keypoints_scale_changed} at a scale too far from their reference's"]
+            if self.swapped_checked:
+                checks.append(
+                    f"{self.keypoints_dissimilar} of {self.swapped_checked} checked by the swapped run "
+                    "dissimilar to their reference"
                 )
+            if self.symmetric_shift_px_median is not None:
+                checks.append(f"symmetric move back median {self.symmetric_shift_px_median:.3f} px")
+            lines.append("gates: " + "; ".join(checks))
             if self.keypoints_outside:
                 lines.append(f"{self.keypoints_outside} matched keypoints outside their image left unrefined")
             if self.shift_px_median is not None:
