@@ -23,6 +23,7 @@ from xrefine_sfm.cli import main as cli_main
 from xrefine_sfm.cli.refine import add_refinement_arguments, options_from_args
 from xrefine_sfm.network.images import load_image
 from xrefine_sfm.network.inference import InferenceOptions
+from xrefine_sfm.network.patches import extract_patches_bilinear
 from xrefine_sfm.refinement.engine import RefineOptions, refine_database
 from xrefine_sfm.refinement.gates import patch_similarity, scale_change_ok
 from xrefine_sfm.refinement.refine_options import UNCHECKED
@@ -65,6 +66,16 @@ def test_patch_similarity_ignores_exposure_and_scores_flat_patches_zero():
     np.testing.assert_allclose(similarity[:4], [1.0, 1.0, -1.0, 0.0], atol=1e-9)
     assert abs(similarity[4]) < 0.3  # unrelated texture
     assert patch_similarity(pairs[:0], members[:0]).shape == (0,)  # a run with nothing to check
+
+
+def test_a_rescaled_patch_samples_the_image_at_its_step():
+    """A ramp whose value is the column (array coordinates): a patch centred at COLMAP x = 50.5 with a step
+    of 2 samples columns 40, 42, ... 60, and the centre row's sub-pixel position is kept exactly."""
+    ramp = np.tile(np.arange(120, dtype=np.float32), (100, 1))
+    patches = extract_patches_bilinear(ramp, np.array([[50.5, 40.5], [30.75, 20.5]]), np.array([2.0, 0.5]))
+    np.testing.assert_allclose(patches[0, 0, 5], 50 + 2 * np.arange(-5, 6), atol=1e-4)
+    np.testing.assert_allclose(patches[1, 0, 5], 30.25 + 0.5 * np.arange(-5, 6), atol=1e-4)
+    np.testing.assert_allclose(patches[0, 0, :, 5], 50.0, atol=1e-4)  # rows: same column all along
 
 
 def test_scale_check_compares_factors_and_passes_unknown_scales():
@@ -189,13 +200,17 @@ def test_members_on_a_blanked_patch_stay_where_they_were(grid_scene, default_mod
 
 @pytest.fixture(scope="module")
 def zoomed_scene(make_planar_scene):
-    """SIFT (6 columns, as detected) in views 2x apart in zoom: most tracks mix scales."""
+    """SIFT (6 columns, as detected) in views 2x apart in zoom: a third of the members are 2x off their
+    reference's scale."""
     return make_planar_scene("sift", noise=0.0, zooms=(0.6, 0.3, 0.6, 0.3), num_views=4, seed=3)
 
 
-def test_members_at_another_scale_stay_where_they_were(zoomed_scene, default_model, tmp_path, read_db):
-    """Members whose SIFT scale is beyond sqrt(2) of their reference's keep their position, counted in the
-    report; with --max-scale-change 0 (and no similarity gate, which keeps a third of them) they move."""
+def test_members_at_another_scale_are_refined_at_their_references_scale(
+    zoomed_scene, default_model, tmp_path, read_db
+):
+    """Members whose SIFT scale is beyond sqrt(2) of their reference's are refined on patches resampled to
+    the reference's scale, counted in the report; with --max-scale-change 0 on plain patches. Ground truth:
+    the scene's homographies."""
     tracks = reference_tracks(zoomed_scene, tmp_path)
     members = np.flatnonzero(~tracks.is_reference)
     refs = tracks.reference_of_node()[members]
@@ -207,16 +222,18 @@ def test_members_at_another_scale_stay_where_they_were(zoomed_scene, default_mod
         return 0.5 * (np.hypot(a[:, 0], a[:, 2]) + np.hypot(a[:, 1], a[:, 3]))
 
     far = np.abs(np.log(scale(members) / scale(refs))) > np.log(2**0.5)
-    start = member_xy(tracks, zoomed_scene.keypoints)
-    checked_out, checked = refined(zoomed_scene, default_model, tmp_path, "checked", max_edge=0)
-    unchecked = dict(max_edge=0, max_scale_change=0.0, min_similarity=-1.0)
-    free_out, free = refined(zoomed_scene, default_model, tmp_path, "free", **unchecked)
-    final = member_xy(tracks, read_db(checked_out).keypoints)
-    moved_free = ~np.all(member_xy(tracks, read_db(free_out).keypoints) == start, axis=1)
+    rescaled_out, rescaled = refined(zoomed_scene, default_model, tmp_path, "rescaled", max_edge=0)
+    plain_out, plain = refined(
+        zoomed_scene, default_model, tmp_path, "plain", max_edge=0, max_scale_change=0.0
+    )
+    before = member_errors(zoomed_scene, tracks, zoomed_scene.keypoints)
+    after = member_errors(zoomed_scene, tracks, read_db(rescaled_out).keypoints)
+    without = member_errors(zoomed_scene, tracks, read_db(plain_out).keypoints)
     assert 20 < far.sum() < len(members) - 20
-    assert checked.keypoints_scale_changed == far.sum() and free.keypoints_scale_changed == 0
-    assert np.array_equal(final[far], start[far])
-    assert moved_free[far].mean() > 0.9
+    assert rescaled.keypoints_rescaled == far.sum() and plain.keypoints_rescaled == 0
+    # measured median px of the 273 far members: 0.227 at the start, 0.179 rescaled, 0.282 on plain patches
+    assert np.median(after[far]) < min(np.median(before[far]), np.median(without[far]) - 0.05)
+    assert abs(np.median(after[~far]) - np.median(without[~far])) < 1e-3  # the others as before
 
 
 # --- options, help, report -------------------------------------------------------------------------------------

@@ -73,8 +73,13 @@ def patches_to_tensor(patches: np.ndarray, dtype: torch.dtype = torch.float32) -
     return tensor.to(dtype)
 
 
-def extract_patches_bilinear(image: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
+def extract_patches_bilinear(
+    image: np.ndarray, keypoints: np.ndarray, step: np.ndarray | float = 1.0
+) -> np.ndarray:
     """``[N, C, 11, 11]`` float32 patches whose centre is exactly at each sub-pixel keypoint.
+
+    ``step`` [N] (or one number) is each patch's sample spacing in image pixels: 1 is the image's own scale,
+    2 shows twice the area (a member detected at twice its reference's scale, seen at the reference's).
 
     The grid is the integer patch's grid moved by the keypoint's offset from its pixel centre, sampled with
     bilinear interpolation (zero outside the image). uint8 images give values in [0, 1] (u8 / 255, as
@@ -85,7 +90,7 @@ def extract_patches_bilinear(image: np.ndarray, keypoints: np.ndarray) -> np.nda
     hwc = arr[:, :, None] if arr.ndim == 2 else arr
     height, width, channels = hwc.shape
     kps = np.asarray(keypoints, dtype=np.float64).reshape(-1, 2)
-    offsets = np.arange(-RADIUS, RADIUS + 1, dtype=np.float64)
+    offsets = np.arange(-RADIUS, RADIUS + 1, dtype=np.float64) * np.reshape(step, (-1, 1))
     # Array coordinates of the samples: COLMAP x maps to column x - 0.5.
     xs = kps[:, 0, None] - 0.5 + offsets  # [N, 11]
     ys = kps[:, 1, None] - 0.5 + offsets

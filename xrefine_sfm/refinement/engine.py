@@ -44,7 +44,15 @@ from .options import (
     as_record,
     with_changes,
 )
-from .passes import _node_xy, _nodes_by_image, _per_node, refine_pass, swapped_pass, ungated
+from .passes import (
+    _node_xy,
+    _nodes_by_image,
+    _per_node,
+    keep_forward,
+    refine_pass,
+    swapped_pass,
+    ungated,
+)
 from .refine_options import DEFAULT_MAX_EDGE as DEFAULT_MAX_EDGE
 from .refine_options import DEFAULT_REFERENCE_MODE as DEFAULT_REFERENCE_MODE
 from .refine_options import DEFAULT_WEIGHTS, RefineOptions
@@ -206,19 +214,22 @@ def _refine_passes(
 ) -> Refinement:
     """``options.passes`` passes; a later pass re-cuts the member patches at the refined positions. With
     ``swapped_run`` each pass runs ungated and ``swapped_pass`` gates its own estimate. Members whose
-    detection scale differs too much from their reference's never move (``max_scale_change``)."""
+    detection scale differs too much from their reference's are refined on patches cut at the reference's
+    scale (``_patch_steps``) and keep their forward placement."""
     current = contents
     kept = np.ones(len(tracks), bool)  # by the gates in every pass, so still where the database had them
     forward = ungated(options) if options.swapped_run else options
-    detection = _detection_scales(tracks, contents, scales)
-    same_scale = scale_change_ok(detection, detection[tracks.reference_of_node()], options.max_scale_change)
-    report.keypoints_scale_changed = int((~same_scale & ~tracks.is_reference).sum())
+    patch_step = _patch_steps(tracks, contents, scales, options)
+    rescaled = np.flatnonzero(patch_step != 1)
+    report.keypoints_rescaled = len(rescaled)
     for _ in range(options.passes):
-        result = refine_pass(tracks, current, images, image_path, scales, model, forward, report)
-        result.accepted &= same_scale
+        result = refine_pass(tracks, current, images, image_path, scales, model, forward, report, patch_step)
         if options.swapped_run:
-            result = swapped_pass(tracks, current, images, image_path, scales, model, options, report, result)
-        result.gated |= ~same_scale & ~tracks.is_reference
+            others = replace(result, accepted=result.accepted & (patch_step == 1))
+            checked = swapped_pass(
+                tracks, current, images, image_path, scales, model, options, report, others
+            )
+            result = keep_forward(checked, result, rescaled, tracks, current, scales, options)
         moved, new_xy = result.moved, result.new_xy[result.moved]
         kept &= result.gated
         if options.passes > 1:  # one pass is its own result
@@ -417,6 +428,28 @@ def _check_images(
             "%s: skipping %d missing images (their keypoints stay unchanged)", image_path, len(missing)
         )
     return {i for i in matched if names[i] in missing}
+
+
+def _patch_steps(
+    tracks: Tracks, contents: DatabaseContents, scales: np.ndarray, options: RefineOptions
+) -> np.ndarray:
+    """[N] each node's patch sample spacing (``passes.PassLayout.patch_step``): the ratio of a member's
+    detection scale to its reference's where it exceeds ``max_scale_change`` (either way), else 1.
+
+    Measured on the Sacre Coeur photos (SIFT, held-out reprojection): members beyond sqrt(2) of their
+    reference's scale ended 0.04 px worse in median on plain patches than left alone, and improved the mean
+    from 0.935 to 0.895 px on patches at the reference's scale. Only in the ``resample`` mode, whose
+    placement is exact for a patch centred on the member.
+    """
+    step = np.ones(len(tracks))
+    if not options.max_scale_change or options.reference_mode != "resample":
+        return step
+    detection = _detection_scales(tracks, contents, scales)
+    ratio = detection / detection[tracks.reference_of_node()]
+    far = ~scale_change_ok(detection, detection[tracks.reference_of_node()], options.max_scale_change)
+    far &= ~tracks.is_reference
+    step[far] = ratio[far]
+    return step
 
 
 def _working_scales(tracks: Tracks, images: dict[int, ImageInfo], max_edge: int) -> np.ndarray:

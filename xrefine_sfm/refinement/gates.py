@@ -3,9 +3,10 @@
 Measured on real photographs (``pipelines/bench_real.py``, ``pipelines/bench_gates.py``; docs/refinement.md):
 
 - ``scale_change_ok``: a member detected at a very different scale from its reference sees other content in
-  the same 11x11 pixels (the training views differ by at most about 1.35x in scale: training/homography.py). On
-  the Sacre Coeur photos, members more than 2x finer than their reference ended 0.45 px worse on average
-  (held-out reprojection), while those within sqrt(2) improved.
+  the same 11x11 pixels (the training views differ by at most about 1.35x in scale:
+  training/homography.py), so its patch is cut at the reference's scale instead (``engine._patch_steps``).
+  On the Sacre Coeur photos, members more than 2x finer than their reference ended 0.45 px worse on
+  average on plain patches (held-out reprojection), while those within sqrt(2) improved.
 - ``patch_similarity``: after refinement the member's patch should look like the reference's. Where it does
   not (an occlusion boundary, a textureless or specular patch, a large change of viewpoint), the network
   had nothing consistent to align: on the real stereo pair two thirds of the members whose refined patch

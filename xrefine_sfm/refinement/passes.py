@@ -46,6 +46,7 @@ def place_members(
     delta: np.ndarray,
     confidence: np.ndarray,
     options: RefineOptions,
+    step: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """New member positions [M, 2] (working pixels) and which members to move [M] bool.
 
@@ -54,9 +55,13 @@ def place_members(
     mode: the reference's pixel centre (``official``, ``offset``, ``snap``) or the reference itself
     (``resample``, whose reference patch was cut at the sub-pixel position). Members whose confidence is
     below ``min_confidence`` or that would move farther than ``max_shift`` keep their position
-    (``gates.gate_members``).
+    (``gates.gate_members``). A member whose patch was cut at its reference's scale (``step`` [M] != 1, see
+    ``PassLayout.patch_step``) was centred exactly on it, and each patch pixel is ``step`` image pixels.
     """
     placed = patch_base(member_xy) + delta
+    if step is not None:
+        scaled = step != 1
+        placed[scaled] = member_xy[scaled] + step[scaled, None] * delta[scaled]
     if options.reference_mode == "offset":
         placed += reference_xy - patch_base(reference_xy)
     return placed, gate_members(placed, member_xy, confidence, options)
@@ -131,6 +136,9 @@ class PassLayout:
     ready_after: np.ndarray
     track_ends: np.ndarray
     resample: bool  # reference patches are cut at their sub-pixel positions, outside the store
+    # [N] sample spacing of each node's patch in working pixels: 1, or for a member detected at another scale
+    # than its reference, the ratio of the two (its patch is cut at the reference's scale)
+    patch_step: np.ndarray
 
     @classmethod
     def build(
@@ -140,6 +148,7 @@ class PassLayout:
         images: dict[int, ImageInfo],
         scales: np.ndarray,
         reference_mode: str,
+        patch_step: np.ndarray | None = None,
     ) -> PassLayout:
         by_image = _nodes_by_image(tracks)
         return cls(
@@ -151,6 +160,7 @@ class PassLayout:
             tracks.reference_of_node(),
             *_processing_order(tracks, by_image),
             reference_mode == "resample",
+            np.ones(len(tracks)) if patch_step is None else patch_step,
         )
 
 
@@ -169,6 +179,10 @@ def cut_patches(
     is_ref = layout.tracks.is_reference[nodes]
     stored = nodes[~is_ref] if layout.resample else nodes
     store.write(layout.slot[stored], extract_patches(pixels, layout.xy_work[stored]))
+    scaled = stored[layout.patch_step[stored] != 1]
+    if len(scaled):
+        patches = extract_patches_bilinear(pixels, layout.xy_work[scaled], layout.patch_step[scaled])
+        store.write(layout.slot[scaled], np.round(patches * 255))  # the store's uint8, like the others
     if not layout.resample:
         return None
     refs = nodes[is_ref]
@@ -276,7 +290,9 @@ def place_chunk(
     is_ref = layout.tracks.is_reference[nodes]
     refs, members = nodes[is_ref], nodes[~is_ref]
     xy = layout.xy_work
-    placed, accept = place_members(xy[layout.reference[members]], xy[members], delta, confidence, options)
+    placed, accept = place_members(
+        xy[layout.reference[members]], xy[members], delta, confidence, options, layout.patch_step[members]
+    )
     placed /= layout.scales[members]
     inside = inside_image(placed, layout.image_size[members])
     snapped = place_references(xy[refs], options)
@@ -353,10 +369,12 @@ def refine_pass(
     model: XRefineNet,
     options: RefineOptions,
     report: RefinementReport,
+    patch_step: np.ndarray | None = None,
 ) -> PassResult:
     """Decode images in threads, cut patches into a store, and run the network on every track whose images
-    are all decoded, chunk by chunk; only one chunk of patches is ever read from the store."""
-    layout = PassLayout.build(tracks, contents, images, scales, options.reference_mode)
+    are all decoded, chunk by chunk; only one chunk of patches is ever read from the store. ``patch_step``:
+    see ``PassLayout``."""
+    layout = PassLayout.build(tracks, contents, images, scales, options.reference_mode, patch_step)
     result = PassResult.empty(len(tracks))
     resampled = np.zeros((tracks.num_tracks if layout.resample else 0, 1, 11, 11), np.float16)
     chunk = CHUNK_BATCHES * options.inference.resolved_batch_size(options.inference.resolve_device(), model)
@@ -442,6 +460,27 @@ def swapped_pass(
         float(np.median(np.hypot(*back.T))) / 2 if options.symmetric and len(members) else None
     )
     return result
+
+
+def keep_forward(
+    checked: PassResult,
+    forward: PassResult,
+    nodes: np.ndarray,
+    tracks: Tracks,
+    contents: DatabaseContents,
+    scales: np.ndarray,
+    options: RefineOptions,
+) -> PassResult:
+    """``checked`` with the members ``nodes`` placed where the ungated ``forward`` pass put them, judged by
+    the confidence and shift gates: the members refined at their reference's scale, which the swapped run
+    (cut at the image's own scale) cannot judge."""
+    nodes = nodes[forward.accepted[nodes]]
+    start = _node_xy(tracks, contents, nodes) * scales[nodes]
+    accept = gate_members(forward.new_xy[nodes] * scales[nodes], start, forward.confidence[nodes], options)
+    checked.new_xy[nodes] = forward.new_xy[nodes]
+    checked.accepted[nodes] = accept
+    checked.gated[nodes] = ~accept
+    return checked
 
 
 def ungated(options: RefineOptions) -> RefineOptions:

@@ -119,9 +119,10 @@ class RefineOptions:
     max_scale_change: float = option(
         DEFAULT_MAX_SCALE_CHANGE,
         check=_scale_change_problem,
-        help="keep a member where it was when its detection scale differs from its reference's by more than "
-        "this factor (keypoints with a scale: COLMAP SIFT's 4 or 6 columns; others are not checked); "
-        "0 turns it off",
+        help="refine a member whose detection scale differs from its reference's by more than this factor on "
+        "a patch resampled to the reference's scale (keypoints with a scale: COLMAP SIFT's 4 or 6 columns; "
+        "others are not rescaled); 0 turns it off. On plain patches such members were made worse on real "
+        "photos (docs/refinement.md)",
     )
     min_track_length: int = option(
         2,

@@ -51,7 +51,7 @@ class RefinementReport:
     keypoints_gated: int = 0  # members kept in place by any gate (in every pass)
     references_moved: int = 0  # references snapped to their pixel centre (--reference-mode snap)
     keypoints_outside: int = 0  # matched keypoints outside their image (no patch to cut): left unrefined
-    keypoints_scale_changed: int = 0  # members kept: detection scale too far from the reference's
+    keypoints_rescaled: int = 0  # members refined on patches at their reference's scale (--max-scale-change)
     swapped_checked: int = 0  # members the swapped run checked (last pass)
     keypoints_dissimilar: int = 0  # of those, kept: patch similarity below --min-similarity
     symmetric_shift_px_median: float | None = None  # --symmetric: median move back (working px, last pass)
@@ -123,7 +123,7 @@ class RefinementReport:
                 f"(reference mode {self.options['reference_mode']}; {self.keypoints_gated} members kept in "
                 f"place by the gates; {self.references_moved} references moved)"
             )
-            checks = [f"{self.keypoints_scale_changed} at a scale too far from their reference's"]
+            checks = [f"{self.keypoints_rescaled} refined at their reference's scale"]
             if self.swapped_checked:
                 checks.append(
                     f"{self.keypoints_dissimilar} of {self.swapped_checked} checked by the swapped run "
