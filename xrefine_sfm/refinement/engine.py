@@ -445,10 +445,9 @@ def _patch_steps(
     if not options.max_scale_change or options.reference_mode != "resample":
         return step
     detection = _detection_scales(tracks, contents, scales)
-    ratio = detection / detection[tracks.reference_of_node()]
-    far = ~scale_change_ok(detection, detection[tracks.reference_of_node()], options.max_scale_change)
-    far &= ~tracks.is_reference
-    step[far] = ratio[far]
+    reference = detection[tracks.reference_of_node()]
+    far = ~scale_change_ok(detection, reference, options.max_scale_change) & ~tracks.is_reference
+    step[far] = detection[far] / reference[far]
     return step
 
 
