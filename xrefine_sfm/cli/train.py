@@ -178,6 +178,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="homographic photo-warp pairs added to the training data",
     )
     parser.add_argument(
+        "--layered-pairs",
+        type=int,
+        default=CACHE_DEFAULTS.layered_pairs,
+        help="photo-warp pairs with foreground shapes of another photo in front that move 2-16 px "
+        "against the background: depth discontinuities inside patches, as real photos have at object "
+        "outlines (the failure the real-photo benchmark shows)",
+    )
+    parser.add_argument(
         "--samples-per-pair",
         type=int,
         nargs=3,
@@ -246,6 +254,7 @@ def run(args: argparse.Namespace) -> int:
         train_images=args.train_images,
         val_images=args.val_images,
         photo_pairs=args.photo_pairs,
+        layered_pairs=args.layered_pairs,
         counts=SampleCounts(*args.samples_per_pair),
         members=MemberRule(args.detected_members, args.detection_radius, args.member_noise, args.detector),
     )

@@ -3,7 +3,7 @@
 Layout under the cache folder (outside the repository):
   scenes/<preset>_<seed>_<width>/           rendered scenes (ETH3D layout), shared by both heads
   samples/<head>/config.json               what the shards were built with
-  samples/<head>/<split>/<name>.npz        one shard per scene, and per batch of photo warps
+  samples/<head>/<split>/<name>.npz        one shard per scene, per batch of photo warps and of layered warps
 Each shard is written atomically and skipped when present, so an interrupted build resumes where it stopped.
 """
 
@@ -22,14 +22,20 @@ from .. import XRefineError, logger
 from ..synthetic import SceneGroundTruth
 from .homography import random_photo_pair
 from .keypoints import NOISE_SIGMA
+from .layers import random_layered_pair
 from .pairs import MemberRule, SampleCounts, build_samples
 from .samples import SampleSet, load_shards
 from .scenes import SceneSpec, overlapping_pairs, render_scenes, scene_view_pair, split_specs
 
-PHOTO_PAIRS_PER_SHARD = 50
+PAIRS_PER_WARP_SHARD = 50
 HEAD_INDEX = {"second": 0, "two-view": 1}
-# Settings added after caches had been built without them: (section, key) -> the value those builds used.
-LATER_SETTINGS = {("members", "noise"): NOISE_SIGMA, ("members", "detector"): "sift"}
+# Settings added after caches had been built without them: (section, key) -> the value those builds used
+# (section None: a top-level setting).
+LATER_SETTINGS = {
+    ("members", "noise"): NOISE_SIGMA,
+    ("members", "detector"): "sift",
+    (None, "layered_pairs"): 0,
+}
 
 
 @dataclass(frozen=True)
@@ -41,6 +47,7 @@ class CacheConfig:
     train_images: int = 8
     val_images: int = 6
     photo_pairs: int = 300  # training only: validation is on held-out rendered scenes
+    layered_pairs: int = 0  # photo warps with occluders in front (layers.py), training only
     counts: SampleCounts = field(default_factory=SampleCounts)
     # members of detected samples (second-only and two-view v1-v3 used MemberRule("nearest", 2.5))
     members: MemberRule = field(default_factory=MemberRule)
@@ -56,14 +63,21 @@ def shard_dir(cache_dir: Path, head: str, split: str) -> Path:
     return cache_dir / "samples" / head / split
 
 
+def with_later_settings(recorded: dict) -> dict:
+    """A recorded config.json with the settings added since filled in as the older builds had them."""
+    for (section, key), value in LATER_SETTINGS.items():
+        if section is None:
+            recorded.setdefault(key, value)
+        elif section in recorded:
+            recorded[section].setdefault(key, value)
+    return recorded
+
+
 def check_config(cache_dir: Path, head: str, config: CacheConfig) -> None:
     """Refuse to mix shards built with different settings."""
     path = cache_dir / "samples" / head / "config.json"
     if path.exists():
-        recorded = json.loads(path.read_text())
-        for (section, key), value in LATER_SETTINGS.items():
-            if section in recorded:
-                recorded[section].setdefault(key, value)
+        recorded = with_later_settings(json.loads(path.read_text()))
         if recorded.get("shard_format", 1) != config.shard_format:
             raise XRefineError(
                 f"{path}: the cache's shards are of an older format ({recorded.get('shard_format', 1)}, "
@@ -98,11 +112,18 @@ def scene_shard(scene_dir: Path, head: str, rng: np.random.Generator, config: Ca
     return SampleSet.concatenate(sets)
 
 
-def photo_shard(head: str, rng: np.random.Generator, num_pairs: int, config: CacheConfig) -> SampleSet:
+# The warped pairs: shard name prefix -> how a pair is drawn, and the generator offset of its batches.
+WARPS = {"photos": (random_photo_pair, 10**6), "layers": (random_layered_pair, 2 * 10**6)}
+
+
+def warp_shard(
+    kind: str, head: str, rng: np.random.Generator, num_pairs: int, config: CacheConfig
+) -> SampleSet:
+    draw = WARPS[kind][0]
     return SampleSet.concatenate(
         [
             build_samples(
-                random_photo_pair(rng, detector=config.members.detector),
+                draw(rng, detector=config.members.detector),
                 head,
                 rng,
                 config.counts,
@@ -121,10 +142,10 @@ def _scene_task(cache_dir: Path, head: str, config: CacheConfig, spec: SceneSpec
     return len(samples)
 
 
-def _photo_task(head: str, config: CacheConfig, k: int, path: Path) -> int:
-    rng = np.random.default_rng([config.seed, HEAD_INDEX[head], 10**6 + k])
-    count = min(PHOTO_PAIRS_PER_SHARD, config.photo_pairs - k * PHOTO_PAIRS_PER_SHARD)
-    samples = photo_shard(head, rng, count, config)
+def _warp_task(kind: str, head: str, config: CacheConfig, k: int, path: Path) -> int:
+    rng = np.random.default_rng([config.seed, HEAD_INDEX[head], WARPS[kind][1] + k])
+    total = config.photo_pairs if kind == "photos" else config.layered_pairs
+    samples = warp_shard(kind, head, rng, min(PAIRS_PER_WARP_SHARD, total - k * PAIRS_PER_WARP_SHARD), config)
     samples.save(path)
     return len(samples)
 
@@ -169,11 +190,12 @@ def build_cache(
             if not path.exists():
                 tasks.append((_scene_task, (cache_dir, head, config, spec, path)))
     out = shard_dir(cache_dir, head, "train")
-    for k in range(-(-config.photo_pairs // PHOTO_PAIRS_PER_SHARD)):
-        path = out / f"photos_{k:03d}.npz"
-        shards["train"].append(path)
-        if not path.exists():
-            tasks.append((_photo_task, (head, config, k, path)))
+    for kind, total in (("photos", config.photo_pairs), ("layers", config.layered_pairs)):
+        for k in range(-(-total // PAIRS_PER_WARP_SHARD)):
+            path = out / f"{kind}_{k:03d}.npz"
+            shards["train"].append(path)
+            if not path.exists():
+                tasks.append((_warp_task, (kind, head, config, k, path)))
     bar = tqdm(total=len(tasks), desc=f"{head} cache shards", disable=quiet or not tasks)
     if workers > 1 and len(tasks) > 1:
         # spawn, not fork: the children import cv2 before pycolmap themselves, and inherit no torch threads
@@ -204,14 +226,13 @@ def recorded_config(cache_dir: Path, head: str) -> CacheConfig:
             f"{path}: missing; build that cache first (xrefine-sfm train --head {head} "
             f"--cache-dir {cache_dir} --build-only with its settings)"
         )
-    recorded = json.loads(path.read_text())
-    members = {key: value for (section, key), value in LATER_SETTINGS.items() if section == "members"}
+    recorded = with_later_settings(json.loads(path.read_text()))
     recorded.pop("shard_format", None)  # an older format is refused by check_config, not converted
     return CacheConfig(
         **{
             **recorded,
             "counts": SampleCounts(**recorded["counts"]),
-            "members": MemberRule(**{**members, **recorded["members"]}),
+            "members": MemberRule(**recorded["members"]),
         }
     )
 

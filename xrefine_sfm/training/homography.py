@@ -9,6 +9,7 @@ OpenCV's warps quantise positions to 1/32 px and its bicubic kernel (a = -0.75) 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import cache
 
 import cv2
@@ -16,7 +17,7 @@ import numpy as np
 from scipy.ndimage import map_coordinates
 
 from .keypoints import descriptor_matches, detect
-from .pairs import ViewPair, to_gray_u8
+from .pairs import Correspondence, ViewPair, to_gray_u8
 from .photometric import PhotoChange, apply
 
 # Photographs bundled inside the scikit-image wheel (no download needed); all public domain or CC0.
@@ -55,6 +56,18 @@ def apply_homography(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
     p = np.concatenate([xy, np.ones((len(xy), 1))], axis=1) @ H.T
     with np.errstate(divide="ignore", invalid="ignore"):
         return p[:, :2] / p[:, 2:3]
+
+
+def inside(xy: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Finite and within [0, width) x [0, height)."""
+    with np.errstate(invalid="ignore"):
+        return (
+            np.isfinite(xy).all(1)
+            & (xy[:, 0] >= 0)
+            & (xy[:, 0] < size[0])
+            & (xy[:, 1] >= 0)
+            & (xy[:, 1] < size[1])
+        )
 
 
 def warp(image: np.ndarray, H: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -109,51 +122,52 @@ def view_pair_from_homographies(
         view = warp(photo, H, size)
         views.append(apply(view, change, rng) if change else view)
 
-    def on_photo(xy_photo: np.ndarray) -> np.ndarray:
-        return (
-            np.isfinite(xy_photo).all(1)
-            & (xy_photo[:, 0] >= 0)
-            & (xy_photo[:, 0] < w)
-            & (xy_photo[:, 1] >= 0)
-            & (xy_photo[:, 1] < h)
-        )
-
-    def in_view(xy: np.ndarray) -> np.ndarray:
-        return (xy[:, 0] >= 0) & (xy[:, 0] < size[0]) & (xy[:, 1] >= 0) & (xy[:, 1] < size[1])
-
     def mapping(H_src: np.ndarray, H_dst: np.ndarray):
         def correspond(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             xy = np.asarray(xy, np.float64)
             dst = apply_homography(H_dst @ np.linalg.inv(H_src), xy)
             valid = (
-                in_view(xy)
-                & on_photo(apply_homography(np.linalg.inv(H_src), xy))
-                & in_view(np.nan_to_num(dst, nan=-1))
+                inside(xy, size)
+                & inside(apply_homography(np.linalg.inv(H_src), xy), (w, h))
+                & inside(dst, size)
             )
             return np.where(valid[:, None], dst, np.nan), valid
 
         return correspond
 
+    return detected_view_pair(views[0], views[1], mapping(H1, H2), mapping(H2, H1), detector)
+
+
+def detected_view_pair(
+    gray1: np.ndarray,
+    gray2: np.ndarray,
+    forward: Correspondence,
+    backward: Correspondence,
+    detector: str,
+    random_references: Callable[[np.random.Generator, int], np.ndarray] | None = None,
+) -> ViewPair:
+    """Two warped views with their exact correspondences, plus ``detector``'s keypoints and matches."""
     (detections1, descriptors1), (detections2, descriptors2) = (
-        detect(views[0], detector),
-        detect(views[1], detector),
+        detect(gray1, detector),
+        detect(gray2, detector),
     )
     return ViewPair(
-        gray1=views[0],
-        gray2=views[1],
-        forward=mapping(H1, H2),
-        backward=mapping(H2, H1),
+        gray1=gray1,
+        gray2=gray2,
+        forward=forward,
+        backward=backward,
         detections1=detections1,
         detections2=detections2,
         detection_matches=descriptor_matches(descriptors1, descriptors2, detector),
         source="photo",
+        random_references=random_references,
     )
 
 
-def random_photo_pair(
-    rng: np.random.Generator, size: tuple[int, int] = VIEW_SIZE, detector: str = "sift"
-) -> ViewPair:
-    """A random photo, resampled to a random resolution, seen in two random related views."""
+def random_views(
+    rng: np.random.Generator, size: tuple[int, int] = VIEW_SIZE
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A random photo, resampled to a random resolution, and two random related views of it (H1, H2)."""
     photo = load_photo(PHOTO_NAMES[int(rng.integers(len(PHOTO_NAMES)))])
     zoom = PHOTO_MIN_SIDE / min(photo.shape) * float(rng.uniform(0.8, 1.6))
     photo = cv2.resize(
@@ -170,6 +184,14 @@ def random_photo_pair(
         scale * float(np.exp(rng.uniform(-0.3, 0.3))),
         size,
     )
+    return photo, H1, H2
+
+
+def random_photo_pair(
+    rng: np.random.Generator, size: tuple[int, int] = VIEW_SIZE, detector: str = "sift"
+) -> ViewPair:
+    """A random photo seen in two random related views."""
+    photo, H1, H2 = random_views(rng, size)
     return view_pair_from_homographies(
         photo, H1, H2, size, PhotoChange.sample(rng), PhotoChange.sample(rng), rng, detector
     )

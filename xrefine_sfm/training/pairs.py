@@ -58,6 +58,8 @@ class ViewPair:
     detections2: np.ndarray
     detection_matches: np.ndarray  # [M, 2] indices into detections1, detections2 of their descriptor matches
     source: str  # "scene" or "photo"
+    # where the random reference keypoints are drawn, (rng, count) -> [count, 2]; None: uniform over view 1
+    random_references: Callable[[np.random.Generator, int], np.ndarray] | None = None
     essential: np.ndarray | None = None  # 3x3, None for views without a pose (photo warps)
     intrinsics1: np.ndarray | None = None  # (fx, fy, cx, cy)
     intrinsics2: np.ndarray | None = None
@@ -129,7 +131,10 @@ def reference_keypoints(
 ) -> list[tuple[str, np.ndarray, np.ndarray | None]]:
     """(kind name suffix, image-1 keypoints, their paired image-2 detections or None) per keypoint source."""
     h, w = view.gray1.shape[:2]
-    uniform = random_positions(rng, w, h, counts.random)
+    if view.random_references is None:
+        uniform = random_positions(rng, w, h, counts.random)
+    else:
+        uniform = view.random_references(rng, counts.random)
     sift = view.detections1[rng.permutation(len(view.detections1))[: counts.sift]]
     if rule.members == "matched":
         chosen = view.detection_matches[rng.permutation(len(view.detection_matches))[: counts.detected]]
