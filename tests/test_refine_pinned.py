@@ -1,7 +1,7 @@
 """A pin for refactors: ``refine`` with the shipped default network turns the grid scene (tests/conftest.py)
 into the very same float32 keypoints, bit for bit: with the default options, and with the network's move
-unchecked (``--no-symmetric --min-similarity -1 --max-scale-change 0``, pinned before the checks existed:
-the default of issue 25, so the checks changed nothing else).
+unchecked (``--no-symmetric --min-similarity -1 --max-scale-change 0``: with the v8 weights it gave the
+hash pinned before the checks existed, so the checks changed nothing else; both re-pinned for v9).
 
 Pinned with one CPU thread, fp32 and the whole scene in one forward pass. Two threads or small batches change
 the last bit of some keypoints (measured: at most 1.5e-5 px with ``--threads 2``, 3e-5 px with
@@ -25,18 +25,18 @@ import pytest
 # What the refinement reads: if one of these fails, the scene or the weights changed, not the refinement.
 SCENE_KEYPOINTS_SHA256 = "43df5126aef48a716c782ac343bdc72ca557f1ba856bc5fc2f6936a84f242433"
 SCENE_PIXELS_SHA256 = "959f33e739be96be5b857ac6d3575ae9d5f8b9445116123dc39e5f3cbdb4dc70"
-WEIGHTS_SHA256 = "96ca58203a7363f8be2807d608bfc46052e22c888986b32a5d32a3ffba1a3a11"  # xrefine_small_second.pt
+WEIGHTS_SHA256 = "dcc152be2775ca79c169a67d81583d73efdc38a7770de153f1d2c43f703930b6"  # xrefine_small_second.pt
 # What it writes: flags -> (sha256, coordinate sums).
 PINNED = {
     "default": (
         (),
-        "a0e09302e44f85f98da25d5b61d232ae283e3a7fc76bfacdfd6bb7862d9ab21c",
-        (185022.147, 140882.2783),
+        "7c06919cf7204e55afbec417b078d7e9a19d41742d36a264de46f4127338da13",
+        (185023.9382, 140882.7849),
     ),
     "unchecked": (
         ("--no-symmetric", "--min-similarity", "-1", "--max-scale-change", "0"),
-        "18ea5e9655d7f30384679cd931f5326ea06ff32604ee8550599cb5ee7167a9ef",
-        (185016.8665, 140869.1529),
+        "71bdf04b611b5865d04b34fe2b87a7f7a95f913dc5ddc1d6f4c426658b7be87e",
+        (185019.3939, 140873.6159),
     ),
 }
 
