@@ -17,7 +17,7 @@ import numpy as np
 from scipy.ndimage import map_coordinates
 
 from .keypoints import descriptor_matches, detect
-from .pairs import Correspondence, ViewPair, to_gray_u8
+from .pairs import Correspondence, ViewPair, in_bounds, to_gray_u8
 from .photometric import PhotoChange, apply
 
 # Photographs bundled inside the scikit-image wheel (no download needed); all public domain or CC0.
@@ -56,18 +56,6 @@ def apply_homography(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
     p = np.concatenate([xy, np.ones((len(xy), 1))], axis=1) @ H.T
     with np.errstate(divide="ignore", invalid="ignore"):
         return p[:, :2] / p[:, 2:3]
-
-
-def inside(xy: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """Finite and within [0, width) x [0, height)."""
-    with np.errstate(invalid="ignore"):
-        return (
-            np.isfinite(xy).all(1)
-            & (xy[:, 0] >= 0)
-            & (xy[:, 0] < size[0])
-            & (xy[:, 1] >= 0)
-            & (xy[:, 1] < size[1])
-        )
 
 
 def warp(image: np.ndarray, H: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -127,9 +115,9 @@ def view_pair_from_homographies(
             xy = np.asarray(xy, np.float64)
             dst = apply_homography(H_dst @ np.linalg.inv(H_src), xy)
             valid = (
-                inside(xy, size)
-                & inside(apply_homography(np.linalg.inv(H_src), xy), (w, h))
-                & inside(dst, size)
+                in_bounds(xy, size)
+                & in_bounds(apply_homography(np.linalg.inv(H_src), xy), (w, h))
+                & in_bounds(dst, size)
             )
             return np.where(valid[:, None], dst, np.nan), valid
 

@@ -24,13 +24,12 @@ from .homography import (
     VIEW_SIZE,
     apply_homography,
     detected_view_pair,
-    inside,
     load_photo,
     random_view,
     random_views,
     warp,
 )
-from .pairs import ViewPair
+from .pairs import ViewPair, in_bounds
 from .photometric import PhotoChange, apply
 
 LAYER_SHIFT = (2.0, 16.0)  # px: how far the foreground moves against the background between the views
@@ -172,13 +171,17 @@ def layered_view_pair(
             on_front, on_back = depth > BOUNDARY_MARGIN, depth < -BOUNDARY_MARGIN
             to_front = apply_homography(front_views[dst] @ np.linalg.inv(front_views[src]), xy)
             to_back = apply_homography(back_views[dst] @ np.linalg.inv(back_views[src]), xy)
-            front_ok = inside(apply_homography(np.linalg.inv(front_views[src]), xy), (fw, fh))
-            back_on_photo = inside(
+            front_ok = in_bounds(apply_homography(np.linalg.inv(front_views[src]), xy), (fw, fh))
+            back_on_photo = in_bounds(
                 apply_homography(np.linalg.inv(back_views[src]), xy), background.shape[::-1]
             )
             back_ok = back_on_photo & (signed_distance(to_back, shapes[dst]) < -BOUNDARY_MARGIN)  # not hidden
             dst_xy = np.where(on_front[:, None], to_front, to_back)
-            valid = inside(xy, size) & inside(dst_xy, size) & np.where(on_front, front_ok, on_back & back_ok)
+            valid = (
+                in_bounds(xy, size)
+                & in_bounds(dst_xy, size)
+                & np.where(on_front, front_ok, on_back & back_ok)
+            )
             return np.where(valid[:, None], dst_xy, np.nan), valid
 
         return correspond

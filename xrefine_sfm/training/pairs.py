@@ -120,10 +120,22 @@ def jacobian(
     return np.stack(cols, axis=-1), valid
 
 
+def in_bounds(xy: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Finite and within [0, width) x [0, height)."""
+    with np.errstate(invalid="ignore"):
+        return (
+            np.isfinite(xy).all(1)
+            & (xy[:, 0] >= 0)
+            & (xy[:, 0] < size[0])
+            & (xy[:, 1] >= 0)
+            & (xy[:, 1] < size[1])
+        )
+
+
 def inside(xy: np.ndarray, image: np.ndarray) -> np.ndarray:
-    """Within [0, W) x [0, H): there trunc equals floor, so the patch centre and the delta base agree."""
+    """Within the image: there trunc equals floor, so the patch centre and the delta base agree."""
     h, w = image.shape[:2]
-    return np.isfinite(xy).all(1) & (xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)
+    return in_bounds(xy, (w, h))
 
 
 def reference_keypoints(
