@@ -1,0 +1,83 @@
+"""Weight averaging: the element-wise mean of networks fine-tuned from one start ("model soup").
+
+Why: a short fine-tune on new data (the layered photo warps of ``layers.py``) gains where that data is
+new and can lose what the start was good at (v9's fine-tune lost v8's reach on matches 3-4 px off).
+Fine-tunes of one network stay in one basin of the loss, so the average of the state dicts is a working
+network between them; second-only v9 is v8 and its fine-tune averaged 0.5 / 0.5. Averaging networks
+trained from different starts gives garbage: the provenance names every parent so a reader can check.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from .. import XRefineError
+from ..network.model import XRefineNet
+from ..network.weights import load_weights, save_weights, shipped_weights
+
+FRACTION_TOLERANCE = 1e-6
+
+
+def weights_file(spec: str | Path) -> Path:
+    """The file behind a weights spec (a shipped name or a path)."""
+    return shipped_weights().get(str(spec), Path(spec).expanduser())
+
+
+def _checked_fractions(count: int, fractions: Sequence[float] | None) -> list[float]:
+    if count < 2:
+        raise XRefineError(f"averaging needs at least two weights files, got {count}")
+    if fractions is None:
+        return [1.0 / count] * count
+    if len(fractions) != count:
+        raise XRefineError(f"{len(fractions)} fractions for {count} weights files (give one per file)")
+    if any(f <= 0 for f in fractions) or abs(sum(fractions) - 1.0) > FRACTION_TOLERANCE:
+        raise XRefineError(f"fractions {list(fractions)} must be positive and sum to 1")
+    return [float(f) for f in fractions]
+
+
+@torch.no_grad()
+def average_weights(specs: Sequence[str | Path], fractions: Sequence[float] | None = None) -> XRefineNet:
+    """The network whose every tensor is ``sum(fraction_i * tensor_i)`` over ``specs`` (equal shares by default).
+
+    All inputs must be one variant and head (our ``.pt`` format or official ``.pth``); the result is a copy
+    of the first with the averaged tensors.
+    """
+    shares = _checked_fractions(len(specs), fractions)
+    models = [load_weights(spec) for spec in specs]
+    first = models[0]
+    for spec, model in zip(specs[1:], models[1:]):
+        if (model.variant, model.head) != (first.variant, first.head):
+            raise XRefineError(
+                f"{weights_file(spec)}: a {model.variant} {model.head} network cannot be averaged with "
+                f"{weights_file(specs[0])} ({first.variant} {first.head})"
+            )
+    states = [model.state_dict() for model in models]
+    first.load_state_dict({key: sum(s * state[key] for s, state in zip(shares, states)) for key in states[0]})
+    return first
+
+
+def main(
+    inputs: Sequence[str | Path],
+    output: Path,
+    fractions: Sequence[float] | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Average ``inputs`` into ``output`` (.pt + .json sidecar naming every parent, its sha256 and share)."""
+    output = Path(output).with_suffix(".pt")
+    sources = [weights_file(spec).resolve() for spec in inputs]
+    if output.resolve() in sources:
+        raise XRefineError(f"{output}: is one of the inputs; write the average to a new file")
+    if output.exists() and not overwrite:
+        raise XRefineError(f"{output}: exists (use --overwrite to replace it)")
+    shares = _checked_fractions(len(inputs), fractions)
+    model = average_weights(inputs, shares)
+    parents = [
+        {"weights": str(spec), "sha256": hashlib.sha256(source.read_bytes()).hexdigest(), "fraction": share}
+        for spec, source, share in zip(inputs, sources, shares)
+    ]
+    provenance = {"kind": "element-wise average of the state dicts of its parents", "parents": parents}
+    return save_weights(model, output, provenance)
