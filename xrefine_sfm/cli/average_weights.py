@@ -34,6 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="share of each input, in their order, positive and summing to 1 (default: equal shares)",
     )
     parser.add_argument("--overwrite", action="store_true", help="replace --output if it exists")
+    parser.add_argument("--quiet", action="store_true", help="no log message, only errors")
 
 
 def run(args: argparse.Namespace) -> int:
