@@ -75,6 +75,16 @@ def test_refusals_name_the_problem_and_write_nothing(tmp_path):
     assert out.read_bytes() == b"keep me" and b.read_bytes() == before
 
 
+def test_official_weights_cannot_be_averaged_into_ours(official_weights, tmp_path):
+    ours = random_weights(tmp_path, "a", 1)
+    official = official_weights["small_aos"]
+    with pytest.raises(
+        XRefineError, match=rf"{official}: official XRefine weights \(AGPL-3.0\) cannot be averaged"
+    ):
+        averaging.main([ours, official], tmp_path / "out.pt")
+    assert not (tmp_path / "out.pt").exists()
+
+
 def test_cli_writes_the_average_and_fails_in_one_line(tmp_path, capsys):
     a, b = random_weights(tmp_path, "a", 1), random_weights(tmp_path, "b", 2)
     out = tmp_path / "soup.pt"

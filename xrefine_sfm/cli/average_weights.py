@@ -21,8 +21,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "weights",
         nargs="+",
         metavar="WEIGHTS",
-        help="two or more weights to average: shipped names, our .pt files or official .pth files "
-        "(one variant and head)",
+        help="two or more weights of ours to average: shipped names or .pt files of one variant and head "
+        "(official checkpoints are refused: their AGPL-3.0 licence would pass to the average)",
     )
     parser.add_argument("--output", type=Path, required=True, help="the averaged weights (.pt + .json)")
     parser.add_argument(

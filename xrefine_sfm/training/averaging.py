@@ -5,6 +5,7 @@ new and can lose what the start was good at (v9's fine-tune lost v8's reach on m
 Fine-tunes of one network stay in one basin of the loss, so the average of the state dicts is a working
 network between them; second-only v9 is v8 and its fine-tune averaged 0.5 / 0.5. Averaging networks
 trained from different starts gives garbage: the provenance names every parent so a reader can check.
+Official checkpoints are refused, as by ``--init-weights``: their licence (AGPL-3.0) would pass to the average.
 """
 
 from __future__ import annotations
@@ -43,11 +44,16 @@ def _checked_fractions(count: int, fractions: Sequence[float] | None) -> list[fl
 def average_weights(specs: Sequence[str | Path], fractions: Sequence[float] | None = None) -> XRefineNet:
     """The network whose every tensor is ``sum(fraction_i * tensor_i)`` over ``specs`` (equal shares by default).
 
-    All inputs must be one variant and head (our ``.pt`` format or official ``.pth``); the result is a copy
-    of the first with the averaged tensors.
+    All inputs must be ours (``.pt`` or shipped names), of one variant and head; the result is a copy of
+    the first with the averaged tensors.
     """
     shares = _checked_fractions(len(specs), fractions)
     models = [load_weights(spec) for spec in specs]
+    for spec, model in zip(specs, models):
+        if model.metadata.get("provenance", {}).get("kind") == "official":
+            raise XRefineError(
+                f"{weights_file(spec)}: official XRefine weights (AGPL-3.0) cannot be averaged into ours"
+            )
     first = models[0]
     for spec, model in zip(specs[1:], models[1:]):
         if (model.variant, model.head) != (first.variant, first.head):
