@@ -135,6 +135,11 @@ def load_ours(path: Path, head: str | None = None) -> XRefineNet:
     return model
 
 
+def weights_path(spec: str | Path) -> Path:
+    """The file behind a weights spec: a shipped name's file, else the spec as a path."""
+    return shipped_weights().get(str(spec), Path(spec).expanduser())
+
+
 def load_weights(spec: str | Path, head: str | None = None) -> XRefineNet:
     """Weights by shipped name, path to our ``.pt`` format, or path to an official ``.pth``.
 
@@ -142,12 +147,9 @@ def load_weights(spec: str | Path, head: str | None = None) -> XRefineNet:
     """
     if head is not None and head not in HEADS:
         raise XRefineError(f"unknown head {head!r}; choose from {', '.join(HEADS)}")
-    shipped = shipped_weights()
-    if str(spec) in shipped:
-        return load_ours(shipped[str(spec)], head)
-    path = Path(spec).expanduser()
+    path = weights_path(spec)
     if not path.exists():
-        names = ", ".join(shipped) or "none ship with this version"
+        names = ", ".join(shipped_weights()) or "none ship with this version"
         raise XRefineError(
             f"{path}: weights not found (pass a path to an official .pth or to our .pt "
             f"format, or a shipped name: {names})"

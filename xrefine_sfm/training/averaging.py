@@ -18,14 +18,9 @@ import torch
 
 from .. import XRefineError
 from ..network.model import XRefineNet
-from ..network.weights import load_weights, save_weights, shipped_weights
+from ..network.weights import load_weights, save_weights, weights_path
 
 FRACTION_TOLERANCE = 1e-6
-
-
-def weights_file(spec: str | Path) -> Path:
-    """The file behind a weights spec (a shipped name or a path)."""
-    return shipped_weights().get(str(spec), Path(spec).expanduser())
 
 
 def _checked_fractions(count: int, fractions: Sequence[float] | None) -> list[float]:
@@ -52,14 +47,14 @@ def average_weights(specs: Sequence[str | Path], fractions: Sequence[float] | No
     for spec, model in zip(specs, models):
         if model.metadata.get("provenance", {}).get("kind") == "official":
             raise XRefineError(
-                f"{weights_file(spec)}: official XRefine weights (AGPL-3.0) cannot be averaged into ours"
+                f"{weights_path(spec)}: official XRefine weights (AGPL-3.0) cannot be averaged into ours"
             )
     first = models[0]
     for spec, model in zip(specs[1:], models[1:]):
         if (model.variant, model.head) != (first.variant, first.head):
             raise XRefineError(
-                f"{weights_file(spec)}: a {model.variant} {model.head} network cannot be averaged with "
-                f"{weights_file(specs[0])} ({first.variant} {first.head})"
+                f"{weights_path(spec)}: a {model.variant} {model.head} network cannot be averaged with "
+                f"{weights_path(specs[0])} ({first.variant} {first.head})"
             )
     states = [model.state_dict() for model in models]
     first.load_state_dict({key: sum(s * state[key] for s, state in zip(shares, states)) for key in states[0]})
@@ -74,7 +69,7 @@ def main(
 ) -> Path:
     """Average ``inputs`` into ``output`` (.pt + .json sidecar naming every parent, its sha256 and share)."""
     output = Path(output).with_suffix(".pt")
-    sources = [weights_file(spec).resolve() for spec in inputs]
+    sources = [weights_path(spec).resolve() for spec in inputs]
     if output.resolve() in sources:
         raise XRefineError(f"{output}: is one of the inputs; write the average to a new file")
     if output.exists() and not overwrite:

@@ -152,15 +152,20 @@ def detected_view_pair(
     )
 
 
+def random_photo(rng: np.random.Generator) -> np.ndarray:
+    """A random bundled photo, resampled so its short side is 0.8-1.6x ``PHOTO_MIN_SIDE``."""
+    photo = load_photo(PHOTO_NAMES[int(rng.integers(len(PHOTO_NAMES)))])
+    zoom = PHOTO_MIN_SIDE / min(photo.shape) * float(rng.uniform(0.8, 1.6))
+    return cv2.resize(
+        photo, None, fx=zoom, fy=zoom, interpolation=cv2.INTER_AREA if zoom < 1 else cv2.INTER_CUBIC
+    )
+
+
 def random_views(
     rng: np.random.Generator, size: tuple[int, int] = VIEW_SIZE
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A random photo, resampled to a random resolution, and two random related views of it (H1, H2)."""
-    photo = load_photo(PHOTO_NAMES[int(rng.integers(len(PHOTO_NAMES)))])
-    zoom = PHOTO_MIN_SIDE / min(photo.shape) * float(rng.uniform(0.8, 1.6))
-    photo = cv2.resize(
-        photo, None, fx=zoom, fy=zoom, interpolation=cv2.INTER_AREA if zoom < 1 else cv2.INTER_CUBIC
-    )
+    """A random photo (``random_photo``) and two random related views of it (H1, H2)."""
+    photo = random_photo(rng)
     h, w = photo.shape
     centre = rng.uniform((0.35 * w, 0.35 * h), (0.65 * w, 0.65 * h))
     angle, scale = float(rng.uniform(-np.pi, np.pi)), float(np.exp(rng.uniform(np.log(0.8), np.log(1.25))))

@@ -19,12 +19,10 @@ import cv2
 import numpy as np
 
 from .homography import (
-    PHOTO_MIN_SIDE,
-    PHOTO_NAMES,
     VIEW_SIZE,
     apply_homography,
     detected_view_pair,
-    load_photo,
+    random_photo,
     random_view,
     random_views,
     warp,
@@ -116,11 +114,7 @@ def coverage(polygons: list[np.ndarray], size: tuple[int, int]) -> np.ndarray:
 def foreground_photo(rng: np.random.Generator) -> np.ndarray:
     """A bundled photo as the occluders' texture (at the background's range of resolutions, mirrored out to
     cover the view whatever its rotation), sometimes blurred smooth, with its own brightness."""
-    photo = load_photo(PHOTO_NAMES[int(rng.integers(len(PHOTO_NAMES)))])
-    zoom = PHOTO_MIN_SIDE / min(photo.shape) * float(rng.uniform(0.8, 1.6))
-    photo = cv2.resize(
-        photo, None, fx=zoom, fy=zoom, interpolation=cv2.INTER_AREA if zoom < 1 else cv2.INTER_CUBIC
-    )
+    photo = random_photo(rng)
     pad = [max(0, (FOREGROUND_MIN_SIDE - side + 1) // 2) for side in photo.shape]
     photo = cv2.copyMakeBorder(photo, pad[0], pad[0], pad[1], pad[1], cv2.BORDER_REFLECT).astype(np.float32)
     if rng.random() < 0.3:  # smooth surfaces occlude too
