@@ -17,13 +17,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import sys
 from collections.abc import Callable
 from pathlib import Path
 
-DOCS = Path(__file__).resolve().parent.parent / "docs"
+REPOSITORY = Path(__file__).resolve().parent.parent
+DOCS = REPOSITORY / "docs"
 DEFAULT_DOC = DOCS / "benchmarks.md"
+# An absolute path standing alone or after = or , (``--official /x.pth``, ``v8=weights=/x.pt,...``).
+ABSOLUTE_PATH = re.compile(r"(?<![^\s=,])/[^\s,]+")
 
 
 def markdown_table(headers: list[str], rows: list[list[str]]) -> str:
@@ -41,10 +45,16 @@ def pct(value: float | None, digits: int = 1) -> str:
     return "-" if value is None else f"{100 * value:.{digits}f} %"
 
 
+def repository_relative(command: str, root: Path = REPOSITORY) -> str:
+    """``command`` with its absolute paths made relative to the repository: the docs name what a reader of
+    any checkout can run, not the folders of the machine the benchmark ran on."""
+    return ABSOLUTE_PATH.sub(lambda m: os.path.relpath(m.group(0), root), command)
+
+
 def source_line(result: dict, default: str) -> str:
     """Which command made the table: the reader reruns it to check."""
     command = result.get("command", default) if isinstance(result, dict) else default
-    return f"Written by `pipelines/doc_tables.py` from the JSON of `{command}`."
+    return f"Written by `pipelines/doc_tables.py` from the JSON of `{repository_relative(command)}`."
 
 
 def real_stereo(result: dict) -> str:

@@ -70,3 +70,22 @@ def test_cli_names_the_json_that_is_not_the_benchmarks_and_leaves_the_doc_alone(
         f"doc_tables.py: error: {result}: no 'threads_sweep' entry: not the JSON of a refine-threads benchmark"
     ]
     assert doc.read_text() == DOC
+
+
+def test_written_by_line_names_paths_relative_to_the_repository(doc_tables):
+    """The docs name a command any checkout can run, not the folders of the machine the benchmark ran on."""
+    root = doc_tables.REPOSITORY
+    command = (
+        f"{root}/pipelines/bench_real.py --output outputs/bench_real --official "
+        f"{root.parent}/shared/reference/official.pth --variant v8=weights={root.parent}/train/v8.pt,"
+        f"symmetric=false --variant pinned=weights={root}/xrefine_sfm/weights/w.pt --threads 2"
+    )
+    assert doc_tables.source_line({"command": command}, "pipelines/bench_real.py") == (
+        "Written by `pipelines/doc_tables.py` from the JSON of `pipelines/bench_real.py --output "
+        "outputs/bench_real --official ../shared/reference/official.pth --variant "
+        "v8=weights=../train/v8.pt,symmetric=false --variant pinned=weights=xrefine_sfm/weights/w.pt "
+        "--threads 2`."
+    )
+    assert doc_tables.source_line({}, "pipelines/bench_refine.py --sections 4").endswith(
+        "`pipelines/bench_refine.py --sections 4`."
+    )
