@@ -64,7 +64,7 @@ def test_detector_keypoints_follow_an_exact_2x_downscale(name):
 
 
 @pytest.mark.parametrize(
-    "name, size, dim, offset", [("xfeat", (512, 640), 64, 0.5), ("disk", (528, 656), 128, 0.0)]
+    "name, size, dim, offset", [("xfeat", (512, 640), 64, 0.5), ("disk", (264, 336), 128, 0.0)]
 )
 def test_pixel_grid_detectors_stay_on_the_grid(name, size, dim, offset):
     """XFeat (at a size it does not resize) gives pixel centres, i + 0.5 in COLMAP's convention; DISK's indices
@@ -88,9 +88,9 @@ def test_aliked_keypoints_are_sub_pixel():
 def test_learned_detections_do_not_depend_on_the_images_detected_before(name):
     big, small = photo_pair(detector_spec(name).color)
     detect = create_detector(name)
-    before, descriptors_before = detect(big)
-    detect(small)
-    after, descriptors_after = detect(big)
+    before, descriptors_before = detect(small)
+    detect(big)
+    after, descriptors_after = detect(small)
     np.testing.assert_array_equal(before, after)
     np.testing.assert_array_equal(descriptors_before, descriptors_after)
 
@@ -102,7 +102,7 @@ def test_colour_detectors_see_the_photo_in_rgb(tmp_path):
     path = tmp_path / "photo.png"
     cv2.imwrite(str(path), cv2.cvtColor(photo, cv2.COLOR_RGB2BGR))
     assert [n for n, spec in DETECTORS.items() if spec.color] == ["aliked", "disk"]
-    detect = create_detector("disk")
+    detect = create_detector("aliked")
     features = detect_image(path, detect, max_edge=1600, color=True)
     np.testing.assert_array_equal(features.keypoints, detect(photo)[0])
     half = detect_image(path, detect, max_edge=328, color=True)
