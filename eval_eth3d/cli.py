@@ -11,13 +11,14 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from .clouds import write_accuracy_clouds, write_completeness_clouds
+from .clouds import cloud_path, write_accuracy_clouds, write_completeness_clouds
 from .errors import EvalError
 from .evaluate import (
     DEFAULT_BEAM_DIVERGENCE_HALFANGLE_DEG,
@@ -28,6 +29,8 @@ from .evaluate import (
     evaluate,
 )
 from .inputs import load_reconstruction, load_scans
+from .mlp import read_mlp
+from .outputs import check_outputs
 
 logger = logging.getLogger("eval_eth3d")
 
@@ -115,8 +118,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "blue (unobserved) to PATH.tolerance_<t>.ply for each tolerance",
     )
     parser.add_argument(
-        "--json", type=Path, default=None, metavar="PATH", help="also write the result as JSON to this file"
+        "--json",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="also write the result as JSON to this new file (never over an input)",
     )
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
     parser.add_argument("--quiet", action="store_true", help="no progress bars or log messages")
 
 
@@ -147,15 +155,49 @@ def run(args: argparse.Namespace) -> int:
         logger.addHandler(handler)
         logger.propagate = False
     logger.setLevel(logging.WARNING if args.quiet else logging.INFO)
+    check_outputs(
+        [
+            ("--json", args.json),
+            *output_clouds("--accuracy_cloud_output_path", args.accuracy_cloud_output_path, args.tolerances),
+            *output_clouds(
+                "--completeness_cloud_output_path", args.completeness_cloud_output_path, args.tolerances
+            ),
+        ],
+        [
+            ("--reconstruction_ply_path", args.reconstruction_ply_path),
+            ("--ground_truth_mlp_path", args.ground_truth_mlp_path),
+            *scan_inputs(args.ground_truth_mlp_path),
+        ],
+        overwrite=args.overwrite,
+        replaceable=("--accuracy_cloud_output_path", "--completeness_cloud_output_path"),
+    )
     try:
         reconstruction = load_reconstruction(args.reconstruction_ply_path)
     except EvalError as err:
         raise EvalError(str(err), exit_code=2) from None
+    if len(reconstruction) == 0:
+        logger.warning(
+            "%s: the reconstruction has no vertices: every completeness, accuracy and F1-score is 0",
+            args.reconstruction_ply_path,
+        )
     try:
         evaluate_and_write(args, reconstruction)
     except OSError as err:
         raise EvalError(f"{err.filename or 'output'}: {err.strerror}") from None
     return 0
+
+
+def output_clouds(flag: str, prefix: str, tolerances: list[float]) -> list[tuple[str, Path]]:
+    """The cloud files an official ``--*_cloud_output_path`` prefix stands for, one per tolerance."""
+    return [(flag, cloud_path(prefix, t)) for t in tolerances] if prefix else []
+
+
+def scan_inputs(mlp: str) -> list[tuple[str, Path]]:
+    """The scans the project lists (none where it cannot be read: that error comes in its official turn)."""
+    try:
+        return [("--ground_truth_mlp_path", entry.path) for entry in read_mlp(mlp)]
+    except EvalError:
+        return []
 
 
 def evaluate_and_write(args: argparse.Namespace, reconstruction: np.ndarray) -> None:
@@ -198,7 +240,17 @@ def evaluate_and_write(args: argparse.Namespace, reconstruction: np.ndarray) -> 
             "beam_divergence_halfangle_deg": args.beam_divergence_halfangle_deg,
             **result.to_dict(),
         }
-        args.json.write_text(json.dumps(record, indent=2) + "\n")
+        write_atomically(args.json, json.dumps(record, indent=2) + "\n")
+
+
+def write_atomically(path: Path, text: str) -> None:
+    """``path`` holds its old content or all of ``text``, whenever the process is stopped."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -62,3 +62,21 @@ def write_hloc_files(
             g.create_dataset("matches0", data=matches0)
             g.create_dataset("matching_scores0", data=scores0)
     return HlocFiles(features, matches, pairs, image_dir, names)
+
+
+def write_hloc_arrays(
+    out: Path, image_dir: Path, keypoints: dict[str, np.ndarray], matches: dict[tuple[str, str], np.ndarray]
+) -> HlocFiles:
+    """hloc files of given COLMAP keypoints [N, 2+] (stored - 0.5, as hloc does) and matches [M, 2] per pair."""
+    out.mkdir(parents=True, exist_ok=True)
+    features, matches_path, pairs = out / "features.h5", out / "matches.h5", out / "pairs.txt"
+    with h5py.File(features, "w") as f:
+        for name, kps in keypoints.items():
+            f.create_group(name).create_dataset("keypoints", data=(kps[:, :2] - 0.5).astype(np.float32))
+    with h5py.File(matches_path, "w") as f:
+        for (a, b), m in matches.items():
+            matches0 = np.full(len(keypoints[a]), -1, np.int32)
+            matches0[m[:, 0]] = m[:, 1]
+            f.create_group(hloc_pair(a, b)).create_dataset("matches0", data=matches0)
+    pairs.write_text("".join(f"{a} {b}\n" for a, b in matches))
+    return HlocFiles(features, matches_path, pairs, image_dir, sorted(keypoints))

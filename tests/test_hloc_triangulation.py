@@ -186,7 +186,7 @@ def test_cli_refuses_to_replace_its_features_input(synthetic_scene_small, files,
         )
         == 2
     )
-    assert f"{features}: is an input and an output of --sfm-dir" in capsys.readouterr().err
+    assert f"{features}: is the --features input; inputs are never written" in capsys.readouterr().err
     assert features.read_bytes() == files.features.read_bytes()
 
 

@@ -268,7 +268,7 @@ def test_cli_free_poses_and_refusals(scene_model, default_weights, tmp_path, cap
         assert f"--reference {strategy}: needs a reconstruction (--tracks-from)" in capsys.readouterr().err
     model = str(scene_model["model"])
     assert cli_main(common + ["--tracks-from", model, "--output-model", model, "--retriangulate"]) == 2
-    assert "is the input model" in capsys.readouterr().err
+    assert f"the --tracks-from folder {model}" in capsys.readouterr().err
     assert cli_main(common + ["--tracks-from", model, "--bundle-adjust"]) == 2
     assert "--output-model" in capsys.readouterr().err
     assert not (tmp_path / "out.db").exists()

@@ -58,7 +58,7 @@ def test_output_leaves_the_input_untouched(grid_db, default_model, tmp_path, rea
     assert (db.read_bytes(), db.stat().st_mtime_ns) == before
     assert not Path(f"{db}.bak").exists() and leftovers(tmp_path) == [] and leftovers(db.parent) == []
     assert not same_keypoints(read_db(out).keypoints, grid_db.keypoints)
-    with pytest.raises(XRefineError, match="--output is the input database"):
+    with pytest.raises(XRefineError, match="is the --database input"):
         refine_database(db, grid_db.image_dir, db, RefineOptions(quiet=True), default_model)
     with pytest.raises(XRefineError, match="does not exist"):
         refine_database(

@@ -175,7 +175,7 @@ def test_outputs_are_checked_before_any_work(capsys, grid_db, tmp_path, monkeypa
         "output exists": (["--output", text], "already exists; pass --overwrite"),
         "output -wal": (["--output", tmp_path / "out.db-wal"], "side file"),
         "output -journal": (["--output", tmp_path / "out.db-journal"], "side file"),
-        "output is the input": (["--output", tmp_path / "alias.db"], "--output is the input database"),
+        "output is the input": (["--output", tmp_path / "alias.db"], "is the --database input"),
         "output folder": (["--output", tmp_path / "folder"], "is a folder"),
         "model is a file": (
             ["--output-model", text / "model", "--tracks-from", tmp_path / "folder"],

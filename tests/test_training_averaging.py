@@ -65,12 +65,12 @@ def test_refusals_name_the_problem_and_write_nothing(tmp_path):
         averaging.main([a, b], out, fractions=[1.5, -0.5])
     with pytest.raises(XRefineError, match=rf"{two_view}: a small two-view network cannot be averaged"):
         averaging.main([a, two_view], out)
-    with pytest.raises(XRefineError, match=rf"{b}: is one of the inputs"):
+    with pytest.raises(XRefineError, match=rf"{b}: is the WEIGHTS input"):
         averaging.main([a, b], b)
     assert not out.exists() and not out.with_suffix(".json").exists()
     before = b.read_bytes()
     out.write_bytes(b"keep me")
-    with pytest.raises(XRefineError, match=rf"{out}: exists"):
+    with pytest.raises(XRefineError, match=rf"{out}: already exists"):
         averaging.main([a, b], out)
     assert out.read_bytes() == b"keep me" and b.read_bytes() == before
 
@@ -97,7 +97,7 @@ def test_cli_writes_the_average_and_fails_in_one_line(tmp_path, capsys):
     capsys.readouterr()
     assert cli_main(["average-weights", str(a), str(b), "--output", str(out)]) == 2
     assert capsys.readouterr().err.strip().splitlines() == [
-        f"xrefine-sfm average-weights: error: {out}: exists (use --overwrite to replace it)"
+        f"xrefine-sfm average-weights: error: {out}: already exists; pass --overwrite to replace it, or choose another name"
     ]
     assert (
         cli_main(

@@ -11,9 +11,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from eval_eth3d.outputs import check_outputs
+
+from .. import XRefineError
 from ..refinement import options
 from ..refinement.refine_options import RefineOptions
-from ..refinement.report import check_report_path
 from ..refinement.tracks import REFERENCE_STRATEGIES
 
 
@@ -79,7 +81,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..refinement.along_reconstruction import check_model_options
+    from ..refinement.along_reconstruction import check_model_options, model_outputs
     from ..refinement.along_reconstruction import main as refine_model
     from ..refinement.engine import refine_database  # torch: only when a run starts
 
@@ -93,7 +95,14 @@ def run(args: argparse.Namespace) -> int:
         args.refine_poses,
         args.overwrite,
     )
-    check_report_path(args.report, args.overwrite, [p for p in (args.database, args.output) if p is not None])
+    check_outputs(
+        [("--output", args.output), ("--report", args.report), *model_outputs(args.output_model)],
+        [("--database", args.database), ("--image-path", args.image_path), ("--weights", args.weights)],
+        sealed=[("--tracks-from", args.tracks_from)],
+        overwrite=args.overwrite,
+        created=("--output-model",),
+        error=XRefineError,
+    )
     update = None
     if args.tracks_from is None:
         report = refine_database(args.database, args.image_path, args.output, refine_options)

@@ -5,6 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from eval_eth3d.outputs import check_outputs
+
+from .. import XRefineError
 from ..refinement import hloc
 from ..refinement.hloc import REFERENCES
 from .refine import add_refinement_arguments, options_from_args
@@ -44,10 +47,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..refinement.report import check_report_path
-
     options = options_from_args(args)
-    check_report_path(args.report, args.overwrite, [args.features, args.matches, args.output])
+    check_outputs(
+        [("--output", args.output), ("--report", args.report)],
+        hloc.hloc_inputs(args.features, args.matches, args.pairs, args.image_path, args.weights),
+        overwrite=args.overwrite,
+        created=("--output",),
+        error=XRefineError,
+    )
     report = hloc.refine_hloc_features(
         args.features,
         args.matches,

@@ -26,6 +26,8 @@ import sqlite3
 import tempfile
 from pathlib import Path
 
+from eval_eth3d.outputs import check_outputs
+
 from .. import XRefineError, logger
 from .database import finish_copy, is_wal, open_checked, read_runs, snapshot
 
@@ -204,18 +206,7 @@ def check_output(output: Path, database: Path, overwrite: bool) -> None:
         raise XRefineError(
             f"{output}: is a folder; --output names the refined database file (e.g. {output / database.name})"
         )
-    if output.exists() and database.exists() and os.path.samefile(output, database):
-        raise XRefineError(
-            f"{output}: --output is the input database; leave --output out to refine it in place "
-            "(a backup is kept)"
-        )
-    if (output.exists() or output.is_symlink()) and not overwrite:
-        raise XRefineError(
-            f"{output}: already exists; pass --overwrite to replace it, or choose another name"
-        )
-    if not output.parent.is_dir():
-        raise XRefineError(f"{output}: the output folder {output.parent} does not exist")
-    _check_writable_folder(output.parent, output)
+    check_outputs([("--output", output)], [("--database", database)], overwrite=overwrite, error=XRefineError)
 
 
 def check_in_place(database: Path) -> None:

@@ -11,10 +11,11 @@ then refines the points, and the poses only with ``refine_poses`` (intrinsics al
 
 from __future__ import annotations
 
-import os
 import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
+
+from eval_eth3d.outputs import check_outputs
 
 from .. import XRefineError, logger
 from ..colmap.database import read_database
@@ -98,12 +99,25 @@ def check_model_options(
         check_output_model(Path(output_model), Path(tracks_from), overwrite)
 
 
+def model_outputs(output_model: Path | None) -> list[tuple[str, Path]]:
+    """The files ``write_refined_model`` writes (for ``eval_eth3d.outputs.check_outputs``)."""
+    if output_model is None:
+        return []
+    names = (*(f"{name}.bin" for name in MODEL_FILES), "reconstruction.ply")
+    return [("--output-model", Path(output_model) / name) for name in names]
+
+
 def check_output_model(output_model: Path, tracks_from: Path, overwrite: bool) -> None:
-    if output_model.resolve() == tracks_from.resolve():
-        raise XRefineError(f"{output_model}: is the input model; write the refined model to another folder")
     existing = next((p for p in (output_model, *output_model.parents) if p.exists()), None)
     if existing is not None and not existing.is_dir():
         raise XRefineError(f"{output_model}: --output-model must be a folder, and {existing} is a file")
+    check_outputs(
+        model_outputs(output_model),
+        sealed=[("--tracks-from", tracks_from)],
+        overwrite=overwrite,
+        created=("--output-model",),
+        error=XRefineError,
+    )
     if (
         existing == output_model
         and not overwrite
@@ -112,8 +126,6 @@ def check_output_model(output_model: Path, tracks_from: Path, overwrite: bool) -
         raise XRefineError(
             f"{output_model}: already holds a model; pass --overwrite to replace it, or choose another folder"
         )
-    if existing is not None and not os.access(existing, os.W_OK | os.X_OK):
-        raise XRefineError(f"{output_model}: cannot write in {existing} (no permission)")
 
 
 def main(

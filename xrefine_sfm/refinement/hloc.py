@@ -22,6 +22,8 @@ import h5py
 import numpy as np
 import pycolmap
 
+from eval_eth3d.outputs import check_outputs
+
 from .. import XRefineError, logger
 from ..colmap.database import create_database, read_database
 from ..colmap.hloc_files import image_size, import_into_database, open_h5, read_hloc, to_hloc
@@ -132,7 +134,9 @@ def refine_hloc_features(
 
     features, matches, pairs = Path(features), Path(matches), Path(pairs)
     image_dir, output = Path(image_dir), Path(output)
-    check_features_output(output, [features, matches], overwrite)
+    check_features_output(
+        output, hloc_inputs(features, matches, pairs, image_dir, refine_options.get("weights")), overwrite
+    )
     if not image_dir.is_dir():
         raise XRefineError(f"{image_dir}: image folder not found")
     output.parent.mkdir(parents=True, exist_ok=True)
@@ -166,18 +170,27 @@ def refine_hloc_features(
     return report
 
 
-def check_features_output(output: Path, inputs: list[Path], overwrite: bool) -> None:
+def hloc_inputs(
+    features: Path, matches: Path, pairs: Path, image_dir: Path, weights: str | Path | None = None
+) -> list[tuple[str, Path | str | None]]:
+    """refine-hloc's inputs by flag, which no output may be (``eval_eth3d.outputs.check_outputs``)."""
+    return [
+        ("--features", features),
+        ("--matches", matches),
+        ("--pairs", pairs),
+        ("--image-path", image_dir),
+        ("--weights", weights),
+    ]
+
+
+def check_features_output(output: Path, inputs: list[tuple[str, Path | str | None]], overwrite: bool) -> None:
     """Refuse an ``--output`` that is an input, a folder, or (without ``overwrite``) an existing file, before
     any work."""
-    for path in inputs:
-        if output.exists() and path.exists() and output.samefile(path):
-            raise XRefineError(f"{output}: is an input file; the inputs are never modified")
     if output.is_dir():
         raise XRefineError(
             f"{output}: is a folder; --output names the new features file "
             f"(e.g. {output / 'features-refined.h5'})"
         )
-    if output.exists() and not overwrite:
-        raise XRefineError(
-            f"{output}: already exists; pass --overwrite to replace it, or choose another name"
-        )
+    check_outputs(
+        [("--output", output)], inputs, overwrite=overwrite, created=("--output",), error=XRefineError
+    )

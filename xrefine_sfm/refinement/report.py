@@ -9,15 +9,12 @@ at the top: what the run resolved them to.
 from __future__ import annotations
 
 import json
-import os
 import time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-
-from .. import XRefineError
 
 CONFIDENCE_BINS = 10  # equal bins over [0, 1]
 PHASES = ("read", "tracks", "decode_patches", "inference", "write")
@@ -151,24 +148,3 @@ class RefinementReport:
             "time " + ", ".join(f"{k} {v:.1f}s" for k, v in self.seconds.items()) + f" (total {total:.1f}s)"
         )
         return "\n".join(lines)
-
-
-def check_report_path(path: Path | None, overwrite: bool, databases: list[Path]) -> None:
-    """Refuse a ``--report`` path that cannot be written or would replace a file unasked, before any work
-    (a failure after the database was replaced would invite a rerun)."""
-    if path is None:
-        return
-    if path.is_dir():
-        raise XRefineError(f"{path}: --report is a folder; name the JSON file, e.g. {path / 'report.json'}")
-    if not path.parent.is_dir():
-        raise XRefineError(f"{path}: the --report folder {path.parent} does not exist")
-    if any(
-        os.path.realpath(path) == os.path.realpath(d)
-        or (path.exists() and d.exists() and os.path.samefile(path, d))
-        for d in databases
-    ):
-        raise XRefineError(f"{path}: --report names a database of this run")
-    if path.exists() and not overwrite:
-        raise XRefineError(f"{path}: already exists; pass --overwrite to replace it, or choose another name")
-    if not os.access(path.parent, os.W_OK | os.X_OK):
-        raise XRefineError(f"{path}: cannot write in the folder {path.parent} (no permission)")

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import pycolmap
 
+from eval_eth3d.outputs import check_outputs
+
 from .. import XRefineError, logger
 from ..colmap.database import create_database_from_reconstruction
 from ..colmap.hloc_files import (
@@ -36,7 +38,7 @@ from . import triangulation as tri
 
 DATABASE = "database.db"
 REFINED_FEATURES = "refined_features.h5"
-MODEL_FILES = ("cameras.bin", "images.bin", "points3D.bin", "rigs.bin", "frames.bin")
+MODEL_FILES = tri.MODEL_FILES
 
 
 def verification_noise(features: Path, names: list[str]) -> float:
@@ -45,17 +47,22 @@ def verification_noise(features: Path, names: list[str]) -> float:
         return max((keypoint_noise(feats, name) for name in names), default=1.0)
 
 
-def check_sfm_dir(sfm_dir: Path, inputs: list[Path], refine: bool, overwrite: bool) -> None:
+def check_sfm_dir(
+    sfm_dir: Path, inputs: list[tuple[str, Path]], model: Path, refine: bool, overwrite: bool
+) -> None:
     """Refuse, before any work, an --sfm-dir that is a file, holds a previous model (unless ``overwrite``),
-    or where an output would replace one of the ``inputs``."""
+    or where an output would replace one of the ``inputs`` or lie in the reference ``model``."""
     if sfm_dir.exists() and not sfm_dir.is_dir():
         raise XRefineError(f"{sfm_dir}: --sfm-dir exists and is not a folder")
     outputs = [sfm_dir / name for name in (DATABASE, *MODEL_FILES, *((REFINED_FEATURES,) if refine else ()))]
-    for path in inputs:
-        if path.exists() and any(out.exists() and out.samefile(path) for out in outputs):
-            raise XRefineError(
-                f"{path}: is an input and an output of --sfm-dir; the inputs are never modified"
-            )
+    check_outputs(  # (overwrite: an earlier model is refused below, by name)
+        [("--sfm-dir", out) for out in outputs],
+        inputs,
+        sealed=[("--reference-model", model)],
+        overwrite=True,
+        created=("--sfm-dir",),
+        error=XRefineError,
+    )
     existing = [out.name for out in outputs if out.exists()]
     if existing and not overwrite:
         raise XRefineError(
@@ -88,7 +95,13 @@ def main(
     """
     sfm_dir, image_dir, pairs = Path(sfm_dir), Path(image_dir), Path(pairs)
     features, matches = Path(features), Path(matches)
-    check_sfm_dir(sfm_dir, [features, matches, pairs], refine, overwrite)
+    inputs = [
+        ("--features", features),
+        ("--matches", matches),
+        ("--pairs", pairs),
+        ("--image-dir", image_dir),
+    ]
+    check_sfm_dir(sfm_dir, [*inputs, ("--weights", weights)], Path(reference_model), refine, overwrite)
     if not image_dir.is_dir():
         raise XRefineError(f"{image_dir}: image folder not found")
     model = tri.read_reconstruction(reference_model)

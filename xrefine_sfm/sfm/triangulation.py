@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from eval_eth3d.outputs import check_outputs
+
 from .. import XRefineError, logger
 from ..colmap.database import create_database_from_reconstruction, open_checked, open_database, snapshot
 
@@ -30,6 +32,8 @@ RANSAC_MAX_ERROR = 4.0  # px, COLMAP's default
 MIN_NUM_INLIERS = 15  # COLMAP's default
 KNOWN_POSE_MAX_ERROR = 4.0  # px, as hloc's known-pose verification with unit keypoint noise
 STAGING_SUFFIX = ".xrefine-tmp"
+MODEL_FILES = ("cameras.bin", "images.bin", "points3D.bin", "rigs.bin", "frames.bin")
+OUTPUT_FILES = (*MODEL_FILES, "reconstruction.ply", "database.db", "summary.json")  # what main writes
 
 
 @dataclass
@@ -307,6 +311,14 @@ def main(
     """
     database, image_dir, output_dir = Path(database), Path(image_dir), Path(output_dir)
     check_output(output_dir, overwrite)
+    check_outputs(
+        [("--output", output_dir / name) for name in OUTPUT_FILES],
+        [("--database", database), ("--image-path", image_dir)],
+        sealed=[("--reference-model", reference_model)],
+        overwrite=overwrite,
+        created=("--output",),
+        error=XRefineError,
+    )
     if not database.is_file():
         raise XRefineError(f"{database}: database not found")
     if not image_dir.is_dir():

@@ -11,10 +11,13 @@ Official checkpoints are refused, as by ``--init-weights``: their licence (AGPL-
 from __future__ import annotations
 
 import hashlib
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
 import torch
+
+from eval_eth3d.outputs import check_outputs
 
 from .. import XRefineError
 from ..network.model import XRefineNet
@@ -30,7 +33,10 @@ def _checked_fractions(count: int, fractions: Sequence[float] | None) -> list[fl
         return [1.0 / count] * count
     if len(fractions) != count:
         raise XRefineError(f"{len(fractions)} fractions for {count} weights files (give one per file)")
-    if any(f <= 0 for f in fractions) or abs(sum(fractions) - 1.0) > FRACTION_TOLERANCE:
+    if (
+        not all(math.isfinite(f) and f > 0 for f in fractions)
+        or abs(sum(fractions) - 1.0) > FRACTION_TOLERANCE
+    ):
         raise XRefineError(f"fractions {list(fractions)} must be positive and sum to 1")
     return [float(f) for f in fractions]
 
@@ -68,12 +74,20 @@ def main(
     overwrite: bool = False,
 ) -> Path:
     """Average ``inputs`` into ``output`` (.pt + .json sidecar naming every parent, its sha256 and share)."""
-    output = Path(output).with_suffix(".pt")
+    output = Path(output)
+    if output.is_dir():
+        raise XRefineError(
+            f"{output}: --output is a folder; name the weights file, e.g. {output / 'soup.pt'}"
+        )
+    output = output.with_suffix(".pt")
     sources = [weights_path(spec).resolve() for spec in inputs]
-    if output.resolve() in sources:
-        raise XRefineError(f"{output}: is one of the inputs; write the average to a new file")
-    if output.exists() and not overwrite:
-        raise XRefineError(f"{output}: exists (use --overwrite to replace it)")
+    check_outputs(
+        [("--output", output), ("--output", output.with_suffix(".json"))],
+        [("WEIGHTS", path) for source in sources for path in (source, source.with_suffix(".json"))],
+        overwrite=overwrite,
+        created=("--output",),
+        error=XRefineError,
+    )
     shares = _checked_fractions(len(inputs), fractions)
     model = average_weights(inputs, shares)
     parents = [
