@@ -2,10 +2,11 @@
 
 All work happens on a private copy in the target's folder (same filesystem, so ``os.replace`` is atomic):
 1. before any work, refuse targets that cannot be written or must not be (``DatabaseUpdate()``: an existing
-   ``--output`` without ``overwrite``, a folder, SQLite's side-file names, the input itself, a read-only file);
-2. check the user's database and lock it: in place, the SQLite write lock (no other process can commit a
-   change that the replacement would lose); with ``--output``, only a read-only snapshot; remove working
-   copies that runs which ended (killed) left in the target's folder;
+   ``--output`` without ``overwrite``, a folder, SQLite's side-file names, an input (``eval_eth3d.outputs``),
+   a read-only file);
+2. check the user's database (``PRAGMA quick_check``) and lock it: in place, the SQLite write lock (no other
+   process can commit a change that the replacement would lose); with ``--output``, only a read-only
+   snapshot; remove working copies that runs which ended (killed) left in the target's folder;
 3. copy it with SQLite's backup API into ``.NAME.PID.XXXX.xrefine-tmp`` next to the target;
 4. the caller reads and writes that copy (through pycolmap, which modifies whatever it opens);
 5. ``commit``: record the run in the copy, give it the input's journal mode, flush it to disk, check that
@@ -29,7 +30,7 @@ from pathlib import Path
 from eval_eth3d.outputs import check_outputs
 
 from .. import XRefineError, logger
-from .database import finish_copy, is_wal, open_checked, read_runs, snapshot
+from .database import check_integrity, finish_copy, is_wal, open_checked, read_runs, snapshot
 
 TMP_SUFFIX = ".xrefine-tmp"
 BACKUP_SUFFIX = ".bak"
@@ -87,6 +88,7 @@ class DatabaseUpdate:
         before = _identity(self.database)
         connection = open_checked(self.database, writable=self.in_place)
         try:
+            check_integrity(connection, self.database)
             self.runs = read_runs(connection)
             self._wal = is_wal(self.database)
             self._identity = _identity(self.database)

@@ -75,15 +75,19 @@ def open_checked(path: Path, writable: bool) -> sqlite3.Connection:
         raise XRefineError(f"{path}: database not found")
     if not path.is_file():
         raise XRefineError(f"{path}: not a file (expected a COLMAP database)")
+    wal = Path(f"{path}-wal")
+    unused_wal = is_wal(path) and (not wal.exists() or wal.stat().st_size == 0)  # nobody's pending changes
     try:
-        conn = _connect(path, "rw" if writable else "ro")
+        # To read a WAL database nobody has open, a read-write connection (that writes nothing): the last
+        # one to close removes the -wal and -shm files that SQLite creates; a read-only one leaves them.
+        conn = _connect(path, "rw" if writable or (unused_wal and not wal.exists()) else "ro", lock=writable)
     except sqlite3.OperationalError as err:
-        if writable or "readonly" not in str(err) or Path(f"{path}-wal").exists():
+        if writable or not unused_wal:
             raise _open_error(path, err) from None
-        # A WAL database in a folder we cannot write: SQLite cannot create its -shm file to read it. Without a
-        # -wal file nobody can be writing to it (a writer needs one), so it can be read as an immutable file.
+        # A WAL database in a folder we cannot write: SQLite cannot create its -shm file to read it. With no
+        # changes pending in a -wal file, the database file is complete: it can be read as an immutable file.
         try:
-            conn = _connect(path, "ro&immutable=1")
+            conn = _connect(path, "ro&immutable=1", lock=False)
         except sqlite3.Error as again:
             raise _open_error(path, again) from None
     except sqlite3.Error as err:
@@ -98,13 +102,29 @@ def open_checked(path: Path, writable: bool) -> sqlite3.Connection:
     return conn
 
 
-def _connect(path: Path, mode: str) -> sqlite3.Connection:
-    """A connection to ``path`` inside a started transaction (the write lock for ``mode=rw``)."""
+def check_integrity(conn: sqlite3.Connection, path: Path) -> None:
+    """SQLite's ``quick_check`` on the database behind ``conn``: a damaged file is refused before it is
+    refined (in place it would stay damaged). It reads every page once and checks the b-trees, not whether
+    the indexes agree with their tables (``integrity_check``, several times slower on large files)."""
+    try:
+        problems = [row[0] for row in conn.execute("PRAGMA quick_check(1)")]
+    except sqlite3.DatabaseError as err:
+        problems = [str(err)]
+    if problems != ["ok"]:
+        first = " ".join(problems[0].replace("*** in database main ***", "").split())
+        raise XRefineError(
+            f"{path}: the database is damaged (SQLite: {first[:160]}); restore it from a backup "
+            "(NAME.bak) or try `sqlite3 DB .recover`"
+        )
+
+
+def _connect(path: Path, mode: str, lock: bool) -> sqlite3.Connection:
+    """A connection to ``path`` inside a started transaction (with ``lock``, the write lock)."""
     conn = sqlite3.connect(
         f"{path.resolve().as_uri()}?mode={mode}", uri=True, timeout=LOCK_TIMEOUT_S, isolation_level=None
     )
     try:
-        conn.execute("BEGIN IMMEDIATE" if mode == "rw" else "BEGIN")
+        conn.execute("BEGIN IMMEDIATE" if lock else "BEGIN")
         conn.execute("SELECT count(*) FROM sqlite_master").fetchone()  # takes the read lock now
     except sqlite3.Error:
         conn.close()
@@ -265,6 +285,17 @@ def _keypoint_array(kps: np.ndarray) -> np.ndarray:
     return kps if kps.ndim == 2 and kps.shape[1] >= 2 else np.zeros((0, 2), np.float32)
 
 
+def check_finite_keypoints(keypoints: np.ndarray, image: str, label: Path | str) -> None:
+    """One clear error for a NaN or infinite keypoint, which COLMAP would put into a model unnoticed."""
+    bad = ~np.isfinite(keypoints[:, :2]).all(axis=1)
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise XRefineError(
+            f"{label}: keypoint {k} of image {image!r} is not a finite number "
+            f"({keypoints[k, 0]}, {keypoints[k, 1]})"
+        )
+
+
 def validate(contents: DatabaseContents, label: Path) -> None:
     """One clear error for the first problem that would make refinement meaningless or crash."""
     if not contents.images:
@@ -273,13 +304,7 @@ def validate(contents: DatabaseContents, label: Path) -> None:
         raise XRefineError(f"{label}: the database has no keypoints (run feature extraction first)")
     for im in contents.images:
         kps = contents.keypoints[im.image_id]
-        bad = ~np.isfinite(kps[:, :2]).all(axis=1)
-        if bad.any():
-            k = int(np.flatnonzero(bad)[0])
-            raise XRefineError(
-                f"{label}: keypoint {k} of image {im.name!r} is not a finite number "
-                f"({kps[k, 0]}, {kps[k, 1]})"
-            )
+        check_finite_keypoints(kps, im.name, label)
         margin = FAR_OUTSIDE * max(im.width, im.height)
         outside = (
             (kps[:, 0] < -margin)

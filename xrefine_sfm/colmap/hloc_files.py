@@ -24,7 +24,7 @@ import pycolmap
 
 from .. import XRefineError
 from ..network.images import READ_FLAGS
-from .database import open_database
+from .database import check_finite_keypoints, open_database
 
 HLOC_TO_COLMAP = 0.5  # added to hloc keypoints to get COLMAP's
 
@@ -100,6 +100,7 @@ def read_keypoints(features: h5py.File, name: str) -> np.ndarray:
             f"{features.filename}: {name}/keypoints is {keypoints.dtype} of shape "
             f"{keypoints.shape}, expected N x 2 floats"
         )
+    check_finite_keypoints(keypoints, name, features.filename)
     return keypoints
 
 

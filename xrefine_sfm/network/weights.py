@@ -82,8 +82,19 @@ def build_model(state_dict: dict[str, torch.Tensor], variant: str, head: str, so
         problems.append(f"wrong shapes {wrong[:3]}")
     if problems:
         raise XRefineError(f"{source}: not an XRefine {variant} state dict: {'; '.join(problems)}")
+    check_finite(state_dict, source, "holds")
     model.load_state_dict({k: v.float() for k, v in state_dict.items()})
     return model.eval()
+
+
+def check_finite(state_dict: dict[str, torch.Tensor], path: Path, verb: str) -> None:
+    """A NaN or infinite parameter makes every output NaN: refinement would silently move nothing."""
+    bad = [k for k, v in state_dict.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise XRefineError(
+            f"{path}: {verb} non-finite parameters (NaN or inf) in {len(bad)} of {len(state_dict)} tensors, "
+            f"e.g. {bad[0]}: not a usable network"
+        )
 
 
 def load_official(path: Path, head: str | None = None) -> XRefineNet:
@@ -154,6 +165,10 @@ def load_weights(spec: str | Path, head: str | None = None) -> XRefineNet:
             f"{path}: weights not found (pass a path to an official .pth or to our .pt "
             f"format, or a shipped name: {names})"
         )
+    if path.is_dir():
+        raise XRefineError(f"{path}: is a folder, not a weights file (.pt of ours or an official .pth)")
+    if path.stat().st_size == 0:
+        raise XRefineError(f"{path}: the weights file is empty (0 bytes; an interrupted copy?)")
     if path.suffix == ".pth":
         return load_official(path, head)
     return load_ours(path, head)
@@ -164,6 +179,7 @@ def save_weights(model: XRefineNet, path: str | Path, provenance: dict | None = 
     path = Path(path).with_suffix(".pt")
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu().float().contiguous() for k, v in model.state_dict().items()}
+    check_finite(state, path, "refused to write")
     torch.save(state, path)
     meta = {
         "format_version": FORMAT_VERSION,
@@ -173,5 +189,5 @@ def save_weights(model: XRefineNet, path: str | Path, provenance: dict | None = 
         "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
         "provenance": provenance or {},
     }
-    path.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")
+    path.with_suffix(".json").write_text(json.dumps(meta, indent=2, allow_nan=False) + "\n")
     return path

@@ -25,7 +25,14 @@ import pycolmap
 from eval_eth3d.outputs import check_outputs
 
 from .. import XRefineError, logger
-from ..colmap.database import create_database_from_reconstruction, open_checked, open_database, snapshot
+from ..colmap.database import (
+    check_finite_keypoints,
+    check_integrity,
+    create_database_from_reconstruction,
+    open_checked,
+    open_database,
+    snapshot,
+)
 
 VERIFICATIONS = ("ransac", "known-pose", "none")
 RANSAC_MAX_ERROR = 4.0  # px, COLMAP's default
@@ -77,6 +84,7 @@ def private_copy(source_db: Path, work_dir: Path) -> Path:
     """A snapshot of the user's database to read from: pycolmap writes to every file it opens."""
     conn = open_checked(source_db, writable=False)
     try:
+        check_integrity(conn, source_db)
         copy = work_dir / "source.db"
         snapshot(conn, copy)
     finally:
@@ -84,17 +92,22 @@ def private_copy(source_db: Path, work_dir: Path) -> Path:
     return copy
 
 
-def import_features_and_matches(source_db: Path, target_db: Path, model: pycolmap.Reconstruction) -> int:
+def import_features_and_matches(
+    source_db: Path, target_db: Path, model: pycolmap.Reconstruction, label: Path
+) -> int:
     """Copy keypoints and raw matches by image name; returns the number of matched pairs imported.
 
     Images of the model that the source database lacks get no keypoints (they stay unconstrained).
-    ``source_db`` is opened with pycolmap, so pass a private copy of a user's file.
+    ``source_db`` is opened with pycolmap, so pass a private copy of a user's file (``label``, for errors).
     """
     id_by_name = {im.name: im.image_id for im in model.images.values()}
     with open_database(source_db) as src:
         source_names = {im.image_id: im.name for im in src.read_all_images()}
         keypoints = {source_names[i]: src.read_keypoints(i) for i in source_names if src.exists_keypoints(i)}
         pair_ids, matches = src.read_all_matches()
+    for name, kps in keypoints.items():
+        if name in id_by_name:
+            check_finite_keypoints(np.asarray(kps), name, label)
     with open_database(target_db) as dst:
         for name, kps in keypoints.items():
             if name in id_by_name:
@@ -200,7 +213,9 @@ def prepare_database(
     if verification not in VERIFICATIONS:
         raise XRefineError(f"unknown verification {verification!r}; choose from {', '.join(VERIFICATIONS)}")
     create_database_from_reconstruction(model, database_path)
-    num_pairs = import_features_and_matches(private_copy(source_db, work_dir), database_path, model)
+    num_pairs = import_features_and_matches(
+        private_copy(source_db, work_dir), database_path, model, source_db
+    )
     logger.info("triangulation 2/3: verifying the matches of %d image pairs (%s)", num_pairs, verification)
     if verification == "ransac":
         verify_ransac(database_path, work_dir)
