@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from .geometry import inverse_rigid, row_dot, squared_norm, transform_points
 from .inputs import Scan
+from .interrupts import sigint_deferred
 from .voxels import GRID_SHIFTS, CellKeys, cell_histograms
 
 
@@ -140,9 +141,10 @@ def _test_rays(
     directions = np.divide(
         points, ranges64[:, None], out=np.tile([1.0, 0.0, 0.0], (len(points), 1)), where=ranges64[:, None] > 0
     )
-    neighbours = rays.tree.query_ball_point(
-        directions, 2 * np.sin(half_angle / 2), return_sorted=False, workers=workers
-    )
+    with sigint_deferred():
+        neighbours = rays.tree.query_ball_point(
+            directions, 2 * np.sin(half_angle / 2), return_sorted=False, workers=workers
+        )
     counts = np.fromiter(map(len, neighbours), np.intp, len(neighbours))
     query = np.repeat(np.arange(len(points)), counts)
     ray = np.fromiter(itertools.chain.from_iterable(neighbours), np.intp, int(counts.sum()))

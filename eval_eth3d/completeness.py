@@ -16,6 +16,7 @@ from tqdm import tqdm
 
 from .geometry import squared_norm
 from .inputs import Scan, global_chunks, num_chunks
+from .interrupts import sigint_deferred
 from .voxels import GRID_SHIFTS, CellKeys, cell_histograms
 
 
@@ -64,7 +65,8 @@ def compute_completeness(
         desc="completeness",
         unit="chunk",
     ):
-        _, index = tree.query(points, k=1, distance_upper_bound=search_radius, workers=workers)
+        with sigint_deferred():
+            _, index = tree.query(points, k=1, distance_upper_bound=search_radius, workers=workers)
         found = index < len(reconstruction)
         squared = np.full(len(points), np.inf, np.float32)
         squared[found] = squared_norm(points[found] - reconstruction[index[found]])

@@ -62,8 +62,12 @@ def read_pairs(path: Path) -> list[tuple[str, str]]:
     path = Path(path)
     if not path.is_file():
         raise XRefineError(f"{path}: pairs file not found")
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError as err:
+        raise XRefineError(f"{path}: not a text pairs file (byte {err.start} is not UTF-8)") from None
     pairs, seen = [], set()
-    for number, line in enumerate(path.read_text().splitlines(), 1):
+    for number, line in enumerate(text.splitlines(), 1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
         names = line.split()
