@@ -75,11 +75,9 @@ def test_not_a_colmap_database(capsys, tmp_path, grid_scene, weights):
 
 def test_no_images_or_no_keypoints(capsys, tmp_path, grid_scene, weights):
     no_images = empty_database(tmp_path / "no_images.db", with_images=False)
-    assert f"{no_images}: the database has no images" in refine_error(
-        capsys, no_images, grid_scene.image_dir, weights=weights
-    )
+    assert f"{no_images}: no images" in refine_error(capsys, no_images, grid_scene.image_dir, weights=weights)
     no_keypoints = empty_database(tmp_path / "no_keypoints.db", with_images=True)
-    assert f"{no_keypoints}: the database has no keypoints" in refine_error(
+    assert f"{no_keypoints}: no keypoints" in refine_error(
         capsys, no_keypoints, grid_scene.image_dir, weights=weights
     )
 

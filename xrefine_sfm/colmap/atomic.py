@@ -83,8 +83,9 @@ class DatabaseUpdate:
         return self.output if self.output is not None else Path(os.path.realpath(self.database))
 
     def __enter__(self) -> DatabaseUpdate:
-        if not self.scratch:
-            remove_stale_copies(self.target)
+        for target in {self.target, Path(os.path.realpath(self.database))}:  # (a dry run's too)
+            if os.access(target.parent, os.W_OK | os.X_OK):
+                remove_stale_copies(target)
         before = _identity(self.database)
         connection = open_checked(self.database, writable=self.in_place)
         try:
@@ -272,8 +273,7 @@ def _new_work_path(folder: Path | None, name: str) -> Path:
     except OSError as err:
         raise XRefineError(
             f"{folder / name if folder else name}: cannot create a working copy in "
-            f"{folder or 'the temp folder'} ({err.strerror}); pass --output to write "
-            "elsewhere"
+            f"{folder or 'the temp folder'} ({err.strerror})"
         ) from None
     os.close(fd)
     return Path(path)

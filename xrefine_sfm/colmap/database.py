@@ -16,6 +16,7 @@ different SQLite libraries whose POSIX locks do not see each other.
 
 from __future__ import annotations
 
+import os
 import sqlite3
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -83,6 +84,12 @@ def open_checked(path: Path, writable: bool) -> sqlite3.Connection:
         conn = _connect(path, "rw" if writable or (unused_wal and not wal.exists()) else "ro", lock=writable)
     except sqlite3.OperationalError as err:
         if writable or not unused_wal:
+            if not writable and is_wal(path) and not os.access(path.parent, os.W_OK | os.X_OK):
+                raise XRefineError(
+                    f"{path}: cannot read it in the read-only folder {path.parent}: its {wal.name} file "
+                    "holds changes that SQLite reads only with a -shm file it cannot create there; copy "
+                    f"the database with its {wal.name} to a folder you can write"
+                ) from None
             raise _open_error(path, err) from None
         # A WAL database in a folder we cannot write: SQLite cannot create its -shm file to read it. With no
         # changes pending in a -wal file, the database file is complete: it can be read as an immutable file.
@@ -299,9 +306,9 @@ def check_finite_keypoints(keypoints: np.ndarray, image: str, label: Path | str)
 def validate(contents: DatabaseContents, label: Path) -> None:
     """One clear error for the first problem that would make refinement meaningless or crash."""
     if not contents.images:
-        raise XRefineError(f"{label}: the database has no images")
+        raise XRefineError(f"{label}: no images")
     if not any(len(k) for k in contents.keypoints.values()):
-        raise XRefineError(f"{label}: the database has no keypoints (run feature extraction first)")
+        raise XRefineError(f"{label}: no keypoints (run feature extraction first)")
     for im in contents.images:
         kps = contents.keypoints[im.image_id]
         check_finite_keypoints(kps, im.name, label)

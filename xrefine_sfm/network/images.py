@@ -18,6 +18,14 @@ from .. import XRefineError
 READ_FLAGS = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
 
 
+def check_image_folder(path: Path) -> None:
+    """One clear error for an image folder that is missing or is a file, before any work."""
+    if not path.exists():
+        raise XRefineError(f"{path}: image folder not found")
+    if not path.is_dir():
+        raise XRefineError(f"{path}: is a file, not the folder of the images")
+
+
 def working_size(width: int, height: int, max_edge: int) -> tuple[int, int]:
     """(width, height) with the long edge at most ``max_edge`` (0: full resolution)."""
     if max_edge <= 0 or max(width, height) <= max_edge:

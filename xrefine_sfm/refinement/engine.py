@@ -35,7 +35,7 @@ from ..colmap.database import (
     read_database,
     write_keypoints,
 )
-from ..network.images import missing_images, working_size
+from ..network.images import check_image_folder, missing_images, working_size
 from ..network.model import XRefineNet
 from ..network.weights import load_weights, shipped_weights
 from ..sfm.reconstruction_tracks import GEOMETRY_STRATEGIES, ModelObservations, read_observations
@@ -102,8 +102,7 @@ def refine_database(
     options.check()
     database, image_path = Path(database), Path(image_path)
     output = Path(output) if output is not None else None
-    if not image_path.is_dir():
-        raise XRefineError(f"{image_path}: image folder not found")
+    check_image_folder(image_path)
     update = DatabaseUpdate(
         database, output, options.backup, options.dry_run, options.overwrite
     )  # checks targets

@@ -27,6 +27,7 @@ from eval_eth3d.outputs import check_outputs
 from .. import XRefineError, logger
 from ..colmap.database import create_database, read_database
 from ..colmap.hloc_files import image_size, import_into_database, open_h5, read_hloc, to_hloc
+from ..network.images import check_image_folder
 from .report import RefinementReport
 from .tracks import MODEL_STRATEGIES, REFERENCE_STRATEGIES
 
@@ -137,8 +138,7 @@ def refine_hloc_features(
     check_features_output(
         output, hloc_inputs(features, matches, pairs, image_dir, refine_options.get("weights")), overwrite
     )
-    if not image_dir.is_dir():
-        raise XRefineError(f"{image_dir}: image folder not found")
+    check_image_folder(image_dir)
     output.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix=".refine_hloc.", dir=output.parent) as tmp:
         source, refined = Path(tmp) / "hloc.db", Path(tmp) / "refined.db"

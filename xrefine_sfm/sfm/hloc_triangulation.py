@@ -33,6 +33,7 @@ from ..colmap.hloc_files import (
     read_hloc,
     read_pairs,
 )
+from ..network.images import check_image_folder
 from ..refinement.hloc import refine_hloc_features
 from . import triangulation as tri
 
@@ -102,8 +103,7 @@ def main(
         ("--image-dir", image_dir),
     ]
     check_sfm_dir(sfm_dir, [*inputs, ("--weights", weights)], Path(reference_model), refine, overwrite)
-    if not image_dir.is_dir():
-        raise XRefineError(f"{image_dir}: image folder not found")
+    check_image_folder(image_dir)
     model = tri.read_reconstruction(reference_model)
     id_by_name = {im.name: im.image_id for im in model.images.values()}
     check_pairs(pairs, read_pairs(pairs), sorted(id_by_name))

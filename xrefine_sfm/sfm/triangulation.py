@@ -33,6 +33,7 @@ from ..colmap.database import (
     open_database,
     snapshot,
 )
+from ..network.images import check_image_folder
 
 VERIFICATIONS = ("ransac", "known-pose", "none")
 RANSAC_MAX_ERROR = 4.0  # px, COLMAP's default
@@ -325,6 +326,8 @@ def main(
     verified database used) and ``summary.json``. Every input and output is checked before any work.
     """
     database, image_dir, output_dir = Path(database), Path(image_dir), Path(output_dir)
+    if num_threads == 0 or num_threads < -1:
+        raise XRefineError(f"--threads {num_threads}: must be at least 1, or -1 for all cores")
     check_output(output_dir, overwrite)
     check_outputs(
         [("--output", output_dir / name) for name in OUTPUT_FILES],
@@ -336,8 +339,7 @@ def main(
     )
     if not database.is_file():
         raise XRefineError(f"{database}: database not found")
-    if not image_dir.is_dir():
-        raise XRefineError(f"{image_dir}: image folder not found")
+    check_image_folder(image_dir)
     model = read_reconstruction(reference_model)
     check_names(model, database_image_names(database), database, Path(reference_model))
     try:
