@@ -135,3 +135,19 @@ def test_dry_runs_and_outputs_remove_stale_copies_too(grid_db, tmp_path, extra):
     done = subprocess.run(cli(grid_db.database, grid_db.image_dir, *extra), capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert not stale.exists() and f"removed {stale}, left by a run that ended" in done.stderr
+
+
+@pytest.mark.parametrize("mode", ["DELETE", "WAL"])
+def test_a_read_only_folder_is_named_as_the_folder(grid_db, mode):
+    """In place, a writable database in a read-only folder: the folder is what cannot be written."""
+    database = grid_db.database
+    sqlite3.connect(database).execute(f"PRAGMA journal_mode={mode}").close()
+    os.chmod(database.parent, 0o555)
+    try:
+        done = unprivileged(cli(database, grid_db.image_dir))
+    finally:
+        os.chmod(database.parent, 0o755)
+    assert done.returncode == 2 and done.stderr.strip() == (
+        f"xrefine-sfm refine: error: {database}: cannot write in the folder {database.parent} (no "
+        "permission); pass --output to write elsewhere"
+    )
