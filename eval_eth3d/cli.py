@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import sys
 import time
 from pathlib import Path
@@ -30,7 +29,7 @@ from .evaluate import (
 )
 from .inputs import load_reconstruction, load_scans
 from .mlp import read_mlp
-from .outputs import check_outputs
+from .outputs import check_outputs, write_atomically
 
 logger = logging.getLogger("eval_eth3d")
 
@@ -241,16 +240,6 @@ def evaluate_and_write(args: argparse.Namespace, reconstruction: np.ndarray) -> 
             **result.to_dict(),
         }
         write_atomically(args.json, json.dumps(record, indent=2) + "\n")
-
-
-def write_atomically(path: Path, text: str) -> None:
-    """``path`` holds its old content or all of ``text``, whenever the process is stopped."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -8,6 +8,7 @@ input folder, read as a whole (a COLMAP model), takes no new file either: a ``.b
 
 It lives here because the evaluator imports nothing of ``xrefine_sfm``, which builds on the evaluator: every
 command of both uses this one module. ``error`` is the caller's error type (``XRefineError`` in xrefine-sfm).
+``write_atomically`` writes the small result files (``--json``, ``--report``) that come last.
 """
 
 from __future__ import annotations
@@ -94,3 +95,14 @@ def _check_folder(path: Path, flag: str, create: bool, error: type[Exception]) -
         raise error(f"{path}: {folder} is a file, not a folder")
     if not os.access(folder, os.W_OK | os.X_OK):
         raise error(f"{path}: cannot write in the folder {folder} (no permission)")
+
+
+def write_atomically(path: Path, text: str) -> None:
+    """``path`` holds its old content or all of ``text``, whenever the process is stopped (a JSON result
+    or report written last must not be left half-written)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from eval_eth3d.outputs import write_atomically
+
 CONFIDENCE_BINS = 10  # equal bins over [0, 1]
 PHASES = ("read", "tracks", "decode_patches", "inference", "write")
 
@@ -94,7 +96,7 @@ class RefinementReport:
         return asdict(self)
 
     def to_json(self, path: Path) -> None:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+        write_atomically(Path(path), json.dumps(self.to_dict(), indent=2) + "\n")
 
     def summary(self) -> str:
         """A few lines for the terminal."""
