@@ -343,3 +343,36 @@ def test_threads_must_be_positive(capsys, grid_db, threads):
     assert f"--threads {threads}: must be at least 1" in message
     with pytest.raises(XRefineError, match=f"--threads {threads}"):
         refine_database(grid_db.database, grid_db.image_dir, threads=threads)
+
+
+def test_an_older_schema_is_kept(capsys, grid_db):
+    """A COLMAP 3.8 database came back in COLMAP 4's schema (pycolmap upgrades what it opens): tables added,
+    columns added. Made here from the grid database by removing what COLMAP 4 added (as colmap 3.8's own
+    databases lack it); after refinement only the keypoints' blobs and our xrefine_runs table differ."""
+    conn = sqlite3.connect(grid_db.database)
+    for table in ("rigs", "rig_sensors", "frames", "frame_data", "pose_priors"):
+        conn.execute(f"DROP TABLE IF EXISTS {table}")
+    for column in ("camera1", "camera2"):
+        if column in {row[1] for row in conn.execute("PRAGMA table_info(two_view_geometries)")}:
+            conn.execute(f"ALTER TABLE two_view_geometries DROP COLUMN {column}")
+    conn.commit()
+    tables = ("cameras", "images", "keypoints", "descriptors", "matches", "two_view_geometries")
+
+    def contents(path: Path) -> tuple[dict, dict]:
+        with sqlite3.connect(path) as c:
+            schema = {name: sql for name, sql in c.execute("SELECT name, sql FROM sqlite_master")}
+            rows = {t: c.execute(f"SELECT * FROM {t} ORDER BY 1").fetchall() for t in schema if t in tables}
+        return schema, rows
+
+    schema, rows = contents(grid_db.database)
+    conn.close()
+    assert refine(capsys, grid_db.database, grid_db.image_dir)[0] == 0
+    schema_after, rows_after = contents(grid_db.database)
+    assert {k: v for k, v in schema_after.items() if k != "xrefine_runs"} == schema
+    assert {t: r for t, r in rows_after.items() if t != "keypoints"} == {
+        t: r for t, r in rows.items() if t != "keypoints"
+    }
+    assert rows_after["keypoints"] != rows["keypoints"]
+    assert [(i, r, c) for i, r, c, _ in rows_after["keypoints"]] == [
+        (i, r, c) for i, r, c, _ in rows["keypoints"]
+    ]

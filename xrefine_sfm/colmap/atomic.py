@@ -8,7 +8,8 @@ All work happens on a private copy in the target's folder (same filesystem, so `
    process can commit a change that the replacement would lose); with ``--output``, only a read-only
    snapshot; remove working copies that runs which ended (killed) left in the target's folder;
 3. copy it with SQLite's backup API into ``.NAME.PID.XXXX.xrefine-tmp`` next to the target;
-4. the caller reads and writes that copy (through pycolmap, which modifies whatever it opens);
+4. the caller reads a second copy of it (``read_path``: pycolmap brings whatever it opens to COLMAP 4's
+   schema) and writes the first with ``sqlite3`` only, so that the file committed keeps the input's schema;
 5. ``commit``: record the run in the copy, give it the input's journal mode, flush it to disk, check that
    nobody else has the database open or replaced it meanwhile, hard-link the original to ``NAME.bak`` (or
    ``NAME.bak.1``, ... : an existing backup is never replaced), then ``os.replace`` the copy onto the file
@@ -41,7 +42,8 @@ _WORK_NAME = re.compile(r"\.(\d+)\.[a-z0-9_]+" + re.escape(TMP_SUFFIX) + r"(-wal
 
 class DatabaseUpdate:
     """``update = DatabaseUpdate(db, output)`` refuses impossible targets at once (before the caller's heavy
-    work); ``with update:`` work on ``update.work_path``, then ``update.commit(run)``.
+    work); ``with update:`` read ``update.read_path`` (pycolmap may open it), write ``update.work_path`` with
+    ``sqlite3`` only, then ``update.commit(run)``.
 
     ``scratch`` (a dry run): the copy goes to the system's temporary folder and cannot be committed.
     ``overwrite``: an existing ``output`` may be replaced. ``update.runs`` are the refinements recorded in the
@@ -62,6 +64,7 @@ class DatabaseUpdate:
         self.scratch = scratch
         self.in_place = self.output is None and not scratch
         self.work_path: Path | None = None
+        self.read_path: Path | None = None  # what the caller reads with pycolmap (a copy of work_path)
         self.backup_path: Path | None = None
         self.kept_path: Path | None = (
             None  # where the refined copy stayed when the database could not be replaced
@@ -112,10 +115,15 @@ class DatabaseUpdate:
             else:
                 snapshot(connection, self.work_path)
                 connection.close()
+            self.read_path = self.work_path
+            if not self.scratch:  # pycolmap changes the schema of what it opens: not of the file committed
+                self.read_path = _new_work_path(self.target.parent, self.target.name)
+                shutil.copyfile(self.work_path, self.read_path)
         except BaseException:
             connection.close()
             self._lock = None
-            self._remove_work()
+            _remove_copy(self.read_path)
+            _remove_copy(self.work_path)
             raise
         return self
 
@@ -182,8 +190,9 @@ class DatabaseUpdate:
 
     def __exit__(self, *exc) -> None:
         self._release()
+        _remove_copy(self.read_path)
         if not self._done:
-            self._remove_work()
+            _remove_copy(self.work_path)
 
     def _release(self) -> None:
         if self._lock is not None:
@@ -191,11 +200,13 @@ class DatabaseUpdate:
             self._lock.close()
             self._lock = None
 
-    def _remove_work(self) -> None:
-        if self.work_path is None:
-            return
-        for suffix in ("", *SIDE_SUFFIXES):
-            Path(f"{self.work_path}{suffix}").unlink(missing_ok=True)
+
+def _remove_copy(path: Path | None) -> None:
+    """Delete a private copy and SQLite's files beside it."""
+    if path is None:
+        return
+    for suffix in ("", *SIDE_SUFFIXES):
+        Path(f"{path}{suffix}").unlink(missing_ok=True)
 
 
 def check_output(output: Path, database: Path, overwrite: bool) -> None:

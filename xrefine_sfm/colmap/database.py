@@ -5,8 +5,9 @@ creates COLMAP's tables in any SQLite file, and switches it to WAL mode):
 - ``open_checked`` looks at the user's file with Python's ``sqlite3`` only (read-only unless we are going to
   replace it): is it a COLMAP database, is another process writing to it, which runs refined it
   (``read_runs``). ``snapshot`` copies it with SQLite's backup API (consistent even with a WAL file next to it).
-- ``read_database`` / ``write_keypoints`` use pycolmap on that private copy, never on the user's file;
-  ``finish_copy`` then records the run in the copy (the ``xrefine_runs`` table) and restores its journal mode.
+- ``read_database`` uses pycolmap on a private copy, never on the user's file; ``write_keypoints`` writes
+  with ``sqlite3`` into another copy, which pycolmap never opened and so keeps the input's schema;
+  ``finish_copy`` then records the run in it (the ``xrefine_runs`` table) and restores its journal mode.
   ``open_database`` is the package's one pycolmap handle: the other steps (triangulation, hloc import, the
   benchmark) open the databases they build or privately copied through it.
 
@@ -340,11 +341,24 @@ def validate(contents: DatabaseContents, label: Path) -> None:
 
 
 def write_keypoints(path: Path, keypoints: dict[int, np.ndarray]) -> None:
-    """Replace the keypoints of the given images in ``path``, in one transaction; counts and order kept."""
-    with open_database(path) as db:
-        with pycolmap.DatabaseTransaction(db):
-            for image_id, kps in keypoints.items():
-                db.update_keypoints(image_id, np.ascontiguousarray(kps, np.float32))
+    """Replace the keypoints of the given images in ``path``, in one transaction; counts and order kept.
+
+    Written with ``sqlite3``, as COLMAP stores them (rows, cols, row-major float32 blob), so that the file
+    keeps its own schema: pycolmap would bring an older database (COLMAP 3.8) to COLMAP 4's."""
+    conn = sqlite3.connect(path, isolation_level=None)
+    try:
+        conn.execute("BEGIN IMMEDIATE")
+        for image_id, kps in keypoints.items():
+            kps = np.ascontiguousarray(kps, np.float32)
+            updated = conn.execute(
+                "UPDATE keypoints SET rows = ?, cols = ?, data = ? WHERE image_id = ?",
+                (kps.shape[0], kps.shape[1], kps.tobytes(), int(image_id)),
+            ).rowcount
+            if updated != 1:
+                raise RuntimeError(f"{path}: image {image_id} has no keypoints row to update")
+        conn.execute("COMMIT")
+    finally:
+        conn.close()
 
 
 def create_database(

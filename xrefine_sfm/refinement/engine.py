@@ -114,7 +114,7 @@ def refine_database(
         if not options.dry_run and not options.refine_again:
             _refuse_refined(database, update.runs)
         contents, images, tracks, scales = _read_tracks(
-            update.work_path, database, image_path, options, report
+            update.read_path, database, image_path, options, report
         )
         if options.dry_run:
             report.keypoints_unchanged = report.keypoints_total
