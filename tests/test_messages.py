@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import cv2  # noqa: F401  (before pycolmap)
+import numpy as np
 import pytest
 from test_bad_values import random_weights
 from test_outputs_never_inputs import fingerprint, refused, triangulate_argv
@@ -151,3 +152,23 @@ def test_a_read_only_folder_is_named_as_the_folder(grid_db, mode):
         f"xrefine-sfm refine: error: {database}: cannot write in the folder {database.parent} (no "
         "permission); pass --output to write elsewhere"
     )
+
+
+def test_hloc_features_are_not_called_a_database(capsys, grid_scene, tmp_path):
+    """An hloc features file without keypoints was 'the database has no keypoints'."""
+    from hloc_files import write_hloc_arrays
+
+    names = [grid_scene.names[i] for i in sorted(grid_scene.names)]
+    empty = np.zeros((0, 2), np.float32)
+    hloc = write_hloc_arrays(
+        tmp_path,
+        grid_scene.image_dir,
+        {n: empty for n in names},
+        {(names[0], names[1]): np.zeros((0, 2), int)},
+    )
+    message = refused(
+        capsys,
+        ["refine-hloc", "--features", hloc.features, "--matches", hloc.matches, "--pairs", hloc.pairs]
+        + ["--image-path", grid_scene.image_dir, "--output", tmp_path / "out.h5", "--quiet"],
+    )
+    assert message == f"{hloc.features}: no keypoints (run feature extraction first)"
