@@ -68,3 +68,16 @@ def test_cli_rejects_unknown_methods_before_any_work(synthetic_scene_small, tmp_
         in capsys.readouterr().err
     )
     assert not any(tmp_path.iterdir())
+
+
+def test_output_inside_the_dataset_is_refused(tmp_path, capsys):
+    """A results folder in --dataset-root would be found as a scene by the next run (issue 36's rule)."""
+    root = tmp_path / "ETH3D"
+    (root / "courtyard").mkdir(parents=True)
+    output = root / "results"
+    assert cli_main(["eth3d", "--dataset-root", str(root), "--output", str(output), "--quiet"]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"xrefine-sfm eth3d: error: {output / 'results.json'}: lies in the --dataset-root folder {root}, "
+        "which is read as a whole; write the outputs to another folder"
+    )
+    assert sorted(p.name for p in root.iterdir()) == ["courtyard"]

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from eval_eth3d.outputs import check_outputs
+
 from .. import XRefineError, logger
 from .dataset import find_scenes
 from .report import write_reports
@@ -26,8 +28,15 @@ def main(
                 "--weights is required for --refine xrefine: pass an official "
                 "*_adjust_only_second_keypoint.pth or weights in our format"
             )
-    found = find_scenes(dataset_root, scenes)
     output_dir = Path(output_dir)
+    check_outputs(  # (a folder in the dataset would be found as a scene; earlier results are resumed)
+        [("--output", output_dir / f"results.{ext}") for ext in ("json", "md", "csv", "png")],
+        sealed=[("--dataset-root", dataset_root)],
+        overwrite=True,
+        created=("--output",),
+        error=XRefineError,
+    )
+    found = find_scenes(dataset_root, scenes)
     output_dir.mkdir(parents=True, exist_ok=True)
     results = []
     for scene in found:
