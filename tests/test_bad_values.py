@@ -147,3 +147,13 @@ def test_an_empty_reconstruction_is_scored_with_a_warning(tmp_path):
         "F1-score is 0"
     ) in done.stderr
     assert json.loads(json_path.read_text())["num_reconstruction_points"] == 0
+
+
+def test_triangulate_refuses_a_damaged_database(capsys, tmp_path):
+    model_dir, database, image_dir = three_view_scene(tmp_path / "scene")
+    sqlite3.connect(database).execute("PRAGMA journal_mode=DELETE").close()
+    damage(database, "descriptors")
+    before = fingerprint(tmp_path)
+    message = refused(capsys, triangulate_argv(model_dir, database, image_dir, tmp_path / "out"))
+    assert message.startswith(f"{database}: the database is damaged (SQLite: ")
+    assert fingerprint(tmp_path) == before and not (tmp_path / "out").exists()
