@@ -2,12 +2,14 @@
 
 All work happens on a private copy in the target's folder (same filesystem, so ``os.replace`` is atomic):
 1. before any work, refuse targets that cannot be written or must not be (``DatabaseUpdate()``: an existing
-   ``--output`` without ``overwrite``, a folder, SQLite's side-file names, the input itself, a read-only file);
-2. check the user's database and lock it: in place, the SQLite write lock (no other process can commit a
-   change that the replacement would lose); with ``--output``, only a read-only snapshot; remove working
-   copies that runs which ended (killed) left in the target's folder;
+   ``--output`` without ``overwrite``, a folder, SQLite's side-file names, an input (``eval_eth3d.outputs``),
+   a read-only file);
+2. check the user's database (``PRAGMA quick_check``) and lock it: in place, the SQLite write lock (no other
+   process can commit a change that the replacement would lose); with ``--output``, only a read-only
+   snapshot; remove working copies that runs which ended (killed) left in the target's folder;
 3. copy it with SQLite's backup API into ``.NAME.PID.XXXX.xrefine-tmp`` next to the target;
-4. the caller reads and writes that copy (through pycolmap, which modifies whatever it opens);
+4. the caller reads a second copy of it (``read_path``: pycolmap brings whatever it opens to COLMAP 4's
+   schema) and writes the first with ``sqlite3`` only, so that the file committed keeps the input's schema;
 5. ``commit``: record the run in the copy, give it the input's journal mode, flush it to disk, check that
    nobody else has the database open or replaced it meanwhile, hard-link the original to ``NAME.bak`` (or
    ``NAME.bak.1``, ... : an existing backup is never replaced), then ``os.replace`` the copy onto the file
@@ -26,8 +28,10 @@ import sqlite3
 import tempfile
 from pathlib import Path
 
+from eval_eth3d.outputs import check_outputs
+
 from .. import XRefineError, logger
-from .database import finish_copy, is_wal, open_checked, read_runs, snapshot
+from .database import check_integrity, finish_copy, is_wal, open_checked, read_runs, snapshot
 
 TMP_SUFFIX = ".xrefine-tmp"
 BACKUP_SUFFIX = ".bak"
@@ -38,7 +42,8 @@ _WORK_NAME = re.compile(r"\.(\d+)\.[a-z0-9_]+" + re.escape(TMP_SUFFIX) + r"(-wal
 
 class DatabaseUpdate:
     """``update = DatabaseUpdate(db, output)`` refuses impossible targets at once (before the caller's heavy
-    work); ``with update:`` work on ``update.work_path``, then ``update.commit(run)``.
+    work); ``with update:`` read ``update.read_path`` (pycolmap may open it), write ``update.work_path`` with
+    ``sqlite3`` only, then ``update.commit(run)``.
 
     ``scratch`` (a dry run): the copy goes to the system's temporary folder and cannot be committed.
     ``overwrite``: an existing ``output`` may be replaced. ``update.runs`` are the refinements recorded in the
@@ -59,6 +64,7 @@ class DatabaseUpdate:
         self.scratch = scratch
         self.in_place = self.output is None and not scratch
         self.work_path: Path | None = None
+        self.read_path: Path | None = None  # what the caller reads with pycolmap (a copy of work_path)
         self.backup_path: Path | None = None
         self.kept_path: Path | None = (
             None  # where the refined copy stayed when the database could not be replaced
@@ -80,11 +86,13 @@ class DatabaseUpdate:
         return self.output if self.output is not None else Path(os.path.realpath(self.database))
 
     def __enter__(self) -> DatabaseUpdate:
-        if not self.scratch:
-            remove_stale_copies(self.target)
+        for target in {self.target, Path(os.path.realpath(self.database))}:  # (a dry run's too)
+            if os.access(target.parent, os.W_OK | os.X_OK):
+                remove_stale_copies(target)
         before = _identity(self.database)
         connection = open_checked(self.database, writable=self.in_place)
         try:
+            check_integrity(connection, self.database)
             self.runs = read_runs(connection)
             self._wal = is_wal(self.database)
             self._identity = _identity(self.database)
@@ -107,10 +115,15 @@ class DatabaseUpdate:
             else:
                 snapshot(connection, self.work_path)
                 connection.close()
+            self.read_path = self.work_path
+            if not self.scratch:  # pycolmap changes the schema of what it opens: not of the file committed
+                self.read_path = _new_work_path(self.target.parent, self.target.name)
+                shutil.copyfile(self.work_path, self.read_path)
         except BaseException:
             connection.close()
             self._lock = None
-            self._remove_work()
+            _remove_copy(self.read_path)
+            _remove_copy(self.work_path)
             raise
         return self
 
@@ -177,8 +190,9 @@ class DatabaseUpdate:
 
     def __exit__(self, *exc) -> None:
         self._release()
+        _remove_copy(self.read_path)
         if not self._done:
-            self._remove_work()
+            _remove_copy(self.work_path)
 
     def _release(self) -> None:
         if self._lock is not None:
@@ -186,11 +200,13 @@ class DatabaseUpdate:
             self._lock.close()
             self._lock = None
 
-    def _remove_work(self) -> None:
-        if self.work_path is None:
-            return
-        for suffix in ("", *SIDE_SUFFIXES):
-            Path(f"{self.work_path}{suffix}").unlink(missing_ok=True)
+
+def _remove_copy(path: Path | None) -> None:
+    """Delete a private copy and SQLite's files beside it."""
+    if path is None:
+        return
+    for suffix in ("", *SIDE_SUFFIXES):
+        Path(f"{path}{suffix}").unlink(missing_ok=True)
 
 
 def check_output(output: Path, database: Path, overwrite: bool) -> None:
@@ -204,18 +220,7 @@ def check_output(output: Path, database: Path, overwrite: bool) -> None:
         raise XRefineError(
             f"{output}: is a folder; --output names the refined database file (e.g. {output / database.name})"
         )
-    if output.exists() and database.exists() and os.path.samefile(output, database):
-        raise XRefineError(
-            f"{output}: --output is the input database; leave --output out to refine it in place "
-            "(a backup is kept)"
-        )
-    if (output.exists() or output.is_symlink()) and not overwrite:
-        raise XRefineError(
-            f"{output}: already exists; pass --overwrite to replace it, or choose another name"
-        )
-    if not output.parent.is_dir():
-        raise XRefineError(f"{output}: the output folder {output.parent} does not exist")
-    _check_writable_folder(output.parent, output)
+    check_outputs([("--output", output)], [("--database", database)], overwrite=overwrite, error=XRefineError)
 
 
 def check_in_place(database: Path) -> None:
@@ -279,8 +284,7 @@ def _new_work_path(folder: Path | None, name: str) -> Path:
     except OSError as err:
         raise XRefineError(
             f"{folder / name if folder else name}: cannot create a working copy in "
-            f"{folder or 'the temp folder'} ({err.strerror}); pass --output to write "
-            "elsewhere"
+            f"{folder or 'the temp folder'} ({err.strerror})"
         ) from None
     os.close(fd)
     return Path(path)

@@ -5,8 +5,9 @@ creates COLMAP's tables in any SQLite file, and switches it to WAL mode):
 - ``open_checked`` looks at the user's file with Python's ``sqlite3`` only (read-only unless we are going to
   replace it): is it a COLMAP database, is another process writing to it, which runs refined it
   (``read_runs``). ``snapshot`` copies it with SQLite's backup API (consistent even with a WAL file next to it).
-- ``read_database`` / ``write_keypoints`` use pycolmap on that private copy, never on the user's file;
-  ``finish_copy`` then records the run in the copy (the ``xrefine_runs`` table) and restores its journal mode.
+- ``read_database`` uses pycolmap on a private copy, never on the user's file; ``write_keypoints`` writes
+  with ``sqlite3`` into another copy, which pycolmap never opened and so keeps the input's schema;
+  ``finish_copy`` then records the run in it (the ``xrefine_runs`` table) and restores its journal mode.
   ``open_database`` is the package's one pycolmap handle: the other steps (triangulation, hloc import, the
   benchmark) open the databases they build or privately copied through it.
 
@@ -16,6 +17,7 @@ different SQLite libraries whose POSIX locks do not see each other.
 
 from __future__ import annotations
 
+import os
 import sqlite3
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,15 +77,25 @@ def open_checked(path: Path, writable: bool) -> sqlite3.Connection:
         raise XRefineError(f"{path}: database not found")
     if not path.is_file():
         raise XRefineError(f"{path}: not a file (expected a COLMAP database)")
+    wal = Path(f"{path}-wal")
+    unused_wal = is_wal(path) and (not wal.exists() or wal.stat().st_size == 0)  # nobody's pending changes
     try:
-        conn = _connect(path, "rw" if writable else "ro")
+        # To read a WAL database nobody has open, a read-write connection (that writes nothing): the last
+        # one to close removes the -wal and -shm files that SQLite creates; a read-only one leaves them.
+        conn = _connect(path, "rw" if writable or (unused_wal and not wal.exists()) else "ro", lock=writable)
     except sqlite3.OperationalError as err:
-        if writable or "readonly" not in str(err) or Path(f"{path}-wal").exists():
+        if writable or not unused_wal:
+            if not writable and is_wal(path) and not os.access(path.parent, os.W_OK | os.X_OK):
+                raise XRefineError(
+                    f"{path}: cannot read it in the read-only folder {path.parent}: its {wal.name} file "
+                    "holds changes that SQLite reads only with a -shm file it cannot create there; copy "
+                    f"the database with its {wal.name} to a folder you can write"
+                ) from None
             raise _open_error(path, err) from None
-        # A WAL database in a folder we cannot write: SQLite cannot create its -shm file to read it. Without a
-        # -wal file nobody can be writing to it (a writer needs one), so it can be read as an immutable file.
+        # A WAL database in a folder we cannot write: SQLite cannot create its -shm file to read it. With no
+        # changes pending in a -wal file, the database file is complete: it can be read as an immutable file.
         try:
-            conn = _connect(path, "ro&immutable=1")
+            conn = _connect(path, "ro&immutable=1", lock=False)
         except sqlite3.Error as again:
             raise _open_error(path, again) from None
     except sqlite3.Error as err:
@@ -98,13 +110,29 @@ def open_checked(path: Path, writable: bool) -> sqlite3.Connection:
     return conn
 
 
-def _connect(path: Path, mode: str) -> sqlite3.Connection:
-    """A connection to ``path`` inside a started transaction (the write lock for ``mode=rw``)."""
+def check_integrity(conn: sqlite3.Connection, path: Path) -> None:
+    """SQLite's ``quick_check`` on the database behind ``conn``: a damaged file is refused before it is
+    refined (in place it would stay damaged). It reads every page once and checks the b-trees, not whether
+    the indexes agree with their tables (``integrity_check``, several times slower on large files)."""
+    try:
+        problems = [row[0] for row in conn.execute("PRAGMA quick_check(1)")]
+    except sqlite3.DatabaseError as err:
+        problems = [str(err)]
+    if problems != ["ok"]:
+        first = " ".join(problems[0].replace("*** in database main ***", "").split())
+        raise XRefineError(
+            f"{path}: the database is damaged (SQLite: {first[:160]}); restore it from a backup "
+            "(NAME.bak) or try `sqlite3 DB .recover`"
+        )
+
+
+def _connect(path: Path, mode: str, lock: bool) -> sqlite3.Connection:
+    """A connection to ``path`` inside a started transaction (with ``lock``, the write lock)."""
     conn = sqlite3.connect(
         f"{path.resolve().as_uri()}?mode={mode}", uri=True, timeout=LOCK_TIMEOUT_S, isolation_level=None
     )
     try:
-        conn.execute("BEGIN IMMEDIATE" if mode == "rw" else "BEGIN")
+        conn.execute("BEGIN IMMEDIATE" if lock else "BEGIN")
         conn.execute("SELECT count(*) FROM sqlite_master").fetchone()  # takes the read lock now
     except sqlite3.Error:
         conn.close()
@@ -265,21 +293,26 @@ def _keypoint_array(kps: np.ndarray) -> np.ndarray:
     return kps if kps.ndim == 2 and kps.shape[1] >= 2 else np.zeros((0, 2), np.float32)
 
 
+def check_finite_keypoints(keypoints: np.ndarray, image: str, label: Path | str) -> None:
+    """One clear error for a NaN or infinite keypoint, which COLMAP would put into a model unnoticed."""
+    bad = ~np.isfinite(keypoints[:, :2]).all(axis=1)
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise XRefineError(
+            f"{label}: keypoint {k} of image {image!r} is not a finite number "
+            f"({keypoints[k, 0]}, {keypoints[k, 1]})"
+        )
+
+
 def validate(contents: DatabaseContents, label: Path) -> None:
     """One clear error for the first problem that would make refinement meaningless or crash."""
     if not contents.images:
-        raise XRefineError(f"{label}: the database has no images")
+        raise XRefineError(f"{label}: no images")
     if not any(len(k) for k in contents.keypoints.values()):
-        raise XRefineError(f"{label}: the database has no keypoints (run feature extraction first)")
+        raise XRefineError(f"{label}: no keypoints (run feature extraction first)")
     for im in contents.images:
         kps = contents.keypoints[im.image_id]
-        bad = ~np.isfinite(kps[:, :2]).all(axis=1)
-        if bad.any():
-            k = int(np.flatnonzero(bad)[0])
-            raise XRefineError(
-                f"{label}: keypoint {k} of image {im.name!r} is not a finite number "
-                f"({kps[k, 0]}, {kps[k, 1]})"
-            )
+        check_finite_keypoints(kps, im.name, label)
         margin = FAR_OUTSIDE * max(im.width, im.height)
         outside = (
             (kps[:, 0] < -margin)
@@ -308,11 +341,24 @@ def validate(contents: DatabaseContents, label: Path) -> None:
 
 
 def write_keypoints(path: Path, keypoints: dict[int, np.ndarray]) -> None:
-    """Replace the keypoints of the given images in ``path``, in one transaction; counts and order kept."""
-    with open_database(path) as db:
-        with pycolmap.DatabaseTransaction(db):
-            for image_id, kps in keypoints.items():
-                db.update_keypoints(image_id, np.ascontiguousarray(kps, np.float32))
+    """Replace the keypoints of the given images in ``path``, in one transaction; counts and order kept.
+
+    Written with ``sqlite3``, as COLMAP stores them (rows, cols, row-major float32 blob), so that the file
+    keeps its own schema: pycolmap would bring an older database (COLMAP 3.8) to COLMAP 4's."""
+    conn = sqlite3.connect(path, isolation_level=None)
+    try:
+        conn.execute("BEGIN IMMEDIATE")
+        for image_id, kps in keypoints.items():
+            kps = np.ascontiguousarray(kps, np.float32)
+            updated = conn.execute(
+                "UPDATE keypoints SET rows = ?, cols = ?, data = ? WHERE image_id = ?",
+                (kps.shape[0], kps.shape[1], kps.tobytes(), int(image_id)),
+            ).rowcount
+            if updated != 1:
+                raise RuntimeError(f"{path}: image {image_id} has no keypoints row to update")
+        conn.execute("COMMIT")
+    finally:
+        conn.close()
 
 
 def create_database(

@@ -24,7 +24,7 @@ import pycolmap
 
 from .. import XRefineError
 from ..network.images import READ_FLAGS
-from .database import open_database
+from .database import check_finite_keypoints, open_database
 
 HLOC_TO_COLMAP = 0.5  # added to hloc keypoints to get COLMAP's
 
@@ -62,8 +62,12 @@ def read_pairs(path: Path) -> list[tuple[str, str]]:
     path = Path(path)
     if not path.is_file():
         raise XRefineError(f"{path}: pairs file not found")
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError as err:
+        raise XRefineError(f"{path}: not a text pairs file (byte {err.start} is not UTF-8)") from None
     pairs, seen = [], set()
-    for number, line in enumerate(path.read_text().splitlines(), 1):
+    for number, line in enumerate(text.splitlines(), 1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
         names = line.split()
@@ -100,6 +104,7 @@ def read_keypoints(features: h5py.File, name: str) -> np.ndarray:
             f"{features.filename}: {name}/keypoints is {keypoints.dtype} of shape "
             f"{keypoints.shape}, expected N x 2 floats"
         )
+    check_finite_keypoints(keypoints, name, features.filename)
     return keypoints
 
 

@@ -35,7 +35,7 @@ from ..colmap.database import (
     read_database,
     write_keypoints,
 )
-from ..network.images import missing_images, working_size
+from ..network.images import check_image_folder, missing_images, working_size
 from ..network.model import XRefineNet
 from ..network.weights import load_weights, shipped_weights
 from ..sfm.reconstruction_tracks import GEOMETRY_STRATEGIES, ModelObservations, read_observations
@@ -102,8 +102,7 @@ def refine_database(
     options.check()
     database, image_path = Path(database), Path(image_path)
     output = Path(output) if output is not None else None
-    if not image_path.is_dir():
-        raise XRefineError(f"{image_path}: image folder not found")
+    check_image_folder(image_path)
     update = DatabaseUpdate(
         database, output, options.backup, options.dry_run, options.overwrite
     )  # checks targets
@@ -115,7 +114,7 @@ def refine_database(
         if not options.dry_run and not options.refine_again:
             _refuse_refined(database, update.runs)
         contents, images, tracks, scales = _read_tracks(
-            update.work_path, database, image_path, options, report
+            update.read_path, database, image_path, options, report
         )
         if options.dry_run:
             report.keypoints_unchanged = report.keypoints_total
