@@ -12,6 +12,7 @@ import shutil
 import sqlite3
 import subprocess
 import sys
+from contextlib import closing
 from pathlib import Path
 
 import cv2  # noqa: F401  (before pycolmap)
@@ -22,6 +23,7 @@ from xrefine_sfm import XRefineError
 from xrefine_sfm.cli import main
 from xrefine_sfm.colmap import database as database_module
 from xrefine_sfm.colmap.atomic import DatabaseUpdate
+from xrefine_sfm.colmap.database import pycolmap_upgrades
 from xrefine_sfm.network.weights import shipped_weights
 from xrefine_sfm.refinement import engine as refine_module
 from xrefine_sfm.refinement.engine import DEFAULT_WEIGHTS, refine_database
@@ -345,17 +347,35 @@ def test_threads_must_be_positive(capsys, grid_db, threads):
         refine_database(grid_db.database, grid_db.image_dir, threads=threads)
 
 
+def make_colmap38_schema(database: Path) -> None:
+    """Remove what COLMAP 4 added to the schema (colmap 3.8's own databases lack it)."""
+    with closing(sqlite3.connect(database)) as conn:
+        for table in ("rigs", "rig_sensors", "frames", "frame_data", "pose_priors"):
+            conn.execute(f"DROP TABLE IF EXISTS {table}")
+        for column in ("camera1", "camera2"):
+            if column in {row[1] for row in conn.execute("PRAGMA table_info(two_view_geometries)")}:
+                conn.execute(f"ALTER TABLE two_view_geometries DROP COLUMN {column}")
+        conn.commit()
+
+
+def test_only_an_older_schema_costs_a_second_copy(grid_db, tmp_path):
+    """pycolmap leaves a COLMAP 4 database's schema as it is (one private copy is enough) and upgrades a
+    COLMAP 3.8 one (the file committed must then be a copy pycolmap never opened)."""
+    older = tmp_path / "colmap38.db"
+    shutil.copyfile(grid_db.database, older)
+    make_colmap38_schema(older)
+    assert not pycolmap_upgrades(grid_db.database)
+    assert pycolmap_upgrades(older)
+    with closing(sqlite3.connect(older)) as conn:  # it did change the copy it opened
+        assert conn.execute("SELECT count(*) FROM sqlite_master WHERE name = 'frames'").fetchone()[0] == 1
+
+
 def test_an_older_schema_is_kept(capsys, grid_db):
     """A COLMAP 3.8 database came back in COLMAP 4's schema (pycolmap upgrades what it opens): tables added,
-    columns added. Made here from the grid database by removing what COLMAP 4 added (as colmap 3.8's own
-    databases lack it); after refinement only the keypoints' blobs and our xrefine_runs table differ."""
+    columns added. Made here from the grid database by removing what COLMAP 4 added; after refinement only
+    the keypoints' blobs and our xrefine_runs table differ."""
+    make_colmap38_schema(grid_db.database)
     conn = sqlite3.connect(grid_db.database)
-    for table in ("rigs", "rig_sensors", "frames", "frame_data", "pose_priors"):
-        conn.execute(f"DROP TABLE IF EXISTS {table}")
-    for column in ("camera1", "camera2"):
-        if column in {row[1] for row in conn.execute("PRAGMA table_info(two_view_geometries)")}:
-            conn.execute(f"ALTER TABLE two_view_geometries DROP COLUMN {column}")
-    conn.commit()
     tables = ("cameras", "images", "keypoints", "descriptors", "matches", "two_view_geometries")
 
     def contents(path: Path) -> tuple[dict, dict]:

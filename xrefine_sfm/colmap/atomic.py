@@ -8,8 +8,10 @@ All work happens on a private copy in the target's folder (same filesystem, so `
    process can commit a change that the replacement would lose); with ``--output``, only a read-only
    snapshot; remove working copies that runs which ended (killed) left in the target's folder;
 3. copy it with SQLite's backup API into ``.NAME.PID.XXXX.xrefine-tmp`` next to the target;
-4. the caller reads a second copy of it (``read_path``: pycolmap brings whatever it opens to COLMAP 4's
-   schema) and writes the first with ``sqlite3`` only, so that the file committed keeps the input's schema;
+4. the caller reads the copy with pycolmap (``read_path``) and writes the refined keypoints with ``sqlite3``
+   only (``work_path``). pycolmap brings an older COLMAP's database (3.8) to COLMAP 4's schema when it opens
+   it: then, and only then, ``work_path`` is a second copy that pycolmap never opens, so that the file
+   committed keeps the input's schema (a COLMAP 4 database costs one copy, an older one two);
 5. ``commit``: record the run in the copy, give it the input's journal mode, flush it to disk, check that
    nobody else has the database open or replaced it meanwhile, hard-link the original to ``NAME.bak`` (or
    ``NAME.bak.1``, ... : an existing backup is never replaced), then ``os.replace`` the copy onto the file
@@ -31,7 +33,15 @@ from pathlib import Path
 from eval_eth3d.outputs import check_outputs
 
 from .. import XRefineError, logger
-from .database import check_integrity, finish_copy, is_wal, open_checked, read_runs, snapshot
+from .database import (
+    check_integrity,
+    finish_copy,
+    is_wal,
+    open_checked,
+    pycolmap_upgrades,
+    read_runs,
+    snapshot,
+)
 
 TMP_SUFFIX = ".xrefine-tmp"
 BACKUP_SUFFIX = ".bak"
@@ -64,7 +74,7 @@ class DatabaseUpdate:
         self.scratch = scratch
         self.in_place = self.output is None and not scratch
         self.work_path: Path | None = None
-        self.read_path: Path | None = None  # what the caller reads with pycolmap (a copy of work_path)
+        self.read_path: Path | None = None  # what the caller reads with pycolmap (work_path, or a copy)
         self.backup_path: Path | None = None
         self.kept_path: Path | None = (
             None  # where the refined copy stayed when the database could not be replaced
@@ -101,24 +111,16 @@ class DatabaseUpdate:
                     f"{self.database}: was replaced while being opened (by another refinement "
                     "finishing?); run again"
                 )
-            self.work_path = _new_work_path(None if self.scratch else self.target.parent, self.target.name)
-            _set_new_file_mode(self.work_path)
             if self.in_place:
-                # Keep the write lock; copy through a second (reading) connection of the same library:
-                # SQLite's backup cannot read from a connection that holds a write transaction.
-                self._lock = connection
-                reader = open_checked(self.database, writable=False)
-                try:
-                    snapshot(reader, self.work_path)
-                finally:
-                    reader.close()
-            else:
-                snapshot(connection, self.work_path)
-                connection.close()
+                self._lock = connection  # kept until the commit: nobody else commits meanwhile
+            self.work_path = self._copy(connection)
             self.read_path = self.work_path
-            if not self.scratch:  # pycolmap changes the schema of what it opens: not of the file committed
-                self.read_path = _new_work_path(self.target.parent, self.target.name)
-                shutil.copyfile(self.work_path, self.read_path)
+            if not self.scratch and pycolmap_upgrades(self.work_path):
+                # An older COLMAP's database: pycolmap brought the copy to COLMAP 4's schema. The caller
+                # reads that one; the file committed is a second copy that pycolmap never opens.
+                self.work_path = self._copy(connection)
+            if not self.in_place:
+                connection.close()
         except BaseException:
             connection.close()
             self._lock = None
@@ -126,6 +128,22 @@ class DatabaseUpdate:
             _remove_copy(self.work_path)
             raise
         return self
+
+    def _copy(self, connection: sqlite3.Connection) -> Path:
+        """A private copy of the database, next to the target (in the temporary folder for a dry run)."""
+        path = _new_work_path(None if self.scratch else self.target.parent, self.target.name)
+        _set_new_file_mode(path)
+        if self.in_place:
+            # Through a second (reading) connection of the same library: SQLite's backup cannot read from
+            # the connection that holds the write lock.
+            reader = open_checked(self.database, writable=False)
+            try:
+                snapshot(reader, path)
+            finally:
+                reader.close()
+        else:
+            snapshot(connection, path)
+        return path
 
     def commit(self, run: dict) -> None:
         """Record ``run`` in the copy and make it the target (atomically), keeping a backup of an in-place
