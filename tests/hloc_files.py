@@ -30,7 +30,7 @@ def write_hloc_files(
     scene: Path, out: Path, reverse_every: int = 0, legacy: bool = False, as_half: bool = False
 ) -> HlocFiles:
     """SIFT features (hloc convention: COLMAP - 0.5) of an ETH3D-layout scene, mutual-NN matches of every
-    pair; with ``reverse_every`` k, every k-th pair is stored as (name1, name0); ``legacy``: 'a_b' groups;
+    pair, with hloc SIFT's ``scales`` and ``oris`` (degrees); with ``reverse_every`` k, every k-th pair is stored as (name1, name0); ``legacy``: 'a_b' groups;
     ``as_half``: keypoints, scores and descriptors as float16 (hloc's default ``as_half=True``)."""
     out.mkdir(parents=True, exist_ok=True)
     image_dir = scene / "images"
@@ -44,6 +44,8 @@ def write_hloc_files(
             kp = g.create_dataset("keypoints", data=(feats[name].keypoints[:, :2] - 0.5).astype(dtype))
             kp.attrs["uncertainty"] = 1.0
             g.create_dataset("scores", data=feats[name].keypoints[:, 2].astype(dtype))
+            g.create_dataset("scales", data=feats[name].keypoints[:, 2].astype(dtype))
+            g.create_dataset("oris", data=np.rad2deg(feats[name].keypoints[:, 3]).astype(dtype))
             g.create_dataset("descriptors", data=feats[name].descriptors.T.astype(dtype))
             height, width = cv2.imread(str(image_dir / name)).shape[:2]
             g.create_dataset("image_size", data=np.array([width, height]))

@@ -64,9 +64,10 @@ def test_import_adds_half_pixel_and_keeps_matches(files, tmp_path):
     with h5py.File(files.features) as f, h5py.File(files.matches) as m:
         for name in files.names:
             kp = f[name]["keypoints"][()]
-            np.testing.assert_array_equal(keypoints[name], kp + np.float32(0.5))  # hloc's float32 kp + 0.5
+            xy = keypoints[name][:, :2]  # then hloc SIFT's scale and orientation
+            np.testing.assert_array_equal(xy, kp + np.float32(0.5))  # hloc's float32 kp + 0.5
             # back to hloc's convention: the same numbers (these keypoints are >= 0.5 in COLMAP's convention)
-            np.testing.assert_array_equal(keypoints[name] - np.float32(0.5), kp)
+            np.testing.assert_array_equal(xy - np.float32(0.5), kp)
             assert (cameras[name].width, cameras[name].height) == tuple(f[name]["image_size"][()])
         for (a, b), db_matches in pairs.items():
             key = a.replace("/", "-") + "/" + b.replace("/", "-")

@@ -1,10 +1,14 @@
 """refine-hloc: only tracked keypoints move, everything else in the file is kept, the result equals refining
-the imported database directly, float16 keypoints come back as float32, keypoints past the border are left
-alone, and errors name the user's files."""
+the imported and RANSAC-verified database directly, wrong matches stay out of the tracks, hloc's scales
+reach the scale check, float16 keypoints come back as float32, keypoints past the border are left alone,
+the output has a plain file's permissions, the report speaks of hloc's files, and errors name the user's
+files."""
 
 from __future__ import annotations
 
 import hashlib
+import json
+import os
 import shutil
 from pathlib import Path
 
@@ -17,8 +21,9 @@ from hloc_files import write_hloc_files
 from xrefine_sfm import XRefineError, logger
 from xrefine_sfm.cli import main as cli_main
 from xrefine_sfm.refinement.engine import refine_database
-from xrefine_sfm.refinement.hloc import build_database, refine_hloc_features
+from xrefine_sfm.refinement.hloc import HLOC_MAX_SHIFT, build_database, refine_hloc_features
 from xrefine_sfm.refinement.tracks import MODEL_STRATEGIES
+from xrefine_sfm.sfm.triangulation import verify_ransac
 
 
 @pytest.fixture(scope="module")
@@ -105,14 +110,7 @@ def test_only_tracked_keypoints_move(files, refined):
 
 def test_same_as_refining_the_database(files, refined, default_model, tmp_path):
     output, _, _ = refined
-    database = tmp_path / "hloc.db"
-    id_by_name = build_database(files.features, files.matches, files.pairs, files.image_dir, database)
-    refine_database(
-        database, files.image_dir, tmp_path / "refined.db", model=default_model, matches="raw", quiet=True
-    )
-    shutil.copyfile(tmp_path / "refined.db", tmp_path / "copy.db")
-    with pycolmap.Database.open(tmp_path / "copy.db") as db:
-        direct = {name: db.read_keypoints(i) for name, i in id_by_name.items()}
+    direct = refine_directly(files, files.features, default_model, tmp_path)
     with h5py.File(output) as f:
         for name in files.names:
             np.testing.assert_array_equal(f[name]["keypoints"][()] + np.float32(0.5), direct[name])
@@ -155,12 +153,21 @@ def test_cli_error_names_the_file(files, tmp_path, capsys):
     assert not (tmp_path / "o.h5").exists()
 
 
-def refine_directly(files, features, model, tmp_path) -> dict[str, np.ndarray]:
-    """name -> float32 COLMAP keypoints of the engine refining the imported database itself."""
+def refine_directly(files, features, model, tmp_path, verified: bool = True) -> dict[str, np.ndarray]:
+    """name -> float32 COLMAP keypoints of the engine refining the imported database itself, along the
+    matches that COLMAP's RANSAC (pycolmap.verify_matches) keeps, or all of them."""
     database = tmp_path / "direct.db"
     id_by_name = build_database(features, files.matches, files.pairs, files.image_dir, database)
+    if verified:
+        verify_ransac(database, tmp_path)
     refine_database(
-        database, files.image_dir, tmp_path / "direct_refined.db", model=model, matches="raw", quiet=True
+        database,
+        files.image_dir,
+        tmp_path / "direct_refined.db",
+        model=model,
+        matches="verified" if verified else "raw",
+        max_shift=HLOC_MAX_SHIFT,  # refine-hloc's default
+        quiet=True,
     )
     shutil.copyfile(tmp_path / "direct_refined.db", tmp_path / "direct_copy.db")
     with pycolmap.Database.open(tmp_path / "direct_copy.db") as db:
@@ -226,14 +233,21 @@ def test_keypoints_past_the_border_are_left_unrefined(files, default_model, tmp_
 
     features = edited_features(files, tmp_path, past_the_border)
     output = tmp_path / "refined.h5"
-    report = refine_hloc_features(
-        features, files.matches, files.pairs, files.image_dir, output, model=default_model, quiet=True
+    report = refine_hloc_features(  # unverified: RANSAC would drop the moved keypoints' matches
+        features,
+        files.matches,
+        files.pairs,
+        files.image_dir,
+        output,
+        model=default_model,
+        quiet=True,
+        skip_geometric_verification=True,
     )
     assert report.keypoints_outside == 2 and report.keypoints_refined > 100
     assert "2 matched keypoints outside their image left unrefined" in report.summary()
     with h5py.File(features) as a, h5py.File(output) as b:
         np.testing.assert_array_equal(b[name]["keypoints"][()][picked], a[name]["keypoints"][()][picked])
-    direct = refine_directly(files, features, default_model, tmp_path)  # the database engine agrees
+    direct = refine_directly(files, features, default_model, tmp_path, verified=False)  # the engine agrees
     with h5py.File(output) as b:
         for image in files.names:
             np.testing.assert_array_equal(b[image]["keypoints"][()] + np.float32(0.5), direct[image])
@@ -313,3 +327,155 @@ def test_outputs_are_refused_before_any_work(files, tmp_path, capsys, monkeypatc
         assert output.read_text() == "keep me" and "--overwrite" in err[0]
     if case == "existing report":
         assert report.read_text() == "keep me" and "--overwrite" in err[0]
+
+
+def with_wrong_matches(files, tmp_path, count: int = 40) -> tuple[Path, str, str]:
+    """A copy of the matches file whose first pair also matches ``count`` keypoints that no pair matches, at
+    random (what NN-ratio matching lets through on repeated texture): wrong matches, each a track of its own
+    unless verification drops it."""
+    name0, name1 = files.names[:2]
+    matches = tmp_path / "matches.h5"
+    shutil.copyfile(files.matches, matches)
+    used = matched_keypoints(files)
+    rng = np.random.default_rng(0)
+    free0 = rng.choice(np.flatnonzero(~used[name0]), count, replace=False)
+    free1 = rng.choice(np.flatnonzero(~used[name1]), count, replace=False)
+    with h5py.File(matches, "r+") as m:
+        key = name0.replace("/", "-") + "/" + name1.replace("/", "-")
+        matches0 = m[key]["matches0"][()]
+        matches0[free0] = free1
+        m[key]["matches0"][...] = matches0
+    return matches, name0, name1
+
+
+def test_wrong_matches_stay_out_of_the_tracks(files, default_model, tmp_path):
+    """refine-hloc verifies each pair (RANSAC) before building tracks, as the database path's matches are:
+    random matches of unmatched keypoints join no track and none of their keypoints moves; with
+    ``skip_geometric_verification`` (all tentative matches) they are tracks."""
+    clean = refine_hloc_features(
+        files.features,
+        files.matches,
+        files.pairs,
+        files.image_dir,
+        tmp_path / "clean.h5",
+        model=default_model,
+        quiet=True,
+    )
+    matches, name0, _ = with_wrong_matches(files, tmp_path)
+    runs = {}
+    for skip in (False, True):
+        output = tmp_path / f"skip{skip}.h5"
+        runs[skip] = refine_hloc_features(
+            files.features,
+            matches,
+            files.pairs,
+            files.image_dir,
+            output,
+            model=default_model,
+            quiet=True,
+            skip_geometric_verification=skip,
+        )
+    assert runs[False].keypoints_in_tracks - clean.keypoints_in_tracks <= 4  # at most 2 lucky ones
+    assert runs[True].keypoints_in_tracks - clean.keypoints_in_tracks >= 60
+    assert runs[True].options["skip_geometric_verification"] is True
+    with h5py.File(files.features) as a, h5py.File(tmp_path / "skipFalse.h5") as b:
+        wrong = ~matched_keypoints(files)[name0]
+        moved = (a[name0]["keypoints"][()] != b[name0]["keypoints"][()]).any(axis=1)
+        assert (moved & wrong).sum() <= 2
+
+
+def test_scales_and_orientations_reach_the_database(files, tmp_path):
+    """hloc's SIFT stores scales and orientations (degrees): they become COLMAP's 4 keypoint columns, so that
+    refine's scale check (--max-scale-change) applies to hloc's keypoints as to a database's."""
+    database = tmp_path / "hloc.db"
+    id_by_name = build_database(files.features, files.matches, files.pairs, files.image_dir, database)
+    with pycolmap.Database.open(database) as db, h5py.File(files.features) as f:
+        for name, image_id in id_by_name.items():
+            keypoints = db.read_keypoints(image_id)
+            assert keypoints.shape[1] == 4
+            np.testing.assert_allclose(keypoints[:, 2], f[name]["scales"][()], rtol=1e-6)
+            np.testing.assert_allclose(keypoints[:, 3], np.deg2rad(f[name]["oris"][()]), rtol=1e-5, atol=1e-6)
+
+
+def test_output_has_the_permissions_of_a_plain_write(files, default_model, tmp_path):
+    """Not mkstemp's 0600: 0666 less the umask, as any other new file (the input is 0644 here)."""
+    old = os.umask(0o022)
+    try:
+        output = tmp_path / "refined.h5"
+        refine_hloc_features(
+            files.features,
+            files.matches,
+            files.pairs,
+            files.image_dir,
+            output,
+            model=default_model,
+            quiet=True,
+        )
+        os.umask(0o002)
+        shared = tmp_path / "shared.h5"
+        refine_hloc_features(
+            files.features,
+            files.matches,
+            files.pairs,
+            files.image_dir,
+            shared,
+            model=default_model,
+            quiet=True,
+        )
+    finally:
+        os.umask(old)
+    assert output.stat().st_mode & 0o777 == 0o644
+    assert shared.stat().st_mode & 0o777 == 0o664
+
+
+def test_report_and_progress_speak_of_hloc_files(files, default_weights, tmp_path, capfd):
+    """The report calls features.h5 "features" (not "database"), names matches and pairs, and lists only the
+    options that apply to hloc's files; one progress bar, labelled with the features file."""
+    report = tmp_path / "report.json"
+    code = cli_main(
+        [
+            *hloc_argv(files, str(tmp_path / "o.h5")),
+            "--weights",
+            str(default_weights),
+            "--report",
+            str(report),
+        ]
+    )
+    assert code == 0
+    record = json.loads(report.read_text())
+    assert record["features"] == str(files.features) and "database" not in record
+    assert record["matches"] == str(files.matches) and record["pairs"] == str(files.pairs)
+    for database_only in ("backup", "refine_again", "tracks_from", "matches", "dry_run"):
+        assert database_only not in record["options"], database_only
+    assert "backup" not in record and "previous_runs" not in record
+    assert record["options"]["skip_geometric_verification"] is False
+    err = capfd.readouterr().err
+    bars = {line.split(":")[0] for line in err.replace("\r", "\n").splitlines() if "run/s" in line}
+    assert bars == {f"refining {files.features.name}"}
+    assert err.count("0/2 [") >= 1 and "refine:" not in err
+
+
+def test_help_example_has_no_stray_spaces(capsys):
+    for command in ("refine-hloc", "triangulate-hloc"):
+        with pytest.raises(SystemExit):
+            cli_main([command, "--help"])
+        text = capsys.readouterr().out
+        example = next(p for p in text.split("\n\n") if p.lstrip().startswith(f"xrefine-sfm {command} --"))
+        assert "  --" not in example.replace("\n        --", "\n"), example
+        assert example.count(" \\\n        --") == 1, example
+
+
+def test_moves_are_capped_at_one_pixel_by_default(files, refined):
+    """hloc's keypoints are detected, so a move beyond 1 px is the network aligning other structure; those
+    cost registrations in SfM from scratch (pipelines/bench_hloc_sfm.py). The images are below the working
+    resolution, so working pixels are pixels here."""
+    output, report, _ = refined
+    assert report.options["max_shift"] == HLOC_MAX_SHIFT == 1.0
+    with h5py.File(files.features) as a, h5py.File(output) as b:
+        shifts = np.concatenate(
+            [
+                np.hypot(*(b[n]["keypoints"][()] - a[n]["keypoints"][()].astype(np.float32)).T)
+                for n in files.names
+            ]
+        )
+    assert 0.5 < shifts.max() <= HLOC_MAX_SHIFT + 1e-3

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from ..refinement import hloc
-from ..refinement.hloc import REFERENCES
+from ..refinement.hloc import HLOC_MAX_SHIFT, REFERENCES
 from .refine import add_refinement_arguments, options_from_args
 
 DESCRIPTION = hloc.__doc__  # --help tells how, as the library does
@@ -38,9 +38,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="ignore matches whose matching_scores0 is below this; unset: use all",
     )
     parser.add_argument(
+        "--skip-geometric-verification",
+        action="store_true",
+        help="build the tracks from all tentative matches (by default only each pair's RANSAC inliers, "
+        "as hloc's reconstruction verifies them: an unverified wrong match joins two tracks and moves "
+        "correct keypoints, which cost registrations in SfM from scratch; docs/benchmarks.md)",
+    )
+    parser.add_argument(
         "--overwrite", action="store_true", help="replace an existing --output or --report file"
     )
     add_refinement_arguments(parser, REFERENCES)
+    parser.set_defaults(max_shift=HLOC_MAX_SHIFT)  # see refinement.hloc: larger moves cost registrations
 
 
 def run(args: argparse.Namespace) -> int:
@@ -55,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
         args.image_path,
         args.output,
         args.min_match_score,
+        skip_geometric_verification=args.skip_geometric_verification,
         overwrite=args.overwrite,
         options=options,
     )

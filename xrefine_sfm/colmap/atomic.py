@@ -94,7 +94,7 @@ class DatabaseUpdate:
                     "finishing?); run again"
                 )
             self.work_path = _new_work_path(None if self.scratch else self.target.parent, self.target.name)
-            _set_new_file_mode(self.work_path)
+            set_new_file_mode(self.work_path)
             if self.in_place:
                 # Keep the write lock; copy through a second (reading) connection of the same library:
                 # SQLite's backup cannot read from a connection that holds a write transaction.
@@ -286,7 +286,7 @@ def _new_work_path(folder: Path | None, name: str) -> Path:
     return Path(path)
 
 
-def _set_new_file_mode(path: Path) -> None:
+def set_new_file_mode(path: Path) -> None:
     """The permissions of a new file (mkstemp makes 0600); in place, ``commit`` copies the original's."""
     umask = os.umask(0)
     os.umask(umask)

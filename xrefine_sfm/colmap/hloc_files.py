@@ -3,8 +3,11 @@
 hloc's conventions, which this module follows:
 - ``features.h5``: one group per image name (a name with slashes is a nested group) holding ``keypoints``
   [N, 2] with the centre of the top-left pixel at (0, 0), and optionally ``scores``, ``descriptors``,
-  ``image_size`` (w, h) and attributes such as ``keypoints.attrs['uncertainty']``. COLMAP puts (0, 0) at the
-  pixel's top-left corner, so keypoints gain 0.5 on import and lose it on export.
+  ``image_size`` (w, h) and attributes such as ``keypoints.attrs['uncertainty']``; hloc's SIFT adds ``scales``
+  (COLMAP's, in pixels of the original image) and ``oris`` (degrees). COLMAP puts (0, 0) at the pixel's
+  top-left corner, so keypoints gain 0.5 on import and lose it on export; with scales and orientations they
+  are imported as COLMAP's 4 columns (x, y, scale, orientation in radians), so that the refinement's scale
+  check applies as in a COLMAP database.
 - ``matches.h5``: one group per pair holding ``matches0`` [N0] (index into image 1, -1 = unmatched) and
   optionally ``matching_scores0``. The pair's group is ``a/b`` with a, b the image names with '/' replaced
   by '-' (a nested group); older files used ``a_b``. A pair may be stored in either order: a reversed group's
@@ -22,7 +25,7 @@ import h5py
 import numpy as np
 import pycolmap
 
-from .. import XRefineError
+from .. import XRefineError, logger
 from ..network.images import READ_FLAGS
 from .database import open_database
 
@@ -103,6 +106,17 @@ def read_keypoints(features: h5py.File, name: str) -> np.ndarray:
     return keypoints
 
 
+def read_shapes(features: h5py.File, name: str, num: int) -> np.ndarray | None:
+    """[N, 2] float32 (scale, orientation in radians) of ``name``'s keypoints from hloc's ``scales`` and
+    ``oris`` (degrees); None when the file has not both, one value per keypoint."""
+    group = features[name]
+    values = [group.get(key) for key in ("scales", "oris")]
+    if not all(isinstance(v, h5py.Dataset) and v.shape == (num,) for v in values):
+        return None
+    scales, oris = (v[()].astype(np.float32) for v in values)
+    return np.stack([scales, np.deg2rad(oris)], axis=1)
+
+
 def keypoint_noise(features: h5py.File, name: str) -> float:
     """hloc's detection noise of an image's keypoints (``uncertainty`` attribute, 1.0 when absent)."""
     return float(features[name]["keypoints"].attrs.get("uncertainty", 1.0))
@@ -151,15 +165,32 @@ def read_matches(
     return pair[:, ::-1].copy() if reverse else pair
 
 
-def check_pairs(path: Path, pairs: list[tuple[str, str]], names: list[str]) -> None:
-    """Every pair of the pairs file ``path`` must join two of ``names`` (the reconstruction's images)."""
+def pairs_within(
+    path: Path, pairs: list[tuple[str, str]], names: list[str], strict: bool = False
+) -> list[tuple[str, str]]:
+    """The pairs of the pairs file ``path`` that join two of ``names`` (the reconstruction's images). The
+    others are skipped with a warning that counts them: an exhaustive pairs file names every photo, a
+    reference model only those it registered (hloc itself stops with a KeyError); with ``strict`` they are
+    an error naming the first."""
     known = set(names)
     outside = [p for p in pairs if p[0] not in known or p[1] not in known]
-    if outside:
+    if outside and strict:
         raise XRefineError(
             f"{path}: the pair {outside[0][0]} {outside[0][1]} names an image that is not in "
             "the reconstruction"
         )
+    if outside:
+        missing = sorted({n for pair in outside for n in pair} - known)
+        logger.warning(
+            "%s: skipped %d of its %d pairs, which name %d images the reconstruction lacks (%s%s)",
+            path,
+            len(outside),
+            len(pairs),
+            len(missing),
+            ", ".join(missing[:3]),
+            ", ..." if len(missing) > 3 else "",
+        )
+    return [p for p in pairs if p[0] in known and p[1] in known]
 
 
 @dataclass
@@ -168,6 +199,7 @@ class HlocData:
 
     keypoints: dict[str, np.ndarray]
     pairs: list[tuple[str, str, np.ndarray]]  # (name0, name1, matches [M, 2])
+    shapes: dict[str, np.ndarray | None]  # (scale, orientation) per keypoint (read_shapes), None: x, y only
 
 
 def read_hloc(
@@ -177,29 +209,35 @@ def read_hloc(
     names: list[str] | None = None,
     min_match_score: float | None = None,
 ) -> HlocData:
-    """Keypoints of ``names`` (default: the images of the pairs file) and the matches of every pair."""
+    """Keypoints of ``names`` (default: the images of the pairs file) and the matches of every pair between
+    them (pairs naming other images are left out: see ``pairs_within``)."""
     pair_list = read_pairs(pairs)
     if names is None:
         names = sorted({n for pair in pair_list for n in pair})
-    check_pairs(pairs, pair_list, names)
+    known = set(names)
+    pair_list = [p for p in pair_list if p[0] in known and p[1] in known]
     with open_h5(features, "features") as feats:
         keypoints = {name: read_keypoints(feats, name) for name in names}
+        shapes = {name: read_shapes(feats, name, len(kps)) for name, kps in keypoints.items()}
     with open_h5(matches, "matches") as hmatches:
         found = [
             (a, b, read_matches(hmatches, a, b, len(keypoints[a]), len(keypoints[b]), min_match_score))
             for a, b in pair_list
         ]
-    return HlocData(keypoints, found)
+    return HlocData(keypoints, found, shapes)
 
 
 def import_into_database(database: Path, id_by_name: dict[str, int], data: HlocData) -> int:
-    """Write the keypoints (+0.5) and non-empty matches into a database that already holds the images;
-    returns the number of pairs with matches."""
+    """Write the keypoints (+0.5; with their scale and orientation when known) and non-empty matches into a
+    database that already holds the images; returns the number of pairs with matches."""
     num_pairs = 0
     with open_database(database) as db:
         with pycolmap.DatabaseTransaction(db):
             for name, kps in data.keypoints.items():
-                db.write_keypoints(id_by_name[name], to_colmap(kps))
+                shape = data.shapes[name]
+                db.write_keypoints(
+                    id_by_name[name], to_colmap(kps) if shape is None else np.c_[to_colmap(kps), shape]
+                )
             for name0, name1, pair in data.pairs:
                 if len(pair):
                     db.write_matches(id_by_name[name0], id_by_name[name1], pair.astype(np.uint32))

@@ -25,6 +25,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from .. import XRefineError, __version__, logger
 from ..colmap.atomic import DatabaseUpdate
@@ -90,10 +91,12 @@ def refine_database(
     output: str | Path | None = None,
     options: RefineOptions | None = None,
     model: XRefineNet | None = None,
+    label: str | None = None,
     **option_changes,
 ) -> RefinementReport:
     """Refine the tracked keypoints of ``database`` (in place, or into ``output``) and report what changed.
 
+    ``label`` names the input on the progress bar (default: the database's file name).
     ``option_changes`` override fields of ``options`` or of its ``InferenceOptions``
     (``refine_database(db, images, weights=path, threads=1)``); ``model`` overrides ``options.weights``
     (for callers that refine several databases with one network).
@@ -120,7 +123,9 @@ def refine_database(
         if options.dry_run:
             report.keypoints_unchanged = report.keypoints_total
             return report
-        refinement = _refine_passes(tracks, contents, images, image_path, scales, model, options, report)
+        refinement = _refine_passes(
+            tracks, contents, images, image_path, scales, model, options, report, label or database.name
+        )
         refinement.count(report, tracks)
         if len(refinement.moved) == 0 and output is None:
             return report  # nothing to write: the database and its backups stay as they are
@@ -211,8 +216,10 @@ def _refine_passes(
     model: XRefineNet,
     options: RefineOptions,
     report: RefinementReport,
+    label: str,
 ) -> Refinement:
-    """``options.passes`` passes; a later pass re-cuts the member patches at the refined positions. With
+    """``options.passes`` passes, under one progress bar labelled ``label`` (each network run a step); a
+    later pass re-cuts the member patches at the refined positions. With
     ``swapped_run`` each pass runs ungated and ``swapped_pass`` gates its own estimate. Members whose
     detection scale differs too much from their reference's are refined on patches cut at the reference's
     scale (``_patch_steps``) and keep their forward placement."""
@@ -222,19 +229,23 @@ def _refine_passes(
     patch_step = _patch_steps(tracks, contents, scales, options)
     rescaled = np.flatnonzero(patch_step != 1)
     report.keypoints_rescaled = len(rescaled)
-    for _ in range(options.passes):
-        result = refine_pass(tracks, current, images, image_path, scales, model, forward, report, patch_step)
-        if options.swapped_run:
-            others = replace(result, accepted=result.accepted & (patch_step == 1))
-            checked = swapped_pass(
-                tracks, current, images, image_path, scales, model, options, report, others
+    runs = options.passes * (2 if options.swapped_run else 1)
+    with tqdm(total=runs, desc=f"refining {label}", unit="run", disable=options.quiet) as progress:
+        for _ in range(options.passes):
+            result = refine_pass(
+                tracks, current, images, image_path, scales, model, forward, report, patch_step, progress
             )
-            result = keep_forward(checked, result, rescaled, tracks, current, scales, options)
-        moved, new_xy = result.moved, result.new_xy[result.moved]
-        kept &= result.gated
-        if options.passes > 1:  # one pass is its own result
-            refined, _ = _updated_keypoints(tracks, current, moved, new_xy)
-            current = replace(current, keypoints={**current.keypoints, **refined})
+            if options.swapped_run:
+                others = replace(result, accepted=result.accepted & (patch_step == 1))
+                checked = swapped_pass(
+                    tracks, current, images, image_path, scales, model, options, report, others, progress
+                )
+                result = keep_forward(checked, result, rescaled, tracks, current, scales, options)
+            moved, new_xy = result.moved, result.new_xy[result.moved]
+            kept &= result.gated
+            if options.passes > 1:  # one pass is its own result
+                refined, _ = _updated_keypoints(tracks, current, moved, new_xy)
+                current = replace(current, keypoints={**current.keypoints, **refined})
     if options.passes > 1:  # what moved and where to, against the database's keypoints
         moved = _changed_nodes(tracks, contents, current)
         new_xy = _node_xy(tracks, current, moved)

@@ -1,11 +1,15 @@
 """Refine the keypoints of hloc's features.h5 along the tracks of its matches.h5 into a new features file.
 
-    xrefine-sfm refine-hloc --features features.h5 --matches matches.h5 --pairs pairs.txt \
+    xrefine-sfm refine-hloc --features features.h5 --matches matches.h5 --pairs pairs.txt \\
         --image-path images/ --output refined_features.h5 --weights W.pth
 
-The engine is the database one: the h5 files become a temporary COLMAP database (keypoints +0.5, all
-tentative matches of the pairs file, as PixSfM's keypoint adjustment uses), ``refine_database`` refines it,
-and the keypoints it moved come back (-0.5). The new file is a copy of ``features.h5`` in which only the
+The engine is the database one: the h5 files become a temporary COLMAP database (keypoints +0.5, the
+matches of the pairs file), each pair is verified as hloc's reconstruction verifies it (RANSAC,
+``pycolmap.verify_matches``, 4 px), ``refine_database`` refines along the inliers' tracks, and the keypoints
+it moved come back (-0.5). ``--skip-geometric-verification`` keeps all tentative matches (PixSfM's keypoint
+adjustment order). hloc SIFT's scales and orientations are imported with the keypoints, so that the scale
+check applies; ``--max-shift`` is 1 px by default here: hloc's keypoints are detected, not grid-quantised,
+and larger moves cost registrations in SfM from scratch (docs/benchmarks.md, pipelines/bench_hloc_sfm.py). The new file is a copy of ``features.h5`` in which only the
 values of moved keypoints differ: every other dataset, attribute and shape is kept, and every dtype but
 that of float16 keypoints (hloc's ``as_half``), which are written as float32: float16 steps are 0.25 px
 above 256 px and 1 px above 1024, coarser than the refinement itself (hloc reads any float dtype).
@@ -16,6 +20,7 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import h5py
@@ -23,14 +28,52 @@ import numpy as np
 import pycolmap
 
 from .. import XRefineError, logger
+from ..colmap.atomic import set_new_file_mode
 from ..colmap.database import create_database, read_database
 from ..colmap.hloc_files import image_size, import_into_database, open_h5, read_hloc, to_hloc
+from ..sfm.triangulation import verify_ransac
+from .options import names_in
+from .refine_options import RefineOptions
 from .report import RefinementReport
 from .tracks import MODEL_STRATEGIES, REFERENCE_STRATEGIES
 
 # --reference choices that need no reconstruction (refine-hloc has no --tracks-from)
 REFERENCES = {k: v for k, v in REFERENCE_STRATEGIES.items() if k not in MODEL_STRATEGIES}
 MIN_DTYPE = np.dtype(np.float32)  # refined keypoints are stored with at least this precision
+# Detected keypoints (hloc's are never grid-quantised) are off by well under a pixel: a larger move is the
+# network aligning other structure. Without this cap, refined features reached the main model of SfM from
+# scratch in 4-6 of 20 mapper seeds with the official checkpoint, 12-13 with it (raw 12; bench_hloc_sfm).
+HLOC_MAX_SHIFT = 1.0  # working-resolution px; refine-hloc's default --max-shift
+DATABASE_ONLY = ("backup", "previous_runs", "model_update")  # report fields only a database run fills
+
+
+@dataclass
+class HlocRefinementReport(RefinementReport):
+    """``refine-hloc``'s report: the hloc files it read where ``refine``'s names a database (``features``
+    in the JSON), and only the options that apply to hloc's files (``refine``'s shared ones and its own)."""
+
+    matches: str = ""
+    pairs: str = ""
+
+    @classmethod
+    def of(
+        cls, report: RefinementReport, matches: Path, pairs: Path, hloc_options: dict
+    ) -> HlocRefinementReport:
+        shared = {k: v for k, v in report.options.items() if k in names_in(RefineOptions)}
+        values = {f.name: getattr(report, f.name) for f in fields(RefinementReport)}
+        return cls(
+            **{**values, "options": {**shared, **hloc_options}}, matches=str(matches), pairs=str(pairs)
+        )
+
+    def to_dict(self) -> dict:
+        record = {k: v for k, v in super().to_dict().items() if k not in DATABASE_ONLY}
+        features = record.pop("database")
+        return {
+            "features": features,
+            "matches": record.pop("matches"),
+            "pairs": record.pop("pairs"),
+            **record,
+        }
 
 
 def build_database(
@@ -74,6 +117,7 @@ def write_refined_features(
     os.close(fd)
     changed = widened = 0
     try:
+        set_new_file_mode(Path(tmp))  # as a plain write would make it, not mkstemp's 0600
         shutil.copyfile(features, tmp)
         with h5py.File(tmp, "r+") as out:
             for name, new in after.items():
@@ -119,16 +163,21 @@ def refine_hloc_features(
     output: str | Path,
     min_match_score: float | None = None,
     *,
+    skip_geometric_verification: bool = False,
     overwrite: bool = False,
     **refine_options,
-) -> RefinementReport:
+) -> HlocRefinementReport:
     """Refine ``features`` (hloc) along the tracks of ``matches`` for the pairs of ``pairs`` into ``output``.
 
     ``refine_options`` are ``refine_database``'s (``weights=``, ``max_edge=``, ``options=``, ``model=``...);
-    tracks are always built from all tentative matches (there is no verification step in hloc's files).
-    An existing ``output`` is replaced only with ``overwrite``.
+    ``max_shift`` defaults to ``HLOC_MAX_SHIFT`` unless a whole ``options`` is given (used as it is).
+    Tracks are built from the RANSAC inliers of each pair, or with ``skip_geometric_verification`` from all
+    tentative matches. An existing ``output`` is replaced only with ``overwrite``.
     """
     from .engine import refine_database  # torch: only when a run starts (keeps refine-hloc --help light)
+
+    if "options" not in refine_options:
+        refine_options.setdefault("max_shift", HLOC_MAX_SHIFT)
 
     features, matches, pairs = Path(features), Path(matches), Path(pairs)
     image_dir, output = Path(image_dir), Path(output)
@@ -140,8 +189,25 @@ def refine_hloc_features(
         source, refined = Path(tmp) / "hloc.db", Path(tmp) / "refined.db"
         id_by_name = build_database(features, matches, pairs, image_dir, source, min_match_score)
         before = read_database(source, features, "raw").keypoints  # checked here, so errors name features.h5
+        if not skip_geometric_verification:
+            verify_ransac(source, Path(tmp))
+        matches_used = "raw" if skip_geometric_verification else "verified"
         report = refine_database(
-            source, image_dir, refined, **{**refine_options, "matches": "raw", "backup": False}
+            source,
+            image_dir,
+            refined,
+            label=features.name,
+            **{**refine_options, "matches": matches_used, "backup": False},
+        )
+        report = HlocRefinementReport.of(
+            report,
+            matches,
+            pairs,
+            {
+                "min_match_score": min_match_score,
+                "skip_geometric_verification": skip_geometric_verification,
+                "overwrite": overwrite,
+            },
         )
         report.database = str(features)
         report.output = str(output)
@@ -158,8 +224,7 @@ def refine_hloc_features(
     report.keypoints_unchanged += report.keypoints_refined - changed
     report.keypoints_refined = changed  # as stored: what the output file actually holds differently
     logger.info(
-        "%s: %d refined keypoints written%s",
-        output,
+        "%d refined keypoints written%s",
         changed,
         f" (as float32 in the {widened} images whose keypoints were float16)" if widened else "",
     )

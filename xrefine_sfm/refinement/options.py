@@ -159,6 +159,11 @@ def as_record(instance) -> dict[str, Any]:
     return {f.name: str(value) if isinstance(value, Path) else value for f, value in _items(instance)}
 
 
+def names_in(cls: type, section: bool | str = SHARED) -> list[str]:
+    """The names of ``cls``'s options in ``section`` (nested ones flattened, as ``as_record`` has them)."""
+    return [f.name for f, _ in _items(cls()) if _in_section(f, section)]
+
+
 def _items(instance) -> list[tuple[dataclasses.Field, Any]]:
     """(field, value) of each option of ``instance``, nested options' in their place."""
     out = []

@@ -370,10 +370,12 @@ def refine_pass(
     options: RefineOptions,
     report: RefinementReport,
     patch_step: np.ndarray | None = None,
+    progress: tqdm | None = None,
 ) -> PassResult:
     """Decode images in threads, cut patches into a store, and run the network on every track whose images
     are all decoded, chunk by chunk; only one chunk of patches is ever read from the store. ``patch_step``:
-    see ``PassLayout``."""
+    see ``PassLayout``; ``progress``: the run's one bar (``engine``), which counts this network run and
+    shows its image."""
     layout = PassLayout.build(tracks, contents, images, scales, options.reference_mode, patch_step)
     result = PassResult.empty(len(tracks))
     resampled = np.zeros((tracks.num_tracks if layout.resample else 0, 1, 11, 11), np.float16)
@@ -384,7 +386,9 @@ def refine_pass(
     with PatchStore(len(tracks)) as store, ThreadPoolExecutor(DECODE_WORKERS) as pool:
         decoder = ImageDecoder(pool, layout, images, image_path, options.max_edge, store)
         try:
-            for rank in tqdm(range(last + 1), desc="refine", unit="img", disable=options.quiet):
+            for rank in range(last + 1):
+                if progress is not None:
+                    progress.set_postfix_str(f"image {rank + 1}/{last + 1}")
                 with report.timed("decode_patches"):
                     references = decoder.next()
                 decoder.fill()
@@ -401,6 +405,8 @@ def refine_pass(
         except BaseException:
             decoder.cancel()
             raise
+    if progress is not None:
+        progress.update()
     if layout.resample:
         result.reference_patches = resampled
     return result
@@ -416,6 +422,7 @@ def swapped_pass(
     options: RefineOptions,
     report: RefinementReport,
     forward: PassResult,
+    progress: tqdm | None = None,
 ) -> PassResult:
     """The members of an ungated ``forward`` pass checked by running the network with the roles swapped.
 
@@ -436,7 +443,15 @@ def swapped_pass(
     back_tracks, back_contents = backward_tracks(tracks, contents, members, refs, forward.new_xy[members])
     back_scales = np.stack([scales[members], scales[refs]], axis=1).reshape(-1, 2)
     backward = refine_pass(
-        back_tracks, back_contents, images, image_path, back_scales, model, ungated(options), report
+        back_tracks,
+        back_contents,
+        images,
+        image_path,
+        back_scales,
+        model,
+        ungated(options),
+        report,
+        progress=progress,
     )
     similarity = patch_similarity(
         forward.reference_patches[tracks.track[members]], backward.reference_patches[: len(members)]

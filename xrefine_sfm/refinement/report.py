@@ -68,12 +68,12 @@ class RefinementReport:
 
     @property
     def dry_run(self) -> bool:
-        return self.options["dry_run"]
+        return self.options.get("dry_run", False)
 
     @property
     def tracks_from(self) -> str | None:
         """The model whose 3D points were the tracks (None: the database's matches)."""
-        return self.options["tracks_from"]
+        return self.options.get("tracks_from")
 
     def set_shifts(self, shifts: np.ndarray) -> None:
         if len(shifts):

@@ -1,15 +1,18 @@
 """Triangulate hloc's features.h5 / matches.h5 with the known poses of a reference model, as hloc does.
 
-    xrefine-sfm triangulate-hloc --sfm-dir out/ --reference-model sparse/ --image-dir images/ \
+    xrefine-sfm triangulate-hloc --sfm-dir out/ --reference-model sparse/ --image-dir images/ \\
         --pairs pairs.txt --features features.h5 --matches matches.h5 [--refine --weights W]
 
-``hloc.triangulation.main`` gives 0 points on pycolmap 4.2.1: it writes its two-view geometries without a
-configuration (UNDEFINED), which COLMAP 4.2 skips when triangulating. ``main`` takes the same arguments and
-runs the same steps with CALIBRATED geometries: a database from the model (its ids), keypoints +0.5, the
-pairs file's matches (optionally score-filtered), geometric verification (known poses with 4 px x the
-keypoints' ``uncertainty``, or RANSAC, or none), ``pycolmap.triangulate_points``. With ``refine`` the
-features are first refined along all tentative matches (``refine-hloc``, PixSfM's keypoint adjustment order)
-into ``sfm_dir/refined_features.h5``, which is then what gets triangulated. Everything is built in a staging
+``hloc.triangulation.main`` gives 0 points on pycolmap 4.2.1 with its default known-pose verification and
+with ``skip_geometric_verification``: both write two-view geometries without a configuration (UNDEFINED),
+which COLMAP 4.2 skips when triangulating; with ``estimate_two_view_geometries=True`` pycolmap's own
+verification writes configured geometries and it works. ``main`` takes the same arguments (and hloc's
+spellings on the command line) and runs the same steps with CALIBRATED geometries: a database from the model
+(its ids), keypoints +0.5, the matches of the pairs between its images (pairs naming others are skipped with
+a warning), geometric verification (known poses with 4 px x the keypoints' ``uncertainty``, or RANSAC, or
+none), ``pycolmap.triangulate_points``. With ``refine`` the features are first refined as ``refine-hloc``
+refines them with the same files (all pairs of the pairs file) into ``sfm_dir/refined_features.h5``, which
+is then what gets triangulated. Everything is built in a staging
 folder inside ``sfm_dir`` and moved into place at the end: a failed run leaves ``sfm_dir`` as it was.
 """
 
@@ -24,10 +27,10 @@ import pycolmap
 from .. import XRefineError, logger
 from ..colmap.database import create_database_from_reconstruction
 from ..colmap.hloc_files import (
-    check_pairs,
     import_into_database,
     keypoint_noise,
     open_h5,
+    pairs_within,
     read_hloc,
     read_pairs,
 )
@@ -78,12 +81,14 @@ def main(
     refine: bool = False,
     weights: str | Path | None = None,
     overwrite: bool = False,
+    strict_pairs: bool = False,
     **refine_options,
 ) -> pycolmap.Reconstruction:
     """Triangulate ``features``/``matches`` with the poses of ``reference_model`` into ``sfm_dir``.
 
     Writes ``sfm_dir/database.db``, the model (.bin) and, with ``refine``, ``refined_features.h5``;
-    ``verbose`` shows the refinement's progress bars; ``refine_options`` go to ``refine_hloc_features``
+    ``verbose`` shows the refinement's progress bars; pairs naming an image the model lacks are skipped
+    with a warning, or with ``strict_pairs`` refused; ``refine_options`` go to ``refine_hloc_features``
     (e.g. ``max_edge=``, ``model=``).
     """
     sfm_dir, image_dir, pairs = Path(sfm_dir), Path(image_dir), Path(pairs)
@@ -93,7 +98,7 @@ def main(
         raise XRefineError(f"{image_dir}: image folder not found")
     model = tri.read_reconstruction(reference_model)
     id_by_name = {im.name: im.image_id for im in model.images.values()}
-    check_pairs(pairs, read_pairs(pairs), sorted(id_by_name))
+    pairs_within(pairs, read_pairs(pairs), sorted(id_by_name), strict_pairs)
     for path, what in ((features, "features"), (matches, "matches")):
         open_h5(path, what).close()
     try:
@@ -101,11 +106,17 @@ def main(
         work_dir = tempfile.TemporaryDirectory(dir=sfm_dir, prefix=".triangulate-hloc.")
     except OSError as err:
         raise XRefineError(f"{sfm_dir}: cannot write there ({err.strerror or err})") from None
-    steps = 4 if refine else 3
+    steps = 3 if refine else 2
     with work_dir as tmp:
         staging = Path(tmp)
         if refine:
-            logger.info("1/%d: refining the keypoints of %s along the matches of %s", steps, features, pairs)
+            logger.info(
+                "1/%d: refining the keypoints of %s along the matches of %s into %s",
+                steps,
+                features,
+                pairs,
+                sfm_dir / REFINED_FEATURES,
+            )
             refined = staging / REFINED_FEATURES
             refine_hloc_features(
                 features,
@@ -114,6 +125,7 @@ def main(
                 image_dir,
                 refined,
                 min_match_score,
+                skip_geometric_verification=skip_geometric_verification,
                 weights=weights,
                 quiet=not verbose,
                 **refine_options,

@@ -28,6 +28,7 @@ from ..colmap.database import create_database_from_reconstruction, open_checked,
 VERIFICATIONS = ("ransac", "known-pose", "none")
 RANSAC_MAX_ERROR = 4.0  # px, COLMAP's default
 MIN_NUM_INLIERS = 15  # COLMAP's default
+RANSAC_SEED = 0  # COLMAP's -1 draws one per run: the same inputs would give other inliers each time
 KNOWN_POSE_MAX_ERROR = 4.0  # px, as hloc's known-pose verification with unit keypoint noise
 STAGING_SUFFIX = ".xrefine-tmp"
 
@@ -124,6 +125,7 @@ def verify_ransac(database_path: Path, work_dir: Path) -> None:
     options.ransac.max_num_trials = 20000
     options.ransac.min_inlier_ratio = 0.1
     options.ransac.max_error = RANSAC_MAX_ERROR
+    options.ransac.random_seed = RANSAC_SEED
     options.min_num_inliers = MIN_NUM_INLIERS
     pycolmap.verify_matches(database_path, pairs, options=options)
 
