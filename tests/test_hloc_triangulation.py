@@ -5,6 +5,9 @@ any work, and what hloc itself writes on pycolmap 4.2.1 (UNDEFINED two-view geom
 from __future__ import annotations
 
 import json
+import os
+import re
+import shutil
 
 import h5py
 import numpy as np
@@ -15,6 +18,7 @@ from hloc_files import write_hloc_files
 from xrefine_sfm import XRefineError, cli
 from xrefine_sfm.colmap.database import create_database_from_reconstruction
 from xrefine_sfm.colmap.hloc_files import import_into_database, read_hloc
+from xrefine_sfm.refinement.hloc import refine_hloc_features
 from xrefine_sfm.sfm import hloc_triangulation as pipeline
 from xrefine_sfm.sfm import triangulation as tri
 
@@ -119,7 +123,7 @@ def test_refine_then_triangulate(synthetic_scene_small, files, default_model, tm
     assert raw.num_points3D() > 50
 
 
-def test_pair_outside_the_model_is_refused_before_any_work(synthetic_scene_small, files, tmp_path):
+def test_pair_outside_the_model_is_refused_with_strict_pairs(synthetic_scene_small, files, tmp_path):
     pairs = tmp_path / "pairs.txt"
     pairs.write_text(files.pairs.read_text() + f"{files.names[0]} other/IMG.JPG\n")
     with pytest.raises(XRefineError, match=r"pairs\.txt: the pair .* other/IMG\.JPG names an image that is"):
@@ -131,8 +135,103 @@ def test_pair_outside_the_model_is_refused_before_any_work(synthetic_scene_small
             files.features,
             files.matches,
             refine=True,
+            strict_pairs=True,
         )
     assert not (tmp_path / "sfm").exists()
+
+
+def model_without_last_image(scene, tmp_path):
+    """The scene's model without its last image: as a reference model made by SfM that did not register
+    every photo of an exhaustive pairs file."""
+    model = tmp_path / "model"
+    shutil.copytree(scene / "dslr_calibration_undistorted", model)
+    lines = (model / "images.txt").read_text().splitlines(keepends=True)
+    (model / "images.txt").write_text("".join(lines[:-2]))  # two lines per image
+    assert len(pycolmap.Reconstruction(model).images) == 4
+    return model
+
+
+def test_pairs_naming_images_the_model_lacks_are_skipped(synthetic_scene_small, files, tmp_path, caplog):
+    model = model_without_last_image(synthetic_scene_small, tmp_path)
+    caplog.set_level("WARNING", logger="xrefine_sfm")
+    rec = pipeline.main(tmp_path / "sfm", model, files.image_dir, files.pairs, files.features, files.matches)
+    assert rec.num_reg_images() == 4 and rec.num_points3D() > 50
+    missing = files.names[-1]
+    assert (
+        f"{files.pairs}: skipped 4 of its 10 pairs, which name 1 images the reconstruction lacks ({missing})"
+        in (caplog.text)
+    )
+
+
+def test_refine_is_refine_hloc_with_the_same_files(synthetic_scene_small, files, default_model, tmp_path):
+    """--refine refines as refine-hloc with the same --features, --matches and --pairs: all pairs, also those
+    of the image the model lacks, so the refined file is the one a user would get from refine-hloc."""
+    model = model_without_last_image(synthetic_scene_small, tmp_path)
+    pipeline.main(
+        tmp_path / "sfm",
+        model,
+        files.image_dir,
+        files.pairs,
+        files.features,
+        files.matches,
+        refine=True,
+        model=default_model,
+    )
+    alone = tmp_path / "alone.h5"
+    refine_hloc_features(
+        files.features, files.matches, files.pairs, files.image_dir, alone, model=default_model, quiet=True
+    )
+    with h5py.File(alone) as a, h5py.File(tmp_path / "sfm" / "refined_features.h5") as b:
+        for name in files.names:
+            np.testing.assert_array_equal(a[name]["keypoints"][()], b[name]["keypoints"][()])
+    assert (tmp_path / "sfm" / "refined_features.h5").stat().st_mode & 0o777 == 0o666 & ~current_umask()
+
+
+def current_umask() -> int:
+    umask = os.umask(0)
+    os.umask(umask)
+    return umask
+
+
+@pytest.mark.parametrize("refine", [False, True])
+def test_steps_are_numbered_in_order_and_name_final_paths(
+    synthetic_scene_small, files, default_model, tmp_path, caplog, refine
+):
+    caplog.set_level("INFO", logger="xrefine_sfm")
+    sfm_dir = tmp_path / "sfm"
+    run(synthetic_scene_small, files, sfm_dir, refine=refine, model=default_model)
+    steps = [m.split(":")[0] for m in caplog.messages if re.match(r"\d/\d: ", m)]
+    assert steps == (["1/3", "2/3", "3/3"] if refine else ["1/2", "2/2"])
+    assert not any(".triangulate-hloc." in m for m in caplog.messages)
+    if refine:
+        assert f"into {sfm_dir / 'refined_features.h5'}" in caplog.messages[0]
+
+
+def test_hloc_spellings_are_accepted(synthetic_scene_small, files, tmp_path, command, capsys):
+    """A command line written for `python -m hloc.triangulation` works as it is."""
+    sfm_dir = tmp_path / "sfm"
+    hloc_args = [
+        "--sfm_dir",
+        sfm_dir,
+        "--reference_sfm_model",
+        synthetic_scene_small / "dslr_calibration_undistorted",
+        "--image_dir",
+        files.image_dir,
+        "--pairs",
+        files.pairs,
+        "--features",
+        files.features,
+        "--matches",
+        files.matches,
+        "--min_match_score",
+        "0.0",
+    ]
+    for flags in ([], ["--skip_geometric_verification"], ["--estimate_two_view_geometries"]):
+        assert command(*hloc_args, *flags, "--overwrite", "--quiet") == 0, flags
+        out = capsys.readouterr().out
+        summary = json.loads(out[: out.rindex("}") + 1])
+        assert summary["num_reg_images"] == 5 and summary["num_points3D"] > 50
+    assert command(*hloc_args, "--overwrite", "--verbose") == 0
 
 
 def test_cli_summary_and_existing_model(synthetic_scene_small, files, tmp_path, command, capsys):

@@ -13,8 +13,11 @@ DESCRIPTION = hloc_triangulation.__doc__  # --help tells the steps as the librar
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Each option also takes hloc's spelling (``--sfm_dir``, ``--reference_sfm_model``...), so that a
+    command line written for ``python -m hloc.triangulation`` works as it is."""
     parser.add_argument(
         "--sfm-dir",
+        "--sfm_dir",
         type=Path,
         required=True,
         help="output folder: database.db, the model (.bin) and, with --refine, "
@@ -22,12 +25,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--reference-model",
+        "--reference_sfm_model",
         type=Path,
         required=True,
         help="COLMAP model (text or binary) with the known poses and intrinsics; its 3D points are ignored",
     )
     parser.add_argument(
         "--image-dir",
+        "--image_dir",
         type=Path,
         required=True,
         help="image folder, names as in the model (for --refine and the points' colours)",
@@ -36,31 +41,38 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--pairs",
         type=Path,
         required=True,
-        help="pairs file ('name0 name1' per line): the pairs whose matches are imported",
+        help="pairs file ('name0 name1' per line): the pairs whose matches are imported; pairs naming "
+        "an image the reference model lacks are skipped with a warning that counts them",
     )
     parser.add_argument("--features", type=Path, required=True, help="hloc features.h5 (only read)")
     parser.add_argument("--matches", type=Path, required=True, help="hloc matches.h5 (only read)")
     parser.add_argument(
         "--skip-geometric-verification",
+        "--skip_geometric_verification",
         action="store_true",
         help="triangulate the raw matches (no verification)",
     )
     parser.add_argument(
         "--estimate-two-view-geometries",
+        "--estimate_two_view_geometries",
         action="store_true",
         help="verify with RANSAC (essential matrix, 4 px) instead of the known poses "
         "(epipolar distance up to 4 px times the keypoints' uncertainty attribute)",
     )
     parser.add_argument(
         "--min-match-score",
+        "--min_match_score",
         type=float,
         help="ignore matches whose matching_scores0 is below this; unset: use all",
     )
     parser.add_argument(
         "--refine",
         action="store_true",
-        help="refine the keypoints with XRefine first (as refine-hloc; for its other "
-        "options, run refine-hloc and pass its output as --features)",
+        help="refine the keypoints with XRefine first, exactly as refine-hloc with the same --features, "
+        "--matches and --pairs (all pairs of --pairs, also those --strict-pairs would refuse: more tracks, "
+        "and a refined file complete for hloc's other steps; tracks from each pair's RANSAC inliers, or "
+        "with --skip-geometric-verification from all matches); for refine-hloc's other options, run it "
+        "and pass its output as --features",
     )
     parser.add_argument(
         "--weights",
@@ -74,15 +86,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="where --refine's network runs (auto: cuda when available)",
     )
     parser.add_argument(
+        "--strict-pairs",
+        action="store_true",
+        help="refuse a --pairs file that names an image the reference model lacks (by default those "
+        "pairs are skipped with a warning)",
+    )
+    parser.add_argument(
         "--overwrite",
         action="store_true",
         help="replace a previous model in --sfm-dir (without it, one is refused)",
     )
     parser.add_argument("--quiet", action="store_true", help="only warnings and the final summary")
+    parser.add_argument(
+        "--verbose", action="store_true", help="also show COLMAP's own log (as hloc's --verbose)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
+    import pycolmap
+
     from ..sfm import triangulation as tri
+
+    if args.verbose:
+        pycolmap.logging.minloglevel = int(pycolmap.logging.INFO)
 
     reconstruction = hloc_triangulation.main(
         args.sfm_dir,
@@ -98,6 +124,7 @@ def run(args: argparse.Namespace) -> int:
         refine=args.refine,
         weights=args.weights,
         overwrite=args.overwrite,
+        strict_pairs=args.strict_pairs,
         device=args.device,
     )
     summary = tri.TriangulationSummary.of(
