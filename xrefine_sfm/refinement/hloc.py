@@ -42,7 +42,7 @@ REFERENCES = {k: v for k, v in REFERENCE_STRATEGIES.items() if k not in MODEL_ST
 MIN_DTYPE = np.dtype(np.float32)  # refined keypoints are stored with at least this precision
 # Detected keypoints (hloc's are never grid-quantised) are off by well under a pixel: a larger move is the
 # network aligning other structure. Without this cap, refined features reached the main model of SfM from
-# scratch in 4-6 of 20 mapper seeds with the official checkpoint, 12-13 with it (raw 12; bench_hloc_sfm).
+# scratch in 3-7 of 20 mapper seeds with the official checkpoint, 10-13 with it (raw 10-12; bench_hloc_sfm).
 HLOC_MAX_SHIFT = 1.0  # working-resolution px; refine-hloc's default --max-shift
 DATABASE_ONLY = ("backup", "previous_runs", "model_update")  # report fields only a database run fills
 
