@@ -8,6 +8,7 @@ import json
 import os
 import re
 import shutil
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -109,6 +110,24 @@ def test_undefined_two_view_geometries_give_no_points(synthetic_scene_small, fil
     assert undefined.num_points3D() == 0
     calibrated = run(synthetic_scene_small, files, tmp_path / "sfm", skip_geometric_verification=True)
     assert calibrated.num_points3D() > 50
+
+
+def test_hloc_works_with_estimated_two_view_geometries(synthetic_scene_small, files, tmp_path):
+    """hloc's estimate_two_view_geometries=True path (its matches verified by pycolmap.verify_matches, which
+    writes configured geometries) does give points on pycolmap 4.2.1, and docs/hloc.md says exactly that."""
+    model = tri.read_reconstruction(synthetic_scene_small / "dslr_calibration_undistorted")
+    database = tmp_path / "hloc.db"
+    create_database_from_reconstruction(model, database)
+    id_by_name = {im.name: im.image_id for im in model.images.values()}
+    import_into_database(database, id_by_name, read_hloc(files.features, files.matches, files.pairs))
+    pycolmap.verify_matches(
+        database, files.pairs, options={"ransac": {"max_num_trials": 20000, "min_inlier_ratio": 0.1}}
+    )
+    assert tri.triangulate_model(model, database, files.image_dir, tmp_path / "estimated").num_points3D() > 50
+    doc = " ".join((Path(__file__).parents[1] / "docs" / "hloc.md").read_text().split())
+    assert "| `estimate_two_view_geometries=True` | 322 raw, 325 refined | 307 |" in doc
+    assert "| default (known-pose verification) | **0** | **0** |" in doc
+    assert "whatever the features file: it" not in doc  # the old, wrong "always 0 points"
 
 
 def test_refine_then_triangulate(synthetic_scene_small, files, default_model, tmp_path):
