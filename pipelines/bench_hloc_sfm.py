@@ -263,7 +263,9 @@ def main(argv: list[str] | None = None) -> dict:
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+        description=__doc__.splitlines()[0],
+        epilog=__doc__.split("\n\n", 1)[1],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument(
         "--output",
@@ -275,7 +277,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--images",
         type=Path,
         default=DEFAULT_PHOTOS,
-        help="photos of one scene (default: ../shared/real/sacre_coeur/images next to the repository)",
+        help="the photos to map (default: the 10 Sacre Coeur photos in ../shared/real/)",
     )
     parser.add_argument(
         "--official",

@@ -10,6 +10,7 @@ import hashlib
 import json
 import os
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import h5py
@@ -41,6 +42,20 @@ def refined(files, default_model, tmp_path_factory):
         files.features, files.matches, files.pairs, files.image_dir, output, model=default_model, quiet=True
     )
     return output, report, digests
+
+
+def refine(files, output, model, **options):
+    """``refine_hloc_features`` of the test files into ``output``, quietly."""
+    return refine_hloc_features(
+        files.features,
+        files.matches,
+        files.pairs,
+        files.image_dir,
+        output,
+        model=model,
+        quiet=True,
+        **options,
+    )
 
 
 def hloc_argv(files, output) -> list[str]:
@@ -233,15 +248,9 @@ def test_keypoints_past_the_border_are_left_unrefined(files, default_model, tmp_
 
     features = edited_features(files, tmp_path, past_the_border)
     output = tmp_path / "refined.h5"
-    report = refine_hloc_features(  # unverified: RANSAC would drop the moved keypoints' matches
-        features,
-        files.matches,
-        files.pairs,
-        files.image_dir,
-        output,
-        model=default_model,
-        quiet=True,
-        skip_geometric_verification=True,
+    # unverified: RANSAC would drop the moved keypoints' matches
+    report = refine(
+        replace(files, features=features), output, default_model, skip_geometric_verification=True
     )
     assert report.keypoints_outside == 2 and report.keypoints_refined > 100
     assert "2 matched keypoints outside their image left unrefined" in report.summary()
@@ -352,36 +361,20 @@ def test_wrong_matches_stay_out_of_the_tracks(files, default_model, tmp_path):
     """refine-hloc verifies each pair (RANSAC) before building tracks, as the database path's matches are:
     random matches of unmatched keypoints join no track and none of their keypoints moves; with
     ``skip_geometric_verification`` (all tentative matches) they are tracks."""
-    clean = refine_hloc_features(
-        files.features,
-        files.matches,
-        files.pairs,
-        files.image_dir,
-        tmp_path / "clean.h5",
-        model=default_model,
-        quiet=True,
-    )
+    clean = refine(files, tmp_path / "clean.h5", default_model)
     matches, name0, _ = with_wrong_matches(files, tmp_path)
-    runs = {}
-    for skip in (False, True):
-        output = tmp_path / f"skip{skip}.h5"
-        runs[skip] = refine_hloc_features(
-            files.features,
-            matches,
-            files.pairs,
-            files.image_dir,
-            output,
-            model=default_model,
-            quiet=True,
-            skip_geometric_verification=skip,
-        )
+    wrong = replace(files, matches=matches)
+    runs = {
+        skip: refine(wrong, tmp_path / f"skip{skip}.h5", default_model, skip_geometric_verification=skip)
+        for skip in (False, True)
+    }
     assert runs[False].keypoints_in_tracks - clean.keypoints_in_tracks <= 4  # at most 2 lucky ones
     assert runs[True].keypoints_in_tracks - clean.keypoints_in_tracks >= 60
     assert runs[True].options["skip_geometric_verification"] is True
     with h5py.File(files.features) as a, h5py.File(tmp_path / "skipFalse.h5") as b:
-        wrong = ~matched_keypoints(files)[name0]
+        unmatched = ~matched_keypoints(files)[name0]
         moved = (a[name0]["keypoints"][()] != b[name0]["keypoints"][()]).any(axis=1)
-        assert (moved & wrong).sum() <= 2
+        assert (moved & unmatched).sum() <= 2
 
 
 def test_scales_and_orientations_reach_the_database(files, tmp_path):
@@ -401,31 +394,13 @@ def test_output_has_the_permissions_of_a_plain_write(files, default_model, tmp_p
     """Not mkstemp's 0600: 0666 less the umask, as any other new file (the input is 0644 here)."""
     old = os.umask(0o022)
     try:
-        output = tmp_path / "refined.h5"
-        refine_hloc_features(
-            files.features,
-            files.matches,
-            files.pairs,
-            files.image_dir,
-            output,
-            model=default_model,
-            quiet=True,
-        )
+        refine(files, tmp_path / "refined.h5", default_model)
         os.umask(0o002)
-        shared = tmp_path / "shared.h5"
-        refine_hloc_features(
-            files.features,
-            files.matches,
-            files.pairs,
-            files.image_dir,
-            shared,
-            model=default_model,
-            quiet=True,
-        )
+        refine(files, tmp_path / "shared.h5", default_model)
     finally:
         os.umask(old)
-    assert output.stat().st_mode & 0o777 == 0o644
-    assert shared.stat().st_mode & 0o777 == 0o664
+    assert (tmp_path / "refined.h5").stat().st_mode & 0o777 == 0o644
+    assert (tmp_path / "shared.h5").stat().st_mode & 0o777 == 0o664
 
 
 def test_report_and_progress_speak_of_hloc_files(files, default_weights, tmp_path, capfd):

@@ -229,22 +229,14 @@ def test_steps_are_numbered_in_order_and_name_final_paths(
 def test_hloc_spellings_are_accepted(synthetic_scene_small, files, tmp_path, command, capsys):
     """A command line written for `python -m hloc.triangulation` works as it is."""
     sfm_dir = tmp_path / "sfm"
-    hloc_args = [
-        "--sfm_dir",
-        sfm_dir,
-        "--reference_sfm_model",
-        synthetic_scene_small / "dslr_calibration_undistorted",
-        "--image_dir",
-        files.image_dir,
-        "--pairs",
-        files.pairs,
-        "--features",
-        files.features,
-        "--matches",
-        files.matches,
-        "--min_match_score",
-        "0.0",
-    ]
+    spelling = {
+        "--sfm-dir": "--sfm_dir",
+        "--reference-model": "--reference_sfm_model",
+        "--image-dir": "--image_dir",
+    }
+    args = cli_args(synthetic_scene_small, files, sfm_dir)
+    hloc_args = [spelling.get(a, a) for a in args] + ["--min_match_score", "0.0"]
+    assert "--sfm_dir" in hloc_args and "--sfm-dir" not in hloc_args
     for flags in ([], ["--skip_geometric_verification"], ["--estimate_two_view_geometries"]):
         assert command(*hloc_args, *flags, "--overwrite", "--quiet") == 0, flags
         out = capsys.readouterr().out
