@@ -132,7 +132,7 @@ class DatabaseUpdate:
     def _copy(self, connection: sqlite3.Connection) -> Path:
         """A private copy of the database, next to the target (in the temporary folder for a dry run)."""
         path = _new_work_path(None if self.scratch else self.target.parent, self.target.name)
-        _set_new_file_mode(path)
+        set_new_file_mode(path)
         if self.in_place:
             # Through a second (reading) connection of the same library: SQLite's backup cannot read from
             # the connection that holds the write lock.
@@ -308,7 +308,7 @@ def _new_work_path(folder: Path | None, name: str) -> Path:
     return Path(path)
 
 
-def _set_new_file_mode(path: Path) -> None:
+def set_new_file_mode(path: Path) -> None:
     """The permissions of a new file (mkstemp makes 0600); in place, ``commit`` copies the original's."""
     umask = os.umask(0)
     os.umask(umask)
