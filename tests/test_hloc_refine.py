@@ -20,6 +20,7 @@ import pytest
 
 from hloc_files import write_hloc_files
 from xrefine_sfm import XRefineError, logger
+from xrefine_sfm.cli import build_parser
 from xrefine_sfm.cli import main as cli_main
 from xrefine_sfm.refinement.engine import refine_database
 from xrefine_sfm.refinement.hloc import HLOC_MAX_SHIFT, build_database, refine_hloc_features
@@ -454,3 +455,14 @@ def test_moves_are_capped_at_one_pixel_by_default(files, refined):
             ]
         )
     assert 0.5 < shifts.max() <= HLOC_MAX_SHIFT + 1e-3
+
+
+@pytest.mark.parametrize(("argv", "max_shift"), [([], HLOC_MAX_SHIFT), (["--max-shift", "none"], None)])
+def test_the_cap_can_be_lifted_on_the_command_line(tmp_path, argv, max_shift):
+    """refine-hloc caps the moves at 1 px by default; `--max-shift none` lifts the cap (refine's default), for
+    known-pose triangulation where no registration is at stake."""
+    base = "refine-hloc --features f.h5 --matches m.h5 --pairs p.txt --image-path i --output o.h5".split()
+    args = build_parser("refine-hloc").parse_args(base + argv)
+    assert args.max_shift == max_shift
+    with pytest.raises(SystemExit):
+        build_parser("refine-hloc").parse_args(base + ["--max-shift", "big"])

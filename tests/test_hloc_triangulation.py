@@ -184,7 +184,8 @@ def test_pairs_naming_images_the_model_lacks_are_skipped(synthetic_scene_small, 
 
 def test_refine_is_refine_hloc_with_the_same_files(synthetic_scene_small, files, default_model, tmp_path):
     """--refine refines as refine-hloc with the same --features, --matches and --pairs: all pairs, also those
-    of the image the model lacks, so the refined file is the one a user would get from refine-hloc."""
+    of the image the model lacks, so the refined file is the one a user would get from refine-hloc; but
+    with the moves not capped (known poses: no registration is at stake)."""
     model = model_without_last_image(synthetic_scene_small, tmp_path)
     pipeline.main(
         tmp_path / "sfm",
@@ -198,11 +199,25 @@ def test_refine_is_refine_hloc_with_the_same_files(synthetic_scene_small, files,
     )
     alone = tmp_path / "alone.h5"
     refine_hloc_features(
-        files.features, files.matches, files.pairs, files.image_dir, alone, model=default_model, quiet=True
+        files.features,
+        files.matches,
+        files.pairs,
+        files.image_dir,
+        alone,
+        model=default_model,
+        quiet=True,
+        max_shift=None,
     )
-    with h5py.File(alone) as a, h5py.File(tmp_path / "sfm" / "refined_features.h5") as b:
+    moves = []
+    with (
+        h5py.File(alone) as a,
+        h5py.File(tmp_path / "sfm" / "refined_features.h5") as b,
+        h5py.File(files.features) as raw,
+    ):
         for name in files.names:
             np.testing.assert_array_equal(a[name]["keypoints"][()], b[name]["keypoints"][()])
+            moves.append(np.hypot(*(b[name]["keypoints"][()] - raw[name]["keypoints"][()]).T))
+    assert np.concatenate(moves).max() > 1.0  # moves beyond refine-hloc's default cap were kept
     assert (tmp_path / "sfm" / "refined_features.h5").stat().st_mode & 0o777 == 0o666 & ~current_umask()
 
 

@@ -68,11 +68,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--refine",
         action="store_true",
-        help="refine the keypoints with XRefine first, exactly as refine-hloc with the same --features, "
+        help="refine the keypoints with XRefine first, as refine-hloc with the same --features, "
         "--matches and --pairs (all pairs of --pairs, also those --strict-pairs would refuse: more tracks, "
         "and a refined file complete for hloc's other steps; tracks from each pair's RANSAC inliers, or "
-        "with --skip-geometric-verification from all matches); for refine-hloc's other options, run it "
-        "and pass its output as --features",
+        "with --skip-geometric-verification from all matches) and --max-shift none: with known poses no "
+        "registration is at stake, so the moves are not capped at refine-hloc's 1 px; for refine-hloc's "
+        "other options, run it and pass its output as --features",
     )
     parser.add_argument(
         "--weights",

@@ -55,6 +55,11 @@ def nested(cls: type) -> Any:
     return dataclasses.field(default_factory=cls, metadata={"nested": cls})
 
 
+def float_or_none(text: str) -> float | None:
+    """A number, or ``none``: unset, to lift a default that one command sets (refine-hloc's --max-shift)."""
+    return None if text.strip().lower() == "none" else float(text)
+
+
 def at_least(low: float, problem: str | None = None) -> Callable[[Any], str | None]:
     return lambda value: None if value >= low else (problem or f"must be at least {low}")
 

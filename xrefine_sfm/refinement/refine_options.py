@@ -13,7 +13,7 @@ from .. import XRefineError
 from ..colmap.database import MATCH_SOURCES
 from ..network import HEADS
 from ..network.inference_options import InferenceOptions
-from .options import at_least, between, nested, option, positive
+from .options import at_least, between, float_or_none, nested, option, positive
 from .options import check as check_options
 from .tracks import MODEL_STRATEGIES, REFERENCE_STRATEGIES
 
@@ -85,10 +85,10 @@ class RefineOptions:
     )
     max_shift: float | None = option(
         None,
-        type=float,
+        type=float_or_none,
         check=positive,
         help="keep a member where it was when it would move farther than this many pixels "
-        "(at the working resolution)",
+        "(at the working resolution); none: no cap",
     )
     passes: int = option(
         1,

@@ -11,8 +11,9 @@ spellings on the command line) and runs the same steps with CALIBRATED geometrie
 (its ids), keypoints +0.5, the matches of the pairs between its images (pairs naming others are skipped with
 a warning), geometric verification (known poses with 4 px x the keypoints' ``uncertainty``, or RANSAC, or
 none), ``pycolmap.triangulate_points``. With ``refine`` the features are first refined as ``refine-hloc``
-refines them with the same files (all pairs of the pairs file) into ``sfm_dir/refined_features.h5``, which
-is then what gets triangulated. Everything is built in a staging
+refines them with the same files (all pairs of the pairs file), but with the moves not capped (``--max-shift
+none``: the poses are known, no registration is at stake), into ``sfm_dir/refined_features.h5``, which is
+then what gets triangulated. Everything is built in a staging
 folder inside ``sfm_dir`` and moved into place at the end: a failed run leaves ``sfm_dir`` as it was.
 """
 
@@ -131,6 +132,10 @@ def main(
                 sfm_dir / REFINED_FEATURES,
             )
             refined = staging / REFINED_FEATURES
+            # Known poses: no registration is at stake, so the moves are not capped as refine-hloc's
+            # default caps them for SfM from scratch (bench_hloc_sfm: held-out median 0.523 px uncapped,
+            # 0.611 capped, raw 0.606).
+            refine_options.setdefault("max_shift", None)
             refine_hloc_features(
                 features,
                 matches,
