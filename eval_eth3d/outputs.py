@@ -34,9 +34,9 @@ def check_outputs(
     error: type[Exception] = EvalError,
 ) -> None:
     """Refuse, with one line naming the file, an output that is an input, a file under an input folder, a
-        path in a ``sealed`` folder, the same file as another output, a folder, an existing file without
-        ``overwrite`` (outputs of the flags in ``replaceable`` are replaced without it, as the official ETH3D
-        program does with its clouds), or a file whose folder is missing (unless the command creates the folders
+    path in a ``sealed`` folder, the same file as another output, a folder, an existing file without
+    ``overwrite`` (outputs of the flags in ``replaceable`` are replaced without it, as the official ETH3D
+    program does with its clouds), or a file whose folder is missing (unless the command creates the folders
     of the flags in ``created``) or cannot be written."""
     sources = _named(inputs)
     closed = _named(sealed)
