@@ -80,15 +80,15 @@ def test_a_read_only_run_leaves_no_side_files(grid_db, tmp_path):
 
 
 QUERY_UNDER_SIGINT = """
-import sys, numpy as np
+import os, signal, sys, numpy as np
 from scipy.spatial import cKDTree
 from eval_eth3d.interrupts import sigint_deferred
 rng = np.random.default_rng(0)
-tree, points = cKDTree(rng.random((300000, 3))), rng.random((600000, 3))
+tree, points = cKDTree(rng.random((30000, 3))), rng.random((60000, 3))
 finished = False
 try:
     with sigint_deferred():
-        print("querying", flush=True)
+        os.kill(os.getpid(), signal.SIGINT)  # a real Ctrl-C, arriving as the query starts
         tree.query(points, k=4, workers=2)
         finished = True
 except KeyboardInterrupt:
@@ -118,8 +118,10 @@ def interrupt_after(command: list[str], line_start: str, delay: float) -> tuple[
 def test_sigint_waits_for_the_threads_of_a_query():
     """Item 9's cause: Ctrl-C raised KeyboardInterrupt while SciPy's query threads ran on, and the
     interpreter freed the tree under them (exit -11). Deferred, it comes once the query has returned."""
-    code, output = interrupt_after([sys.executable, "-c", QUERY_UNDER_SIGINT], "querying", 0.2)
-    assert (code, output.splitlines()[-1]) == (130, "interrupted, query finished: True"), output
+    done = subprocess.run(
+        [sys.executable, "-c", QUERY_UNDER_SIGINT], capture_output=True, text=True, cwd=REPO
+    )
+    assert (done.returncode, done.stdout) == (130, "interrupted, query finished: True\n"), done.stderr
 
 
 def test_ctrl_c_during_eval_eth3d_ends_with_interrupted(tmp_path):
