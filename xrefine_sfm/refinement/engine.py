@@ -1,7 +1,8 @@
 """N-view refinement of a COLMAP database: every track member moves towards its track's fixed reference.
 
-``refine_database`` runs the whole job, each step a function with its inputs and outputs explicit (one pass
-of the network over the tracks is ``refinement.passes``):
+``refine_database`` runs the whole job, each step a function with its inputs and outputs explicit; once the
+tracks are built, what the later steps share is one ``RunContext`` (one pass of the network over the tracks
+is ``refinement.passes``):
 1. check and lock the database, work on a private copy (``atomic.DatabaseUpdate``);
 2. read images, keypoints and matches, build tracks and pick references (``_read_tracks``);
 3. per pass (``refine_pass``, its fixed inputs in a ``PassLayout``): ``decode`` each image once, in threads
@@ -59,6 +60,7 @@ from .refine_options import DEFAULT_REFERENCE_MODE as DEFAULT_REFERENCE_MODE
 from .refine_options import DEFAULT_WEIGHTS, RefineOptions
 from .refine_options import REFERENCE_MODES as REFERENCE_MODES
 from .report import RefinementReport
+from .run_context import RunContext
 from .tracks import MODEL_STRATEGIES, Tracks, edges_from_pairs
 
 
@@ -122,14 +124,13 @@ def refine_database(
         if options.dry_run:
             report.keypoints_unchanged = report.keypoints_total
             return report
-        refinement = _refine_passes(
-            tracks, contents, images, image_path, scales, model, options, report, label or database.name
-        )
+        run = RunContext(tracks, contents, images, image_path, scales, model, options, report)
+        refinement = _refine_passes(run, label or database.name)
         refinement.count(report, tracks)
         if len(refinement.moved) == 0 and output is None:
             return report  # nothing to write: the database and its backups stay as they are
         with report.timed("write"):
-            _write_refined(update, tracks, contents, refinement, report, options)
+            _write_refined(update, run, refinement)
         report.written = True
         report.backup = str(update.backup_path) if update.backup_path else None
     return report
@@ -206,65 +207,46 @@ class Refinement:
         report.set_confidence(self.confidence)
 
 
-def _refine_passes(
-    tracks: Tracks,
-    contents: DatabaseContents,
-    images: dict[int, ImageInfo],
-    image_path: Path,
-    scales: np.ndarray,
-    model: XRefineNet,
-    options: RefineOptions,
-    report: RefinementReport,
-    label: str,
-) -> Refinement:
+def _refine_passes(run: RunContext, label: str) -> Refinement:
     """``options.passes`` passes, under one progress bar labelled ``label`` (each network run a step); a
     later pass re-cuts the member patches at the refined positions. With
     ``swapped_run`` each pass runs ungated and ``swapped_pass`` gates its own estimate. Members whose
     detection scale differs too much from their reference's are refined on patches cut at the reference's
     scale (``_patch_steps``) and keep their forward placement."""
-    current = contents
+    tracks, options = run.tracks, run.options
+    current = run  # a later pass starts from the keypoints the pass before refined
     kept = np.ones(len(tracks), bool)  # by the gates in every pass, so still where the database had them
     forward = ungated(options) if options.swapped_run else options
-    patch_step = _patch_steps(tracks, contents, scales, options)
+    patch_step = _patch_steps(run)
     rescaled = np.flatnonzero(patch_step != 1)
-    report.keypoints_rescaled = len(rescaled)
+    run.report.keypoints_rescaled = len(rescaled)
     runs = options.passes * (2 if options.swapped_run else 1)
     with tqdm(total=runs, desc=f"refining {label}", unit="run", disable=options.quiet) as progress:
         for _ in range(options.passes):
-            result = refine_pass(
-                tracks, current, images, image_path, scales, model, forward, report, patch_step, progress
-            )
+            result = refine_pass(replace(current, options=forward), patch_step, progress)
             if options.swapped_run:
                 others = replace(result, accepted=result.accepted & (patch_step == 1))
-                checked = swapped_pass(
-                    tracks, current, images, image_path, scales, model, options, report, others, progress
-                )
-                result = keep_forward(checked, result, rescaled, tracks, current, scales, options)
+                checked = swapped_pass(current, others, progress)
+                result = keep_forward(current, checked, result, rescaled)
             moved, new_xy = result.moved, result.new_xy[result.moved]
             kept &= result.gated
             if options.passes > 1:  # one pass is its own result
-                refined, _ = _updated_keypoints(tracks, current, moved, new_xy)
-                current = replace(current, keypoints={**current.keypoints, **refined})
+                refined, _ = _updated_keypoints(tracks, current.contents, moved, new_xy)
+                keypoints = {**current.contents.keypoints, **refined}
+                current = replace(current, contents=replace(current.contents, keypoints=keypoints))
     if options.passes > 1:  # what moved and where to, against the database's keypoints
-        moved = _changed_nodes(tracks, contents, current)
-        new_xy = _node_xy(tracks, current, moved)
+        moved = _changed_nodes(tracks, run.contents, current.contents)
+        new_xy = _node_xy(tracks, current.contents, moved)
     return Refinement(moved, new_xy, result.confidence[~tracks.is_reference], kept)
 
 
-def _write_refined(
-    update: DatabaseUpdate,
-    tracks: Tracks,
-    contents: DatabaseContents,
-    refinement: Refinement,
-    report: RefinementReport,
-    options: RefineOptions,
-) -> None:
+def _write_refined(update: DatabaseUpdate, run: RunContext, refinement: Refinement) -> None:
     """Write the moved keypoints into the working copy and commit it, with this run's record."""
-    refined, shifts = _updated_keypoints(tracks, contents, refinement.moved, refinement.new_xy)
-    report.set_shifts(shifts)
+    refined, shifts = _updated_keypoints(run.tracks, run.contents, refinement.moved, refinement.new_xy)
+    run.report.set_shifts(shifts)
     logger.info("writing %d refined keypoints of %d images", len(refinement.moved), len(refined))
     write_keypoints(update.work_path, refined)
-    update.commit(_run_record(report, options))
+    update.commit(_run_record(run.report, run.options))
 
 
 def _refuse_refined(database: Path, runs: list[dict]) -> None:
@@ -440,9 +422,7 @@ def _check_images(
     return {i for i in matched if names[i] in missing}
 
 
-def _patch_steps(
-    tracks: Tracks, contents: DatabaseContents, scales: np.ndarray, options: RefineOptions
-) -> np.ndarray:
+def _patch_steps(run: RunContext) -> np.ndarray:
     """[N] each node's patch sample spacing (``passes.PassLayout.patch_step``): the ratio of a member's
     detection scale to its reference's where it exceeds ``max_scale_change`` (either way), else 1.
 
@@ -451,10 +431,11 @@ def _patch_steps(
     from 0.935 to 0.895 px on patches at the reference's scale. Only in the ``resample`` mode, whose
     placement is exact for a patch centred on the member.
     """
+    tracks, options = run.tracks, run.options
     step = np.ones(len(tracks))
     if not options.max_scale_change or options.reference_mode != "resample":
         return step
-    detection = _detection_scales(tracks, contents, scales)
+    detection = _detection_scales(tracks, run.contents, run.scales)
     reference = detection[tracks.reference_of_node()]
     far = ~scale_change_ok(detection, reference, options.max_scale_change) & ~tracks.is_reference
     step[far] = detection[far] / reference[far]

@@ -1,7 +1,7 @@
 """One refinement pass: decode each image once, cut its members' patches, run the network, place the members.
 
-Each step is a function with its inputs and outputs explicit; the fixed inputs of a pass are a frozen
-``PassLayout``. ``decode`` runs in threads (``ImageDecoder``) at the working resolution and ``cut_patches``
+Each step is a function with its inputs and outputs explicit; what the steps of a run share is a
+``RunContext`` and the fixed inputs of a pass are a frozen ``PassLayout``. ``decode`` runs in threads (``ImageDecoder``) at the working resolution and ``cut_patches``
 writes the members' patches into an on-disk store (``patch_store``); tracks whose last image is decoded go to
 the network (``infer_chunk``, one ``refine_tracks`` call per chunk of whole tracks), while later images keep
 decoding only if that leaves the network its cores (GPU, or spare CPU cores); ``place_chunk`` turns the
@@ -30,7 +30,7 @@ from ..network.model import RGB_TO_GRAY, XRefineNet
 from ..network.patches import extract_patches, extract_patches_bilinear, patch_base
 from .gates import gate_members, patch_similarity
 from .patch_store import PatchStore
-from .report import RefinementReport
+from .run_context import RunContext
 from .tracks import Tracks
 
 if TYPE_CHECKING:  # (engine imports this module)
@@ -141,25 +141,18 @@ class PassLayout:
     patch_step: np.ndarray
 
     @classmethod
-    def build(
-        cls,
-        tracks: Tracks,
-        contents: DatabaseContents,
-        images: dict[int, ImageInfo],
-        scales: np.ndarray,
-        reference_mode: str,
-        patch_step: np.ndarray | None = None,
-    ) -> PassLayout:
+    def build(cls, run: RunContext, patch_step: np.ndarray | None = None) -> PassLayout:
+        tracks = run.tracks
         by_image = _nodes_by_image(tracks)
         return cls(
             tracks,
             by_image,
-            _node_xy(tracks, contents, np.arange(len(tracks))) * scales,
-            scales,
-            _per_node(tracks, images, lambda im: (im.width, im.height)),
+            _node_xy(tracks, run.contents, np.arange(len(tracks))) * run.scales,
+            run.scales,
+            _per_node(tracks, run.images, lambda im: (im.width, im.height)),
             tracks.reference_of_node(),
             *_processing_order(tracks, by_image),
-            reference_mode == "resample",
+            run.options.reference_mode == "resample",
             np.ones(len(tracks)) if patch_step is None else patch_step,
         )
 
@@ -361,22 +354,14 @@ def _infer_slots(
 
 
 def refine_pass(
-    tracks: Tracks,
-    contents: DatabaseContents,
-    images: dict[int, ImageInfo],
-    image_path: Path,
-    scales: np.ndarray,
-    model: XRefineNet,
-    options: RefineOptions,
-    report: RefinementReport,
-    patch_step: np.ndarray | None = None,
-    progress: tqdm | None = None,
+    run: RunContext, patch_step: np.ndarray | None = None, progress: tqdm | None = None
 ) -> PassResult:
     """Decode images in threads, cut patches into a store, and run the network on every track whose images
     are all decoded, chunk by chunk; only one chunk of patches is ever read from the store. ``patch_step``:
     see ``PassLayout``; ``progress``: the run's one bar (``engine``), which counts this network run and
     shows its image."""
-    layout = PassLayout.build(tracks, contents, images, scales, options.reference_mode, patch_step)
+    tracks, model, options, report = run.tracks, run.model, run.options, run.report
+    layout = PassLayout.build(run, patch_step)
     result = PassResult.empty(len(tracks))
     resampled = np.zeros((tracks.num_tracks if layout.resample else 0, 1, 11, 11), np.float16)
     chunk = CHUNK_BATCHES * options.inference.resolved_batch_size(options.inference.resolve_device(), model)
@@ -384,7 +369,7 @@ def refine_pass(
     last = len(layout.by_image) - 1
     done = 0
     with PatchStore(len(tracks)) as store, ThreadPoolExecutor(DECODE_WORKERS) as pool:
-        decoder = ImageDecoder(pool, layout, images, image_path, options.max_edge, store)
+        decoder = ImageDecoder(pool, layout, run.images, run.image_path, options.max_edge, store)
         try:
             for rank in range(last + 1):
                 if progress is not None:
@@ -412,18 +397,7 @@ def refine_pass(
     return result
 
 
-def swapped_pass(
-    tracks: Tracks,
-    contents: DatabaseContents,
-    images: dict[int, ImageInfo],
-    image_path: Path,
-    scales: np.ndarray,
-    model: XRefineNet,
-    options: RefineOptions,
-    report: RefinementReport,
-    forward: PassResult,
-    progress: tqdm | None = None,
-) -> PassResult:
+def swapped_pass(run: RunContext, forward: PassResult, progress: tqdm | None = None) -> PassResult:
     """The members of an ungated ``forward`` pass checked by running the network with the roles swapped.
 
     The swapped run (``backward_tracks``, one more ``refine_pass``) takes the refined member's patch, cut
@@ -437,22 +411,14 @@ def swapped_pass(
     The gates then judge the final estimate (working pixels) and every member pushed out of its image stays
     where it was.
     """
+    tracks, contents, scales, options, report = run.tracks, run.contents, run.scales, run.options, run.report
     members = np.flatnonzero(forward.accepted & ~tracks.is_reference)
     refs = tracks.reference_of_node()[members]
     start, ref_xy = _node_xy(tracks, contents, members), _node_xy(tracks, contents, refs)
     back_tracks, back_contents = backward_tracks(tracks, contents, members, refs, forward.new_xy[members])
     back_scales = np.stack([scales[members], scales[refs]], axis=1).reshape(-1, 2)
-    backward = refine_pass(
-        back_tracks,
-        back_contents,
-        images,
-        image_path,
-        back_scales,
-        model,
-        ungated(options),
-        report,
-        progress=progress,
-    )
+    swapped = replace(run, tracks=back_tracks, contents=back_contents, scales=back_scales)
+    backward = refine_pass(replace(swapped, options=ungated(options)), progress=progress)
     similarity = patch_similarity(
         forward.reference_patches[tracks.track[members]], backward.reference_patches[: len(members)]
     )
@@ -463,7 +429,7 @@ def swapped_pass(
         placed -= 0.5 * back
     accept = gate_members(placed, start * member_scale, forward.confidence[members], options, similarity)
     placed /= member_scale
-    size = _per_node(tracks, images, lambda im: (im.width, im.height))[members]
+    size = _per_node(tracks, run.images, lambda im: (im.width, im.height))[members]
     result = PassResult.empty(len(tracks))
     result.confidence[:] = forward.confidence
     result.new_xy[members] = placed
@@ -477,21 +443,14 @@ def swapped_pass(
     return result
 
 
-def keep_forward(
-    checked: PassResult,
-    forward: PassResult,
-    nodes: np.ndarray,
-    tracks: Tracks,
-    contents: DatabaseContents,
-    scales: np.ndarray,
-    options: RefineOptions,
-) -> PassResult:
+def keep_forward(run: RunContext, checked: PassResult, forward: PassResult, nodes: np.ndarray) -> PassResult:
     """``checked`` with the members ``nodes`` placed where the ungated ``forward`` pass put them, judged by
     the confidence and shift gates: the members refined at their reference's scale, which the swapped run
     (cut at the image's own scale) cannot judge."""
     nodes = nodes[forward.accepted[nodes]]
-    start = _node_xy(tracks, contents, nodes) * scales[nodes]
-    accept = gate_members(forward.new_xy[nodes] * scales[nodes], start, forward.confidence[nodes], options)
+    scales = run.scales[nodes]
+    start = _node_xy(run.tracks, run.contents, nodes) * scales
+    accept = gate_members(forward.new_xy[nodes] * scales, start, forward.confidence[nodes], run.options)
     checked.new_xy[nodes] = forward.new_xy[nodes]
     checked.accepted[nodes] = accept
     checked.gated[nodes] = ~accept
