@@ -17,7 +17,6 @@ from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -30,11 +29,9 @@ from ..network.model import RGB_TO_GRAY, XRefineNet
 from ..network.patches import extract_patches, extract_patches_bilinear, patch_base
 from .gates import gate_members, patch_similarity
 from .patch_store import PatchStore
+from .refine_options import RefineOptions
 from .run_context import RunContext
 from .tracks import Tracks
-
-if TYPE_CHECKING:  # (engine imports this module)
-    from .engine import RefineOptions
 
 DECODE_WORKERS = 2  # images decoded ahead of the network (OpenCV releases the GIL while decoding)
 CHUNK_BATCHES = 8  # tracks go to the network in chunks of at least this many batches (whole tracks)
