@@ -10,8 +10,6 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import cv2  # noqa: F401  (must be imported before pycolmap in every process: the other order breaks cv2.imwrite)
 
-from . import _moved
-
 __version__ = "0.1.0"
 
 logger = logging.getLogger("xrefine_sfm")
@@ -25,9 +23,6 @@ if not logger.handlers:
 
 class XRefineError(RuntimeError):
     """A user-facing error: one line that names the file and the problem; the CLI prints it and exits 2."""
-
-
-_moved.install()  # the flat package's module names (xrefine_sfm.database, ...) import their new modules
 
 
 def __getattr__(name: str):
