@@ -98,11 +98,23 @@ print("never interrupted", flush=True)
 """
 
 
+def default_sigint() -> None:
+    """In the child: Ctrl-C as in a terminal. A job that a shell starts in the background (as CI may run the
+    suite) inherits an ignored SIGINT, and Python then installs no KeyboardInterrupt handler."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def interrupt_after(command: list[str], line_start: str, delay: float) -> tuple[int, str]:
     """Run ``command``, send it SIGINT (a real Ctrl-C) ``delay`` seconds after a line starting with
     ``line_start`` appears on its stderr or stdout; its exit code and output."""
     process = subprocess.Popen(
-        command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO, bufsize=1
+        command,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=REPO,
+        bufsize=1,
+        preexec_fn=default_sigint,
     )
     lines = []
     for line in process.stdout:
@@ -119,7 +131,11 @@ def test_sigint_waits_for_the_threads_of_a_query():
     """Item 9's cause: Ctrl-C raised KeyboardInterrupt while SciPy's query threads ran on, and the
     interpreter freed the tree under them (exit -11). Deferred, it comes once the query has returned."""
     done = subprocess.run(
-        [sys.executable, "-c", QUERY_UNDER_SIGINT], capture_output=True, text=True, cwd=REPO
+        [sys.executable, "-c", QUERY_UNDER_SIGINT],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        preexec_fn=default_sigint,
     )
     assert (done.returncode, done.stdout) == (130, "interrupted, query finished: True\n"), done.stderr
 
