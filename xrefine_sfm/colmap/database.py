@@ -8,6 +8,7 @@ creates COLMAP's tables in any SQLite file, and switches it to WAL mode):
 - ``read_database`` uses pycolmap on a private copy, never on the user's file; ``write_keypoints`` writes
   with ``sqlite3`` into another copy, which pycolmap never opened and so keeps the input's schema;
   ``finish_copy`` then records the run in it (the ``xrefine_runs`` table) and restores its journal mode.
+  ``database_stream`` reads the copy with ``sqlite3`` a piece at a time instead (what ``refine`` uses).
   ``open_database`` is the package's one pycolmap handle: the other steps (triangulation, hloc import, the
   benchmark) open the databases they build or privately copied through it.
 
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import os
 import sqlite3
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -62,8 +64,9 @@ class DatabaseContents:
     """What refinement needs from a database; keypoints keep all their columns (2, 4 or 6), as float32."""
 
     images: list[ImageInfo]
-    keypoints: dict[int, np.ndarray]  # image id -> [N, 2|4|6] float32
-    pairs: list[tuple[int, int, np.ndarray]] = field(default_factory=list)  # (image i < j, matches [M, 2])
+    keypoints: Mapping[int, np.ndarray]  # image id -> [N, 2|4|6] float32 (in memory, or database_stream's)
+    # (image i < j, matches [M, 2]); empty where the matches are streamed (database_stream.StreamedDatabase)
+    pairs: list[tuple[int, int, np.ndarray]] = field(default_factory=list)
 
 
 def open_checked(path: Path, writable: bool) -> sqlite3.Connection:
@@ -263,7 +266,7 @@ def _read(path: Path, label: Path, matches: str) -> DatabaseContents:
                     f"{label}: image {im.name!r} refers to camera {im.camera_id}, which the database lacks"
                 )
             images.append(ImageInfo(im.image_id, im.name, im.camera_id, camera.width, camera.height))
-        keypoints = {im.image_id: _keypoint_array(db.read_keypoints(im.image_id)) for im in images}
+        keypoints = {im.image_id: keypoint_array(db.read_keypoints(im.image_id)) for im in images}
         if matches == "verified":
             pair_ids, geometries = db.read_two_view_geometries()
             undefined = sum(
@@ -288,7 +291,7 @@ def _read(path: Path, label: Path, matches: str) -> DatabaseContents:
     return DatabaseContents(images=images, keypoints=keypoints, pairs=pairs)
 
 
-def _keypoint_array(kps: np.ndarray) -> np.ndarray:
+def keypoint_array(kps: np.ndarray) -> np.ndarray:
     kps = np.asarray(kps, np.float32)
     return kps if kps.ndim == 2 and kps.shape[1] >= 2 else np.zeros((0, 2), np.float32)
 
@@ -311,33 +314,43 @@ def validate(contents: DatabaseContents, label: Path) -> None:
     if not any(len(k) for k in contents.keypoints.values()):
         raise XRefineError(f"{label}: no keypoints (run feature extraction first)")
     for im in contents.images:
-        kps = contents.keypoints[im.image_id]
-        check_finite_keypoints(kps, im.name, label)
-        margin = FAR_OUTSIDE * max(im.width, im.height)
-        outside = (
-            (kps[:, 0] < -margin)
-            | (kps[:, 0] > im.width + margin)
-            | (kps[:, 1] < -margin)
-            | (kps[:, 1] > im.height + margin)
-        )
-        if outside.any():
-            k = int(np.flatnonzero(outside)[0])
-            raise XRefineError(
-                f"{label}: keypoint {k} of image {im.name!r} at ({kps[k, 0]:.2f}, {kps[k, 1]:.2f}) "
-                f"is far outside the {im.width}x{im.height} image (COLMAP keypoints run from 0 to "
-                "the width/height; is the camera's size that of the image the keypoints come "
-                "from?)"
-            )
+        check_image_keypoints(im, contents.keypoints[im.image_id], label)
     counts = {im.image_id: len(contents.keypoints[im.image_id]) for im in contents.images}
     for i, j, m in contents.pairs:
-        for image_id, column in ((i, 0), (j, 1)):
-            if image_id not in counts:
-                raise XRefineError(f"{label}: matches refer to image id {image_id}, which the database lacks")
-            if len(m) and (m[:, column].max() >= counts[image_id] or m[:, column].min() < 0):
-                raise XRefineError(
-                    f"{label}: matches of images {i} and {j} refer to keypoint "
-                    f"{int(m[:, column].max())} of image {image_id}, which has {counts[image_id]}"
-                )
+        check_pair_matches(i, j, m, counts, label)
+
+
+def check_image_keypoints(im: ImageInfo, kps: np.ndarray, label: Path) -> None:
+    """One clear error for a keypoint of ``im`` that is not finite or lies far outside the image."""
+    check_finite_keypoints(kps, im.name, label)
+    margin = FAR_OUTSIDE * max(im.width, im.height)
+    outside = (
+        (kps[:, 0] < -margin)
+        | (kps[:, 0] > im.width + margin)
+        | (kps[:, 1] < -margin)
+        | (kps[:, 1] > im.height + margin)
+    )
+    if outside.any():
+        k = int(np.flatnonzero(outside)[0])
+        raise XRefineError(
+            f"{label}: keypoint {k} of image {im.name!r} at ({kps[k, 0]:.2f}, {kps[k, 1]:.2f}) "
+            f"is far outside the {im.width}x{im.height} image (COLMAP keypoints run from 0 to "
+            "the width/height; is the camera's size that of the image the keypoints come "
+            "from?)"
+        )
+
+
+def check_pair_matches(i: int, j: int, m: np.ndarray, counts: dict[int, int], label: Path) -> None:
+    """One clear error for matches of images ``i``, ``j`` that refer to an image or keypoint the database
+    lacks (``counts``: image id -> number of keypoints)."""
+    for image_id, column in ((i, 0), (j, 1)):
+        if image_id not in counts:
+            raise XRefineError(f"{label}: matches refer to image id {image_id}, which the database lacks")
+        if len(m) and (m[:, column].max() >= counts[image_id] or m[:, column].min() < 0):
+            raise XRefineError(
+                f"{label}: matches of images {i} and {j} refer to keypoint "
+                f"{int(m[:, column].max())} of image {image_id}, which has {counts[image_id]}"
+            )
 
 
 def write_keypoints(path: Path, keypoints: dict[int, np.ndarray]) -> None:

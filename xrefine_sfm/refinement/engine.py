@@ -32,13 +32,14 @@ from ..colmap.database import (
     RUNS_TABLE,
     DatabaseContents,
     ImageInfo,
-    read_database,
     write_keypoints,
 )
+from ..colmap.database_stream import StreamedDatabase, open_streamed
 from ..network.images import check_image_folder, missing_images, working_size
 from ..network.model import XRefineNet
 from ..network.weights import load_weights, shipped_weights
 from ..sfm.reconstruction_tracks import GEOMETRY_STRATEGIES, ModelObservations, read_observations
+from .database_tracks import database_tracks
 from .gates import scale_change_ok
 from .options import (
     as_record,
@@ -58,7 +59,7 @@ from .refine_options import DEFAULT_REFERENCE_MODE as DEFAULT_REFERENCE_MODE
 from .refine_options import DEFAULT_WEIGHTS, RefineOptions
 from .refine_options import REFERENCE_MODES as REFERENCE_MODES
 from .report import RefinementReport
-from .tracks import MODEL_STRATEGIES, Tracks, edges_from_pairs
+from .tracks import MODEL_STRATEGIES, Tracks
 
 
 def load_network(options: RefineOptions) -> XRefineNet:
@@ -157,11 +158,12 @@ def _read_tracks(
     """Read the working copy, check the images and build the tracks (references chosen); counted in
     ``report``. Returns the contents, the images by id, the tracks and each node's working scale."""
     with report.timed("read"):
-        contents = read_database(work_path, database, options.matches)
+        stream = open_streamed(work_path, database, options.matches)
+    contents = DatabaseContents(stream.images, stream.keypoints)  # keypoints read image by image
     images = {im.image_id: im for im in contents.images}
     report.num_images = len(images)
-    report.num_pairs = len(contents.pairs)
-    report.keypoints_total = sum(len(k) for k in contents.keypoints.values())
+    report.num_pairs = len(stream.pair_ids)
+    report.keypoints_total = sum(stream.keypoint_counts.values())
     with report.timed("tracks"):
         observations = (
             read_observations(
@@ -172,11 +174,12 @@ def _read_tracks(
             if options.tracks_from is not None
             else None
         )
-    skipped = _check_images(contents, image_path, options.skip_missing, observations)
+    matched = sorted(observations.image_ids) if observations is not None else stream.matched_image_ids
+    skipped = _check_images(contents, image_path, options.skip_missing, matched)
     report.images_skipped = [images[i].name for i in sorted(skipped)]
     with report.timed("tracks"):
         tracks, scales, report.keypoints_outside = _build_tracks(
-            contents, images, skipped, options, observations
+            contents, images, skipped, options, stream if observations is None else observations
         )
     report.num_tracks = tracks.num_tracks
     report.track_length_histogram = tracks.length_histogram()
@@ -302,36 +305,25 @@ def _build_tracks(
     images: dict[int, ImageInfo],
     skipped: set[int],
     options: RefineOptions,
-    observations: ModelObservations | None = None,
+    source: StreamedDatabase | ModelObservations,
 ) -> tuple[Tracks, np.ndarray, int]:
-    """Tracks over the images that are not skipped (from the database's matches, or from a model's 3D points
-    when ``observations`` are given), references selected; each node's working scale; and how many matched
-    keypoints were left out of the tracks because their patch cannot be cut (``_outside_keypoints``)."""
+    """Tracks over the images that are not skipped (from the database's matches as they stream past, or
+    from a model's 3D points when ``source`` holds its observations), references selected; each node's
+    working scale; and how many matched keypoints were left out of the tracks because their patch cannot be cut (``_outside_keypoints``)."""
     outside = _outside_keypoints(contents, images, options.max_edge)
+    observations = source if isinstance(source, ModelObservations) else None
     if observations is None:
-        pairs = [p for p in contents.pairs if p[0] not in skipped and p[1] not in skipped]
-        image0, keypoint0, image1, keypoint1, weight = edges_from_pairs(pairs)
-        out0, out1 = outside(image0, keypoint0), outside(image1, keypoint1)
-        keep = ~(out0 | out1)
-        tracks = Tracks.from_edges(
-            image0[keep],
-            keypoint0[keep],
-            image1[keep],
-            keypoint1[keep],
-            weight[keep],
-            min_length=options.min_track_length,
-        )
-        left_out = _log_outside(
-            contents, images, np.r_[image0[out0], image1[out1]], np.r_[keypoint0[out0], keypoint1[out1]]
-        )
-        node_observations, source = None, f"{len(pairs)} image pairs ({options.matches} matches)"
+        built = database_tracks(source, skipped, outside, options.min_track_length)
+        tracks = built.tracks
+        left_out = _log_outside(contents, images, built.outside_image, built.outside_keypoint)
+        node_observations, described = None, f"{built.num_pairs} image pairs ({options.matches} matches)"
     else:
         out = outside(observations.image_id, observations.keypoint) & ~np.isin(
             observations.image_id, list(skipped)
         )
         left_out = _log_outside(contents, images, observations.image_id[out], observations.keypoint[out])
         tracks, node_observations = observations.subset(~out).tracks(skipped, options.min_track_length)
-        source = f"the 3D points of {options.tracks_from}"
+        described = f"the 3D points of {options.tracks_from}"
     scales = _working_scales(tracks, images, options.max_edge)
     detection_scales = _detection_scales(tracks, contents, scales)
     if options.reference == "scale" and np.isnan(detection_scales).any():
@@ -342,7 +334,7 @@ def _build_tracks(
         else None
     )
     tracks.select_references(options.reference, detection_scales, cost)
-    logger.info("%d tracks with %d keypoints from %s", tracks.num_tracks, len(tracks), source)
+    logger.info("%d tracks with %d keypoints from %s", tracks.num_tracks, len(tracks), described)
     if tracks.num_tracks == 0 and observations is not None:
         logger.warning(
             "no tracks: nothing to refine (no 3D point of %s has %d observations)",
@@ -405,15 +397,10 @@ def _check_images(
     contents: DatabaseContents,
     image_path: Path,
     skip_missing: bool,
-    observations: ModelObservations | None = None,
+    matched: list[int],
 ) -> set[int]:
-    """Ids of the matched (or, with ``observations``, observing) images whose files are missing (an error
-    unless ``skip_missing``)."""
-    matched = (
-        sorted(observations.image_ids)
-        if observations is not None
-        else sorted({i for i, _, _ in contents.pairs} | {j for _, j, _ in contents.pairs})
-    )
+    """Ids of the ``matched`` (or observing) images whose files are missing (an error unless
+    ``skip_missing``)."""
     names = {im.image_id: im.name for im in contents.images}
     missing = set(missing_images(image_path, [names[i] for i in matched]))
     if missing and not skip_missing:

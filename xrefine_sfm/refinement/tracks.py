@@ -88,9 +88,7 @@ class Tracks:
             image0, image1, keypoint0, keypoint1, weight = (
                 a[valid] for a in (image0, image1, keypoint0, keypoint1, weight)
             )
-        # Node ids in (image, keypoint) order without sorting or hashing millions of keys (the slow part of
-        # building tracks): a keypoint's slot among all keypoints up to each image's highest matched index,
-        # then compressed to the matched ones.
+        # Each keypoint's slot among all keypoints up to each image's highest matched index.
         image_ids = _sorted_unique(np.concatenate([image0, image1]))
         index0, index1 = np.searchsorted(image_ids, image0), np.searchsorted(image_ids, image1)
         max_keypoint = np.full(len(image_ids), -1, np.int64)
@@ -98,25 +96,46 @@ class Tracks:
         np.maximum.at(max_keypoint, index1, keypoint1)
         image_offset = np.zeros(len(image_ids) + 1, np.int64)
         np.cumsum(max_keypoint + 1, out=image_offset[1:])
-        used = np.zeros(int(image_offset[-1]), bool)
         pair = np.minimum(index0, index1) * len(image_ids) + np.maximum(index0, index1)
         order = np.lexsort((pair, -weight))
         slot0 = image_offset[index0[order]] + keypoint0[order]
         slot1 = image_offset[index1[order]] + keypoint1[order]
+        return cls.from_ordered_slots(slot0, slot1, image_ids, image_offset, min_length)
+
+    @classmethod
+    def from_ordered_slots(
+        cls,
+        slot0: np.ndarray,
+        slot1: np.ndarray,
+        image_ids: np.ndarray,
+        image_offset: np.ndarray,
+        min_length: int = 2,
+    ) -> Tracks:
+        """Tracks from edges already in merge order (strongest first) between keypoint slots: keypoint
+        ``k`` of ``image_ids[d]`` (ascending) is slot ``image_offset[d] + k``, ``image_offset`` [D + 1].
+
+        Slots may be int32 (``database_tracks`` streams them so): memory is a few bytes per edge and one
+        byte per slot, never a hash of (image, keypoint) keys (the slow part of building tracks).
+        """
+        used = np.zeros(int(image_offset[-1]), bool)
         used[slot0] = True
         used[slot1] = True
-        compressed = np.cumsum(used) - 1
-        node0, node1 = compressed[slot0], compressed[slot1]
-        slots = np.flatnonzero(used)
-        del used, compressed, slot0, slot1
+        slots = np.flatnonzero(used)  # the matched keypoints, in (image, keypoint) order: the nodes
+        del used
+        node_dtype = np.int32 if len(slots) < np.iinfo(np.int32).max else np.int64
+        node0 = np.searchsorted(slots, slot0).astype(node_dtype)
+        node1 = np.searchsorted(slots, slot1).astype(node_dtype)
         node_image_index = np.searchsorted(image_offset, slots, side="right") - 1
         label = _spanning_forest(node0, node1, node_image_index)
         inside = label[node0] == label[node1]
         degree = np.bincount(node0[inside], minlength=len(slots)) + np.bincount(
             node1[inside], minlength=len(slots)
         )
+        del node0, node1, inside
         keypoint = slots - image_offset[node_image_index]
-        return cls._assemble(image_ids[node_image_index], keypoint, label, degree, min_length)
+        return cls._assemble(
+            np.asarray(image_ids, np.int64)[node_image_index], keypoint, label, degree, min_length
+        )
 
     @classmethod
     def from_labels(
