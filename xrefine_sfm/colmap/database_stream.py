@@ -11,6 +11,7 @@ user's file); the blobs are COLMAP's: keypoints rows x cols float32, matches row
 from __future__ import annotations
 
 import sqlite3
+import threading
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,23 +41,23 @@ def pair_images(pair_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 class StoredKeypoints(Mapping):
     """Image id -> its keypoints [N, 2|4|6] float32, read from the database file at each access (nothing
-    is kept): what ``DatabaseContents.keypoints`` holds in memory, at the cost of one blob read."""
+    is kept): what ``DatabaseContents.keypoints`` holds in memory, at the cost of one blob read (0.1 ms
+    for 2,000 keypoints; a new connection per read would cost 0.5 ms more, re-reading the schema)."""
 
     def __init__(self, path: Path, image_ids: list[int]):
         self.path = Path(path)
         self._ids = set(image_ids)
         self._order = list(image_ids)
+        self._conn = _connect(self.path, shared=True)
+        self._lock = threading.Lock()  # decoding threads read keypoints too
 
     def __getitem__(self, image_id: int) -> np.ndarray:
         if image_id not in self._ids:
             raise KeyError(image_id)
-        conn = _connect(self.path)  # one per read: decoding threads read keypoints too
-        try:
-            row = conn.execute(
+        with self._lock:
+            row = self._conn.execute(
                 "SELECT rows, cols, data FROM keypoints WHERE image_id = ?", (int(image_id),)
             ).fetchone()
-        finally:
-            conn.close()
         return _keypoints(row)
 
     def __iter__(self) -> Iterator[int]:
@@ -179,5 +180,6 @@ def _keypoints(row: tuple | None) -> np.ndarray:
     return keypoint_array(np.frombuffer(data, np.float32).reshape(num, cols))
 
 
-def _connect(path: Path) -> sqlite3.Connection:
-    return sqlite3.connect(f"{Path(path).resolve().as_uri()}?mode=ro", uri=True)
+def _connect(path: Path, shared: bool = False) -> sqlite3.Connection:
+    """A read-only connection; ``shared``: usable from other threads (the caller serialises its use)."""
+    return sqlite3.connect(f"{Path(path).resolve().as_uri()}?mode=ro", uri=True, check_same_thread=not shared)

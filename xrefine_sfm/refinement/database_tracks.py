@@ -52,7 +52,7 @@ def database_tracks(
         if not used[pair]:
             continue
         k0, k1 = matches[:, 0].astype(np.int64), matches[:, 1].astype(np.int64)
-        out0, out1 = outside(np.full(len(k0), i), k0), outside(np.full(len(k1), j), k1)
+        out0, out1 = outside(np.array([i]), k0), outside(np.array([j]), k1)  # broadcast: one image
         rows = slice(start[pair], start[pair] + len(matches))
         slot0[rows], slot1[rows] = first_slot[i] + k0, first_slot[j] + k1
         if out0.any() or out1.any():

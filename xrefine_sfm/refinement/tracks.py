@@ -114,17 +114,19 @@ class Tracks:
         """Tracks from edges already in merge order (strongest first) between keypoint slots: keypoint
         ``k`` of ``image_ids[d]`` (ascending) is slot ``image_offset[d] + k``, ``image_offset`` [D + 1].
 
-        Slots may be int32 (``database_tracks`` streams them so): memory is a few bytes per edge and one
-        byte per slot, never a hash of (image, keypoint) keys (the slow part of building tracks).
+        Slots may be int32 (``database_tracks`` streams them so). Nodes are numbered through a running
+        count over all slots (4 bytes per keypoint while it lasts), never a hash or sort of (image,
+        keypoint) keys: the slow part of building tracks (``searchsorted`` instead took 0.4 s more per
+        2 x 10^6 edges).
         """
         used = np.zeros(int(image_offset[-1]), bool)
         used[slot0] = True
         used[slot1] = True
         slots = np.flatnonzero(used)  # the matched keypoints, in (image, keypoint) order: the nodes
+        number = np.cumsum(used, dtype=np.int32 if len(slots) < np.iinfo(np.int32).max else np.int64)
         del used
-        node_dtype = np.int32 if len(slots) < np.iinfo(np.int32).max else np.int64
-        node0 = np.searchsorted(slots, slot0).astype(node_dtype)
-        node1 = np.searchsorted(slots, slot1).astype(node_dtype)
+        node0, node1 = number[slot0] - 1, number[slot1] - 1
+        del number
         node_image_index = np.searchsorted(image_offset, slots, side="right") - 1
         label = _spanning_forest(node0, node1, node_image_index)
         inside = label[node0] == label[node1]
