@@ -36,18 +36,43 @@ def database_tracks(
     ``outside`` are left out (the pair's weight stays its number of matches, as in ``from_edges``)."""
     image0, image1 = pair_images(database.pair_ids)
     used = ~np.isin(image0, list(skipped)) & ~np.isin(image1, list(skipped)) & (image0 != image1)
+    image_ids = np.array([im.image_id for im in database.images], np.int64)
+    image_offset = np.zeros(len(image_ids) + 1, np.int64)
+    np.cumsum([database.keypoint_counts[i] for i in image_ids.tolist()], out=image_offset[1:])
+    left_out: list[tuple[np.ndarray, np.ndarray]] = []
+    # The slots go straight into the builder, which frees them once it has numbered the nodes.
+    tracks = Tracks.from_ordered_slots(
+        *_ordered_slots(database, used, image_ids, image_offset, outside, left_out),
+        image_ids,
+        image_offset,
+        min_length,
+    )
+    outside_image, outside_keypoint = (
+        (np.concatenate([a for a, _ in left_out]), np.concatenate([k for _, k in left_out]))
+        if left_out
+        else (np.zeros(0, np.int64), np.zeros(0, np.int64))
+    )
+    return DatabaseTracks(tracks, int(used.sum()), outside_image, outside_keypoint)
+
+
+def _ordered_slots(
+    database: StreamedDatabase,
+    used: np.ndarray,
+    image_ids: np.ndarray,
+    image_offset: np.ndarray,
+    outside: Outside,
+    left_out: list[tuple[np.ndarray, np.ndarray]],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Both ends' slots of every match of the ``used`` pairs, in merge order; the match ends that are
+    ``outside`` are appended to ``left_out`` as (image ids, keypoints) and their matches dropped."""
     sizes = np.where(used, database.pair_sizes, 0)
     order = np.lexsort((database.pair_ids, -sizes))  # merge order; unused pairs take no room
     start = np.zeros(len(sizes), np.int64)
     start[order] = np.cumsum(sizes[order]) - sizes[order]
-    image_ids = np.array([im.image_id for im in database.images], np.int64)
-    image_offset = np.zeros(len(image_ids) + 1, np.int64)
-    np.cumsum([database.keypoint_counts[i] for i in image_ids.tolist()], out=image_offset[1:])
     first_slot = dict(zip(image_ids.tolist(), image_offset[:-1].tolist()))
     dtype = np.int32 if image_offset[-1] < np.iinfo(np.int32).max else np.int64
     slot0 = np.empty(int(sizes.sum()), dtype)
     slot1 = np.empty_like(slot0)
-    left_out: list[tuple[np.ndarray, np.ndarray]] = []
     for pair, (i, j, matches) in enumerate(database.iter_pairs()):
         if not used[pair]:
             continue
@@ -59,13 +84,4 @@ def database_tracks(
             slot0[rows][out0 | out1] = -1
             left_out += [(np.full(out0.sum(), i), k0[out0]), (np.full(out1.sum(), j), k1[out1])]
     keep = slot0 >= 0
-    if not keep.all():
-        slot0, slot1 = slot0[keep], slot1[keep]
-    del keep
-    tracks = Tracks.from_ordered_slots(slot0, slot1, image_ids, image_offset, min_length)
-    outside_image, outside_keypoint = (
-        (np.concatenate([a for a, _ in left_out]), np.concatenate([k for _, k in left_out]))
-        if left_out
-        else (np.zeros(0, np.int64), np.zeros(0, np.int64))
-    )
-    return DatabaseTracks(tracks, int(used.sum()), outside_image, outside_keypoint)
+    return (slot0[keep], slot1[keep]) if not keep.all() else (slot0, slot1)

@@ -126,18 +126,20 @@ class Tracks:
         number = np.cumsum(used, dtype=np.int32 if len(slots) < np.iinfo(np.int32).max else np.int64)
         del used
         node0, node1 = number[slot0] - 1, number[slot1] - 1
-        del number
+        del number, slot0, slot1  # freed here when the caller passed them without keeping them
         node_image_index = np.searchsorted(image_offset, slots, side="right") - 1
         label = _spanning_forest(node0, node1, node_image_index)
-        inside = label[node0] == label[node1]
-        degree = np.bincount(node0[inside], minlength=len(slots)) + np.bincount(
-            node1[inside], minlength=len(slots)
-        )
+        narrow = label.astype(node0.dtype)  # labels < 2 x nodes: compared per edge at half the memory
+        inside = narrow[node0] == narrow[node1]
+        del narrow
+        degree = np.bincount(node0[inside], minlength=len(slots))
+        degree += np.bincount(node1[inside], minlength=len(slots))
         del node0, node1, inside
         keypoint = slots - image_offset[node_image_index]
-        return cls._assemble(
-            np.asarray(image_ids, np.int64)[node_image_index], keypoint, label, degree, min_length
-        )
+        del slots
+        image = np.asarray(image_ids, np.int64)[node_image_index]
+        del node_image_index
+        return cls._assemble(image, keypoint, label, degree, min_length)
 
     @classmethod
     def from_labels(
