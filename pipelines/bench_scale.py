@@ -1,0 +1,275 @@
+"""Scale benchmark of the client (not a test): `refine --dry-run` on generated COLMAP databases of 10^3 to
+10^5 images, the streamed reader of this tree against the in-memory one of a baseline commit, in one run.
+
+For each size: the database's size, then per side one process (`python -m xrefine_sfm refine --dry-run`),
+``--repeats`` times, alternating: wall time (the fastest run), the report's read and tracks phases (tracks =
+building them, their working scales and the references, what the refinement plans from) and peak RSS (the
+child's ``ru_maxrss`` from ``wait4``). Both sides must give the same tracks (checked on the report's counts
+and track-length histogram).
+
+    python pipelines/bench_scale.py [--sizes 1000,10000] [--baseline 318955f] [--repeats 2] \
+        [--work /tmp/bench_scale] [--json bench_scale.json]
+
+``--baseline`` is a commit with the in-memory reader (318955f: before the streamed one); its tree is
+exported with ``git archive`` and imported first through PYTHONPATH. The databases are generated (points
+seen by 2-10 images, geometrically distributed, along a sequence of images; each pair of views within three
+places along a point's views matched; 1 % of the matches wrong, which makes conflicting tracks); the
+images are empty files (a dry run only checks that they exist).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sqlite3
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from xrefine_sfm.colmap.database import create_database
+from xrefine_sfm.colmap.database_stream import PAIR_ID_FACTOR
+
+WIDTH, HEIGHT = 640, 480
+OBSERVATIONS_PER_IMAGE = 1400  # as the issue's databases: 1.4 x 10^7 track observations at 10^4 images
+UNTRACKED_SHARE = 0.3  # keypoints in no track, on top of the observations
+MATCH_REACH = 3  # views of a point matched when at most this many places apart along its views
+WRONG_MATCHES = 0.01  # share of matches whose second keypoint is another of that image
+LENGTH_P = 0.35  # track length 2 + Geometric(p) - 1, capped at 10
+MAX_LENGTH = 10
+CALIBRATED = 2  # pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+REPO = Path(__file__).resolve().parents[1]
+
+
+def generate_database(path: Path, num_images: int, seed: int = 0) -> dict:
+    """A COLMAP database of ``num_images`` images (one camera, 6-column keypoints) with verified matches
+    along generated tracks; keypoints and geometries are written with ``sqlite3`` in COLMAP's format."""
+    rng = np.random.default_rng(seed)
+    num_points = int(num_images * OBSERVATIONS_PER_IMAGE / 3.6)
+    lengths = np.minimum(1 + rng.geometric(LENGTH_P, num_points), MAX_LENGTH)
+    point = np.repeat(np.arange(num_points), lengths)
+    first = np.repeat(np.cumsum(lengths) - lengths, lengths)
+    place = np.arange(len(point)) - first  # of the view along its point's views
+    steps = np.cumsum(np.where(place == 0, 0, rng.integers(1, 4, len(point))))  # 1-3 images apart
+    start = np.repeat(rng.integers(0, num_images, num_points), lengths)
+    image = (start + steps - steps[first]) % num_images  # distinct: a point spans < 28 images
+    # Keypoint index: each observation's rank among its image's observations, in random order.
+    order = np.lexsort((rng.random(len(image)), image))
+    per_image = np.bincount(image, minlength=num_images)
+    keypoint = np.empty(len(image), np.int64)
+    keypoint[order] = np.arange(len(image)) - np.repeat(np.cumsum(per_image) - per_image, per_image)
+    counts = per_image + rng.binomial(per_image, UNTRACKED_SHARE)
+    edges0, edges1 = [], []
+    for reach in range(1, MATCH_REACH + 1):
+        pick = np.flatnonzero(place[reach:] >= reach)  # obs k + reach of the same point
+        edges0.append(pick)
+        edges1.append(pick + reach)
+    a, b = np.concatenate(edges0), np.concatenate(edges1)
+    del edges0, edges1, place, steps, start, first, point
+    ia, ib, ka, kb = image[a], image[b], keypoint[a], keypoint[b]
+    del a, b
+    wrong = np.flatnonzero(rng.random(len(kb)) < WRONG_MATCHES)
+    kb[wrong] = rng.integers(0, counts[ib[wrong]])
+    swap = ia > ib
+    ia[swap], ib[swap], ka[swap], kb[swap] = ib[swap], ia[swap], kb[swap], ka[swap]
+    pair_id = (ia + 1) * PAIR_ID_FACTOR + (ib + 1)
+    del ia, ib
+    by_pair = np.argsort(pair_id, kind="stable")
+    pair_id, matches = pair_id[by_pair], np.stack([ka[by_pair], kb[by_pair]], 1).astype(np.uint32)
+    del ka, kb, by_pair
+    camera = pycolmap.Camera.create_from_model_id(
+        1, pycolmap.CameraModelId.SIMPLE_RADIAL, 500.0, WIDTH, HEIGHT
+    )
+    create_database(path, [camera], [(i + 1, image_name(i), 1) for i in range(num_images)], {})
+    conn = sqlite3.connect(path, isolation_level=None)
+    try:
+        conn.execute("PRAGMA synchronous = OFF")
+        conn.execute("BEGIN")
+        conn.executemany(
+            "INSERT INTO keypoints (image_id, rows, cols, data) VALUES (?, ?, 6, ?)",
+            ((i + 1, int(n), _keypoint_blob(rng, int(n))) for i, n in enumerate(counts.tolist())),
+        )
+        pairs, starts = np.unique(pair_id, return_index=True)
+        ends = np.r_[starts[1:], len(pair_id)]
+        conn.executemany(
+            "INSERT INTO two_view_geometries (pair_id, rows, cols, data, config) VALUES (?, ?, 2, ?, ?)",
+            (
+                (p, e - s, matches[s:e].tobytes(), CALIBRATED)
+                for p, s, e in zip(pairs.tolist(), starts.tolist(), ends.tolist())
+            ),
+        )
+        conn.execute("COMMIT")
+    finally:
+        conn.close()
+    return {
+        "images": num_images,
+        "keypoints": int(counts.sum()),
+        "track_observations": int(len(image)),
+        "verified_matches": int(len(matches)),
+        "image_pairs": int(len(pairs)),
+        "database_bytes": path.stat().st_size,
+    }
+
+
+def image_name(index: int) -> str:
+    return f"{index:06d}.jpg"
+
+
+def _keypoint_blob(rng: np.random.Generator, count: int) -> bytes:
+    """x, y uniform in the image, an isotropic affine shape of scale 1-4 px (COLMAP's SIFT layout)."""
+    kps = np.zeros((count, 6), np.float32)
+    kps[:, 0] = rng.uniform(0, WIDTH, count)
+    kps[:, 1] = rng.uniform(0, HEIGHT, count)
+    kps[:, 2] = kps[:, 5] = rng.uniform(1, 4, count)
+    return kps.tobytes()
+
+
+def make_images(folder: Path, num_images: int) -> None:
+    """Empty files named as the database's images, hard links of one (a dry run opens none)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    source = folder / image_name(0)
+    source.touch()
+    for i in range(1, num_images):
+        target = folder / image_name(i)
+        if not target.exists():
+            os.link(source, target)
+
+
+def export_tree(commit: str, target: Path) -> Path:
+    """The package of ``commit`` (``git archive``), to import before the installed one."""
+    if not (target / "xrefine_sfm").is_dir():
+        target.mkdir(parents=True, exist_ok=True)
+        archive = subprocess.run(
+            ["git", "-C", str(REPO), "archive", "--format=tar", commit, "xrefine_sfm"],
+            check=True,
+            capture_output=True,
+        ).stdout
+        with tempfile.TemporaryFile() as f:
+            f.write(archive)
+            f.seek(0)
+            with tarfile.open(fileobj=f) as tar:
+                tar.extractall(target, filter="data")
+    return target
+
+
+def measure(tree: Path, database: Path, images: Path, work: Path) -> dict:
+    """One ``refine --dry-run`` in its own process importing the package from ``tree`` (run in ``work``, so
+    that the current folder does not come first on the import path): wall seconds, the
+    report's phases and counts, the child's peak RSS."""
+    report = work / f"report_{tree.name}.json"
+    report.unlink(missing_ok=True)
+    env = {**os.environ, "PYTHONPATH": str(tree), "TMPDIR": str(work)}
+    where = subprocess.run(
+        [sys.executable, "-c", "import xrefine_sfm; print(xrefine_sfm.__file__)"],
+        env=env,
+        cwd=work,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
+    if not Path(where).is_relative_to(tree):
+        raise RuntimeError(f"the child imported {where}, not the package of {tree}")
+    argv = [sys.executable, "-m", "xrefine_sfm", "refine", "--dry-run", "--quiet"]
+    argv += ["--database", str(database), "--image-path", str(images), "--report", str(report)]
+    started = time.perf_counter()
+    child = subprocess.Popen(argv, env=env, cwd=work, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    output = child.stdout.read()
+    _, status, usage = os.wait4(child.pid, 0)
+    seconds = time.perf_counter() - started
+    if os.waitstatus_to_exitcode(status) != 0:
+        raise RuntimeError(f"{tree}: refine --dry-run failed:\n{output.decode(errors='replace')[-2000:]}")
+    data = json.loads(report.read_text())
+    return {
+        "seconds": seconds,
+        "phases": {k: data["seconds"][k] for k in ("read", "tracks")},
+        "peak_rss_mb": usage.ru_maxrss / 1024,  # Linux: KiB
+        "tracks": data["num_tracks"],
+        "keypoints_in_tracks": data["keypoints_in_tracks"],
+        "track_length_histogram": data["track_length_histogram"],
+    }
+
+
+def cpu_name() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return platform.processor()
+    name = next(
+        (line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name")), ""
+    )
+    amx = "AMX" if "amx_tile" in out else "no AMX"
+    return f"{name} ({os.cpu_count()} cores, {amx})"
+
+
+def main(sizes: list[int], baseline: str, work: Path, json_path: Path | None, repeats: int = 2) -> dict:
+    work.mkdir(parents=True, exist_ok=True)
+    sides = {"in-memory": export_tree(baseline, work / f"tree_{baseline}"), "streamed": REPO}
+    rows = []
+    for size in sizes:
+        database, images = work / f"scale_{size}.db", work / f"images_{size}"
+        database.unlink(missing_ok=True)
+        started = time.perf_counter()
+        row = generate_database(database, size)
+        row["generate_seconds"] = time.perf_counter() - started
+        make_images(images, size)
+        runs = {side: [] for side in sides}
+        for _ in range(repeats):  # alternating, so that a busy spell of the shared machine hits both
+            for side, tree in sides.items():
+                runs[side].append(measure(tree, database, images, work))
+        for side, measured in runs.items():
+            row[side] = min(measured, key=lambda m: m["seconds"])  # the fastest run counts
+            row[side]["peak_rss_mb"] = max(m["peak_rss_mb"] for m in measured)
+            row[side]["all_seconds"] = [m["seconds"] for m in measured]
+        old, new = row["in-memory"], row["streamed"]
+        if (old["tracks"], old["track_length_histogram"]) != (new["tracks"], new["track_length_histogram"]):
+            raise RuntimeError(f"{size} images: the two readers built different tracks")
+        row["time_ratio"] = new["seconds"] / old["seconds"]
+        row["rss_ratio"] = new["peak_rss_mb"] / old["peak_rss_mb"]
+        rows.append(row)
+        database.unlink()
+        print_table(rows)
+    result = {
+        "cpu": cpu_name(),
+        "load_average": os.getloadavg()[0],
+        "baseline": baseline,
+        "repeats": repeats,
+        "command": " ".join(sys.argv),
+        "sizes": rows,
+    }
+    if json_path is not None:
+        json_path.write_text(json.dumps(result, indent=2))
+    return result
+
+
+def print_table(rows: list[dict]) -> None:
+    """Per size: wall seconds of the whole dry run, seconds of reading + tracks, peak RSS; old, new, ratios."""
+    print(
+        f"{'images':>7} {'observations':>12} {'matches':>10} {'db MB':>6} | {'old s':>6} {'read+tr':>7} "
+        f"{'MB':>6} | {'new s':>6} {'read+tr':>7} {'MB':>6} | {'time x':>6} {'RSS x':>6}"
+    )
+    for r in rows:
+        old, new = r["in-memory"], r["streamed"]
+        print(
+            f"{r['images']:>7} {r['track_observations']:>12} {r['verified_matches']:>10} "
+            f"{r['database_bytes'] / 1e6:>6.0f} | {old['seconds']:>6.1f} {sum(old['phases'].values()):>7.1f} "
+            f"{old['peak_rss_mb']:>6.0f} | {new['seconds']:>6.1f} {sum(new['phases'].values()):>7.1f} "
+            f"{new['peak_rss_mb']:>6.0f} | {r['time_ratio']:>6.2f} {r['rss_ratio']:>6.2f}"
+        )
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", default="1000,10000", help="numbers of images, comma-separated")
+    parser.add_argument("--baseline", default="318955f", help="commit with the in-memory reader to compare")
+    parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "bench_scale")
+    parser.add_argument("--json", type=Path, default=None, help="write the results here")
+    parser.add_argument("--repeats", type=int, default=2, help="runs per side and size; the fastest counts")
+    args = parser.parse_args()
+    main([int(s) for s in args.sizes.split(",")], args.baseline, args.work, args.json, args.repeats)
