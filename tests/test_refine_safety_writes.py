@@ -23,7 +23,6 @@ from xrefine_sfm import XRefineError
 from xrefine_sfm.cli import main
 from xrefine_sfm.colmap import database as database_module
 from xrefine_sfm.colmap.atomic import DatabaseUpdate
-from xrefine_sfm.colmap.database import pycolmap_upgrades
 from xrefine_sfm.network.weights import shipped_weights
 from xrefine_sfm.refinement import engine as refine_module
 from xrefine_sfm.refinement.engine import DEFAULT_WEIGHTS, refine_database
@@ -356,18 +355,6 @@ def make_colmap38_schema(database: Path) -> None:
             if column in {row[1] for row in conn.execute("PRAGMA table_info(two_view_geometries)")}:
                 conn.execute(f"ALTER TABLE two_view_geometries DROP COLUMN {column}")
         conn.commit()
-
-
-def test_only_an_older_schema_costs_a_second_copy(grid_db, tmp_path):
-    """pycolmap leaves a COLMAP 4 database's schema as it is (one private copy is enough) and upgrades a
-    COLMAP 3.8 one (the file committed must then be a copy pycolmap never opened)."""
-    older = tmp_path / "colmap38.db"
-    shutil.copyfile(grid_db.database, older)
-    make_colmap38_schema(older)
-    assert not pycolmap_upgrades(grid_db.database)
-    assert pycolmap_upgrades(older)
-    with closing(sqlite3.connect(older)) as conn:  # it did change the copy it opened
-        assert conn.execute("SELECT count(*) FROM sqlite_master WHERE name = 'frames'").fetchone()[0] == 1
 
 
 def test_an_older_schema_is_kept(capsys, grid_db):

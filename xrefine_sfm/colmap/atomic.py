@@ -8,10 +8,9 @@ All work happens on a private copy in the target's folder (same filesystem, so `
    process can commit a change that the replacement would lose); with ``--output``, only a read-only
    snapshot; remove working copies that runs which ended (killed) left in the target's folder;
 3. copy it with SQLite's backup API into ``.NAME.PID.XXXX.xrefine-tmp`` next to the target;
-4. the caller reads the copy with pycolmap (``read_path``) and writes the refined keypoints with ``sqlite3``
-   only (``work_path``). pycolmap brings an older COLMAP's database (3.8) to COLMAP 4's schema when it opens
-   it: then, and only then, ``work_path`` is a second copy that pycolmap never opens, so that the file
-   committed keeps the input's schema (a COLMAP 4 database costs one copy, an older one two);
+4. the caller reads and writes that copy with ``sqlite3`` only (``colmap.database_stream``,
+   ``write_keypoints``): pycolmap would bring an older COLMAP's database (3.8) to COLMAP 4's schema, so the
+   file committed keeps the input's schema because pycolmap never opens it;
 5. ``commit``: record the run in the copy, give it the input's journal mode, flush it to disk, check that
    nobody else has the database open or replaced it meanwhile, hard-link the original to ``NAME.bak`` (or
    ``NAME.bak.1``, ... : an existing backup is never replaced), then ``os.replace`` the copy onto the file
@@ -38,7 +37,6 @@ from .database import (
     finish_copy,
     is_wal,
     open_checked,
-    pycolmap_upgrades,
     read_runs,
     snapshot,
 )
@@ -52,8 +50,8 @@ _WORK_NAME = re.compile(r"\.(\d+)\.[a-z0-9_]+" + re.escape(TMP_SUFFIX) + r"(-wal
 
 class DatabaseUpdate:
     """``update = DatabaseUpdate(db, output)`` refuses impossible targets at once (before the caller's heavy
-    work); ``with update:`` read ``update.read_path`` (pycolmap may open it), write ``update.work_path`` with
-    ``sqlite3`` only, then ``update.commit(run)``.
+    work); ``with update:`` read and write ``update.work_path`` with ``sqlite3`` only (never pycolmap, which
+    changes an older schema), then ``update.commit(run)``.
 
     ``scratch`` (a dry run): the copy goes to the system's temporary folder and cannot be committed.
     ``overwrite``: an existing ``output`` may be replaced. ``update.runs`` are the refinements recorded in the
@@ -74,7 +72,6 @@ class DatabaseUpdate:
         self.scratch = scratch
         self.in_place = self.output is None and not scratch
         self.work_path: Path | None = None
-        self.read_path: Path | None = None  # what the caller reads with pycolmap (work_path, or a copy)
         self.backup_path: Path | None = None
         self.kept_path: Path | None = (
             None  # where the refined copy stayed when the database could not be replaced
@@ -114,17 +111,11 @@ class DatabaseUpdate:
             if self.in_place:
                 self._lock = connection  # kept until the commit: nobody else commits meanwhile
             self.work_path = self._copy(connection)
-            self.read_path = self.work_path
-            if not self.scratch and pycolmap_upgrades(self.work_path):
-                # An older COLMAP's database: pycolmap brought the copy to COLMAP 4's schema. The caller
-                # reads that one; the file committed is a second copy that pycolmap never opens.
-                self.work_path = self._copy(connection)
             if not self.in_place:
                 connection.close()
         except BaseException:
             connection.close()
             self._lock = None
-            _remove_copy(self.read_path)
             _remove_copy(self.work_path)
             raise
         return self
@@ -208,7 +199,6 @@ class DatabaseUpdate:
 
     def __exit__(self, *exc) -> None:
         self._release()
-        _remove_copy(self.read_path)
         if not self._done:
             _remove_copy(self.work_path)
 

@@ -6,8 +6,8 @@ creates COLMAP's tables in any SQLite file, and switches it to WAL mode):
   replace it): is it a COLMAP database, is another process writing to it, which runs refined it
   (``read_runs``). ``snapshot`` copies it with SQLite's backup API (consistent even with a WAL file next to it).
 - ``read_database`` uses pycolmap on a private copy, never on the user's file; ``write_keypoints`` writes
-  with ``sqlite3`` only, into that copy or, where pycolmap changed the copy's schema when it opened it
-  (``pycolmap_upgrades``: an older COLMAP's database), into a second copy, so the input's schema is kept;
+  with ``sqlite3`` only, so that the copy which replaces the user's file keeps the input's schema (pycolmap
+  brings an older COLMAP's database, 3.8, to COLMAP 4's when it opens it);
   ``finish_copy`` then records the run in it (the ``xrefine_runs`` table) and restores its journal mode.
   ``database_stream`` reads the copy with ``sqlite3`` a piece at a time instead (what ``refine`` uses).
   ``open_database`` is the package's one pycolmap handle: the other steps (triangulation, hloc import, the
@@ -22,7 +22,6 @@ from __future__ import annotations
 import os
 import sqlite3
 from collections.abc import Mapping
-from contextlib import closing
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -255,23 +254,6 @@ def open_database(path: Path) -> pycolmap.Database:
     """pycolmap's handle on ``path`` (use it as a context manager). It writes to the file it opens: only for
     a database this package creates or a private copy (``snapshot``), never the user's file."""
     return pycolmap.Database.open(path)
-
-
-def _schema(path: Path) -> tuple[int, list[tuple]]:
-    with closing(sqlite3.connect(path)) as conn:
-        rows = conn.execute(
-            "SELECT type, name, tbl_name, sql FROM sqlite_master ORDER BY type, name"
-        ).fetchall()
-        return conn.execute("PRAGMA user_version").fetchone()[0], rows
-
-
-def pycolmap_upgrades(path: Path) -> bool:
-    """Open ``path`` (a private copy) with pycolmap and tell whether that changed its schema: pycolmap brings
-    an older COLMAP's database (3.8) to COLMAP 4's, so such a copy must not become the user's file."""
-    before = _schema(path)
-    with open_database(path):
-        pass
-    return _schema(path) != before
 
 
 def _read(path: Path, label: Path, matches: str) -> DatabaseContents:

@@ -66,6 +66,12 @@ class StoredKeypoints(Mapping):
     def __len__(self) -> int:
         return len(self._order)
 
+    def close(self) -> None:
+        """Let go of the file before it is written and committed: an open reader of a WAL database keeps
+        its ``-wal`` file beside it, which ``DatabaseUpdate.commit`` refuses to leave behind."""
+        with self._lock:
+            self._conn.close()
+
 
 @dataclass
 class StreamedDatabase:

@@ -36,7 +36,7 @@ from ..colmap.database import (
     ImageInfo,
     write_keypoints,
 )
-from ..colmap.database_stream import StreamedDatabase, open_streamed
+from ..colmap.database_stream import StoredKeypoints, StreamedDatabase, open_streamed
 from ..network.images import check_image_folder, missing_images, working_size
 from ..network.model import XRefineNet
 from ..network.weights import load_weights, shipped_weights
@@ -120,7 +120,7 @@ def refine_database(
         if not options.dry_run and not options.refine_again:
             _refuse_refined(database, update.runs)
         contents, images, tracks, scales = _read_tracks(
-            update.read_path, database, image_path, options, report
+            update.work_path, database, image_path, options, report
         )
         if options.dry_run:
             report.keypoints_unchanged = report.keypoints_total
@@ -246,6 +246,8 @@ def _refine_passes(run: RunContext, label: str) -> Refinement:
 def _write_refined(update: DatabaseUpdate, run: RunContext, refinement: Refinement) -> None:
     """Write the moved keypoints into the working copy and commit it, with this run's record."""
     refined, shifts = _updated_keypoints(run.tracks, run.contents, refinement.moved, refinement.new_xy)
+    if isinstance(run.contents.keypoints, StoredKeypoints):  # read from the file that is written next
+        run.contents.keypoints.close()
     run.report.set_shifts(shifts)
     logger.info("writing %d refined keypoints of %d images", len(refinement.moved), len(refined))
     write_keypoints(update.work_path, refined)
