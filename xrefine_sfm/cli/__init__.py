@@ -46,6 +46,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "Score a point cloud against ETH3D laser scans (accuracy/completeness)",
     ),
     "train": (f"{__name__}.train", "Train XRefine weights from scratch on synthetic scenes and photo warps"),
+    "train-samples": (
+        f"{__name__}.train_samples",
+        "Training samples from real photos: reconstruct each photo set, label its tracks (trainer cache)",
+    ),
     "average-weights": (
         f"{__name__}.average_weights",
         "Average the weights of networks fine-tuned from one start (a model soup)",

@@ -4,6 +4,8 @@ Layout under the cache folder (outside the repository):
   scenes/<preset>_<seed>_<width>/           rendered scenes (ETH3D layout), shared by both heads
   samples/<head>/config.json               what the shards were built with
   samples/<head>/<split>/<name>.npz        one shard per scene, per batch of photo warps and of layered warps
+A cache of real photos (``photo_sets``, made by ``xrefine-sfm train-samples``) holds one shard per photo set,
+``real_<set>.npz``, in the split the set was given to, and its reconstructions under ``reconstructions/``.
 Each shard is written atomically and skipped when present, so an interrupted build resumes where it stopped.
 """
 
@@ -26,6 +28,7 @@ from .layers import random_layered_pair
 from .pairs import MemberRule, SampleCounts, build_samples
 from .samples import SampleSet, load_shards
 from .scenes import SceneSpec, overlapping_pairs, render_scenes, scene_view_pair, split_specs
+from .tracks import TrackRule
 
 PAIRS_PER_WARP_SHARD = 50
 HEAD_INDEX = {"second": 0, "two-view": 1}
@@ -35,6 +38,8 @@ LATER_SETTINGS = {
     ("members", "noise"): NOISE_SIGMA,
     ("members", "detector"): "sift",
     (None, "layered_pairs"): 0,
+    (None, "photo_sets"): {},
+    (None, "tracks"): None,
 }
 
 
@@ -52,11 +57,20 @@ class CacheConfig:
     # members of detected samples (second-only and two-view v1-v3 used MemberRule("nearest", 2.5))
     members: MemberRule = field(default_factory=MemberRule)
     seed: int = 0
+    # Real photo sets (``photo_sets.py``): set name -> {"split": "train" or "val", "sfm": its SfmOptions}; their
+    # shards are written by ``xrefine-sfm train-samples``, labelled by the tracks that pass ``tracks``.
+    photo_sets: dict = field(default_factory=dict)
+    tracks: TrackRule | None = None
     # What a shard holds: 2 added the bilinearly resampled reference patch (``patch1_exact``).
     shard_format: int = 2
 
     def todict(self) -> dict:
-        return asdict(self)
+        """As config.json holds it (JSON types), so that a recorded config compares equal."""
+        return json.loads(json.dumps(asdict(self)))
+
+
+def photo_set_shard(cache_dir: Path, head: str, name: str, split: str) -> Path:
+    return shard_dir(cache_dir, head, split) / f"real_{name}.npz"
 
 
 def shard_dir(cache_dir: Path, head: str, split: str) -> Path:
@@ -196,6 +210,13 @@ def build_cache(
             shards["train"].append(path)
             if not path.exists():
                 tasks.append((_warp_task, (kind, head, config, k, path)))
+    for name, entry in config.photo_sets.items():
+        path = photo_set_shard(cache_dir, head, name, entry["split"])
+        if not path.is_file():
+            raise XRefineError(
+                f"{path}: missing; xrefine-sfm train-samples makes it from the photos of {name}"
+            )
+        shards[entry["split"]].append(path)
     bar = tqdm(total=len(tasks), desc=f"{head} cache shards", disable=quiet or not tasks)
     if workers > 1 and len(tasks) > 1:
         # spawn, not fork: the children import cv2 before pycolmap themselves, and inherit no torch threads
@@ -233,6 +254,7 @@ def recorded_config(cache_dir: Path, head: str) -> CacheConfig:
             **recorded,
             "counts": SampleCounts(**recorded["counts"]),
             "members": MemberRule(**recorded["members"]),
+            "tracks": TrackRule(**recorded["tracks"]) if recorded["tracks"] else None,
         }
     )
 

@@ -57,7 +57,7 @@ class ViewPair:
     detections1: np.ndarray  # [K, 2] detections (COLMAP convention)
     detections2: np.ndarray
     detection_matches: np.ndarray  # [M, 2] indices into detections1, detections2 of their descriptor matches
-    source: str  # "scene" or "photo"
+    source: str  # "scene", "photo" or "real" (tracks of a reconstruction, ``tracks``)
     # where the random reference keypoints are drawn, (rng, count) -> [count, 2]; None: uniform over view 1
     random_references: Callable[[np.random.Generator, int], np.ndarray] | None = None
     essential: np.ndarray | None = None  # 3x3, None for views without a pose (photo warps)

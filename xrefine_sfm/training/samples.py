@@ -21,8 +21,18 @@ from pathlib import Path
 
 import numpy as np
 
-KINDS = ("scene-random", "scene-sift", "scene-detected", "photo-random", "photo-sift", "photo-detected")
-DETECTED_KINDS = ("scene-detected", "photo-detected")  # members that are real detections
+# real-*: tracks of a reconstruction of real photos (``tracks``); new kinds go at the end (shards store indices)
+KINDS = (
+    "scene-random",
+    "scene-sift",
+    "scene-detected",
+    "photo-random",
+    "photo-sift",
+    "photo-detected",
+    "real-sift",
+    "real-detected",
+)
+DETECTED_KINDS = ("scene-detected", "photo-detected", "real-detected")  # members that are real detections
 PER_SAMPLE = (
     "patch1",
     "patch2",

@@ -25,7 +25,7 @@ from .samples import DETECTED_KINDS, KINDS, SampleSet
 ROWS = {
     "pixel": DETECTED_KINDS,
     "sift": DETECTED_KINDS,
-    "gauss": ("scene-random", "scene-sift", "photo-random", "photo-sift"),
+    "gauss": ("scene-random", "scene-sift", "photo-random", "photo-sift", "real-sift"),
 }
 EVAL_BATCH = 4096
 
