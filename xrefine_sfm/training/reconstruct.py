@@ -24,6 +24,7 @@ import numpy as np
 import pycolmap
 
 from .. import XRefineError, logger
+from ..colmap.database import open_database
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
 CAMERA_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV", "PINHOLE", "SIMPLE_PINHOLE")
@@ -75,7 +76,7 @@ def set_focal_prior(database: Path, options: SfmOptions) -> None:
     Set after extraction rather than through the reader's ``camera_params``, which would give photos taken in
     portrait and landscape orientation the same principal point.
     """
-    with pycolmap.Database.open(database) as db:
+    with open_database(database) as db:  # the database this module creates
         for camera in db.read_all_cameras():
             focal = options.focal or float(camera.mean_focal_length())
             fresh = pycolmap.Camera.create_from_model_name(
