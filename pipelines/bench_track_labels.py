@@ -13,6 +13,10 @@ true poses); image-space labels do not depend on the reconstruction's gauge. Row
 - ``detection``: the member's own SIFT detection (the keypoint the label corrects) against the truth;
 - ``noisy member``: the label plus the caches' Gaussian noise against the truth (the synthetic recipe).
 Labels are useful only if they are clearly closer to the truth than the detections they correct.
+Renders are cleaner than photos (their tracks reproject to ~0.15 px, real sets' to ~0.5 px), so every scene
+also runs as ``<scene>-changed``: each photo with a random exposure, gamma, blur, noise and JPEG change of the
+photo warps (``photometric.PhotoChange``), saved as JPEG quality 95 like the real training sets; the changes
+move no image content, so the truth stays exact while the detections get noisier.
 
     .venv/bin/python pipelines/bench_track_labels.py --output outputs/bench_track_labels.json
 """
@@ -24,12 +28,14 @@ import json
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from xrefine_sfm.synthetic import SceneGroundTruth
 from xrefine_sfm.synthetic.generate import IMAGE_DIR
 from xrefine_sfm.training import photo_sets
 from xrefine_sfm.training.cache import photo_set_shard
+from xrefine_sfm.training.photometric import PhotoChange, apply
 from xrefine_sfm.training.samples import KINDS, SampleSet
 from xrefine_sfm.training.scenes import SceneSpec, render_scenes
 
@@ -73,30 +79,40 @@ def label_errors(gt: SceneGroundTruth, samples: SampleSet, pairs: list) -> dict[
     }
 
 
-def run_scene(spec: SceneSpec, scene_root: Path, work: Path, threads: int) -> dict:
+def changed_photos(scene_dir: Path, images: Path, seed: int) -> None:
+    """The scene's photos with the photo warps' photometric changes, as JPEG quality 95."""
+    images.mkdir(parents=True)
+    rng = np.random.default_rng(seed)
+    for path in sorted((scene_dir / IMAGE_DIR).iterdir()):
+        changed = apply(cv2.imread(str(path)), PhotoChange.sample(rng), rng)
+        cv2.imwrite(str(images / path.name), changed, [cv2.IMWRITE_JPEG_QUALITY, 95])
+
+
+def run_scene(spec: SceneSpec, changed: bool, scene_root: Path, work: Path, threads: int) -> tuple[str, dict]:
     (scene_dir,) = render_scenes(scene_root, [spec])
     gt = SceneGroundTruth.load(scene_dir)
-    photos = work / "photos" / spec.name
+    name = f"{spec.name}-changed" if changed else spec.name
+    photos = work / "photos" / name
     photos.mkdir(parents=True, exist_ok=True)
-    if not (photos / "images").exists():
+    if changed and not (photos / "images").exists():
+        changed_photos(scene_dir, photos / "images", spec.seed)
+    elif not (photos / "images").exists():
         (photos / "images").symlink_to(scene_dir / IMAGE_DIR)
-    output = work / "caches" / spec.name
+    output = work / "caches" / name
     start = time.perf_counter()
     focal = gt.camera(gt.image_names[0]).fx
     report = photo_sets.main(photos, output, focal=[f"{focal:.6f}"], threads=threads, quiet=True)
-    shard = photo_set_shard(output, "second", spec.name, "train")
+    shard = photo_set_shard(output, "second", name, "train")
     samples = SampleSet.load(shard)
     pairs = json.loads(shard.with_suffix(".json").read_text())["pairs"]
     errors = label_errors(gt, samples, pairs)
-    return {
+    return name, {
         "reconstruction": {
-            k: v
-            for k, v in report["sets"][spec.name]["reconstruction"].items()
-            if k not in ("cameras", "options")
+            k: v for k, v in report["sets"][name]["reconstruction"].items() if k not in ("cameras", "options")
         },
-        "samples": report["sets"][spec.name]["samples"],
-        "errors": {name: stats(values) for name, values in errors.items()},
-        "pooled": {name: values.tolist() for name, values in errors.items()},
+        "samples": report["sets"][name]["samples"],
+        "errors": {row: stats(values) for row, values in errors.items()},
+        "pooled": {row: values.tolist() for row, values in errors.items()},
         "seconds": time.perf_counter() - start,
     }
 
@@ -148,11 +164,17 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     scenes = {}
     for text in args.scenes:
-        spec = parse_spec(text, args.images, args.width)
-        scenes[spec.name] = run_scene(spec, args.work / "scenes", args.work, args.threads)
+        for changed in (False, True):
+            spec = parse_spec(text, args.images, args.width)
+            name, scenes[name] = run_scene(spec, changed, args.work / "scenes", args.work, args.threads)
     pooled = {
-        name: stats(np.concatenate([np.asarray(s["pooled"][name]) for s in scenes.values()]))
-        for name in ("label", "label, pixel centre", "detection", "noisy member")
+        f"{row}{suffix}": stats(
+            np.concatenate(
+                [np.asarray(s["pooled"][row]) for k, s in scenes.items() if k.endswith("-changed") == changed]
+            )
+        )
+        for suffix, changed in (("", False), (", changed photos", True))
+        for row in ("label", "label, pixel centre", "detection", "noisy member")
     }
     for scene in scenes.values():
         del scene["pooled"]

@@ -4,6 +4,7 @@ the trainer reads, resuming, and the errors users see."""
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import cv2
@@ -129,3 +130,23 @@ def test_a_folder_without_photo_sets_is_refused(tmp_path: Path, capsys):
     code = cli_main(["train-samples", "--photos", str(tmp_path / "empty"), "--output", str(tmp_path / "out")])
     assert code == 2
     assert f"{tmp_path / 'empty'}: no photo sets (expected" in capsys.readouterr().err
+
+
+def test_train_uses_the_photo_cache_for_training_and_its_held_out_set_for_validation(scene_cache, tmp_path):
+    cache, shard, report = scene_cache
+    held_out = tmp_path / "held_out"
+    shutil.copytree(cache / "reconstructions", held_out / "reconstructions")  # reused: only samples are made
+    focal = recorded_config(cache, "second").photo_sets["room"]["sfm"]["focal"]
+    photo_sets.main(cache.parent / "photos", held_out, val_sets=["room"], focal=[str(focal)])
+    val_shard = photo_set_shard(held_out, "second", "room", "val")
+    assert val_shard.read_bytes() == shard.read_bytes()  # the same samples, in the validation split
+    args = ["train", "--run-dir", str(tmp_path / "run"), "--cache-dir", str(tmp_path / "synthetic"),
+            "--train-scenes", "0", "--val-scenes", "0", "--photo-pairs", "1", "--extra-cache", str(cache),
+            "--val-cache", str(held_out), "--steps", "2", "--batch-size", "32", "--checkpoint-every", "2",
+            "--val-samples", "1000", "--quiet"]  # fmt: skip
+    assert cli_main(args) == 0
+    meta = json.loads((tmp_path / "run" / "best.json").read_text())["provenance"]
+    extra = meta["data"]["extra_caches"][0]
+    assert extra["train_samples"] == report["sets"]["room"]["samples"]["samples"]
+    assert meta["data"]["val_cache"] == str(held_out) and meta["data"]["val_samples"] == 1000
+    assert "pixel_after_median" in meta["validation"]

@@ -241,6 +241,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "settings (e.g. an XFeat cache next to the default SIFT one; missing shards are "
         "completed); validation stays on --cache-dir's held-out scenes",
     )
+    parser.add_argument(
+        "--val-cache",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="validate (and choose best.pt) on this cache's validation split instead of --cache-dir's, "
+        "e.g. the held-out photo sets of a train-samples cache (its --val-sets)",
+    )
     parser.add_argument("--build-only", action="store_true", help="build the cache(s) and stop")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -264,6 +272,7 @@ def run(args: argparse.Namespace) -> int:
     extra_configs = [
         recorded_config(extra, args.head) for extra in args.extra_cache
     ]  # refused before any build
+    val_config = None if args.val_cache is None else recorded_config(args.val_cache, args.head)
     shards = build_cache(args.cache_dir, args.head, cache_config, quiet=args.quiet, workers=args.workers)
     extra_shards = [
         build_cache(extra, args.head, config, quiet=args.quiet, workers=args.workers)
@@ -273,6 +282,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     extra_sets = [load_split(extra, "train") for extra in extra_shards]
     train_set = SampleSet.concatenate([load_split(shards, "train"), *extra_sets])
+    if val_config is not None:
+        shards["val"] = build_cache(args.val_cache, args.head, val_config, quiet=args.quiet)["val"]
     val_set = load_split(shards, "val")
     if len(val_set) > args.val_samples:
         val_set = val_set.subset(
@@ -305,6 +316,7 @@ def run(args: argparse.Namespace) -> int:
             "cache": cache_config.todict(),
             "train_samples": len(train_set),
             "val_samples": len(val_set),
+            "val_cache": None if args.val_cache is None else str(args.val_cache),
             "extra_caches": [
                 {"dir": str(extra), "cache": config.todict(), "train_samples": len(samples)}
                 for extra, config, samples in zip(args.extra_cache, extra_configs, extra_sets)

@@ -1,0 +1,100 @@
+"""Benchmark: networks on the labelled samples of real photos (a ``xrefine-sfm train-samples`` cache).
+
+The trainer's validation rows (``training.validation.summarise``), scored against the track labels of real
+photo sets instead of a render's truth: ``pixel`` (both keypoints on the pixel grid, member its own
+detection, target the label of the reference's pixel centre), ``sift`` / ``resampled`` (sub-pixel
+detections; the reference patch cut at trunc(kp) or resampled at the sub-pixel reference, as ``refine`` runs),
+``gauss`` (label + the caches' Gaussian noise). Median and p90 px, before and after refinement, per photo
+set and split. The labels carry their own error (``bench_track_labels.py``: median ~0.08 px on renders), so
+these rows tell which network follows real photos' tracks better, not the absolute accuracy. This is what a
+snapshot of a fine-tune on real samples is chosen on (the cache's validation sets, never the validation
+photos of ``bench_real.py``).
+
+    .venv/bin/python pipelines/bench_real_samples.py --cache /data/real_cache \\
+        --weights v9=xrefine_small_second official=OFFICIAL.pth --output outputs/bench_real_samples.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+from xrefine_sfm.network.weights import load_weights
+from xrefine_sfm.training.cache import build_cache, recorded_config
+from xrefine_sfm.training.samples import SampleSet
+from xrefine_sfm.training.validation import summarise
+
+ROWS = ("pixel", "sift", "resampled", "gauss")
+
+
+def parse_weights(specs: list[str]) -> dict[str, str]:
+    return dict(spec.split("=", 1) if "=" in spec else (spec, spec) for spec in specs)
+
+
+def row_text(scores: dict, row: str) -> str:
+    after = f"{scores[f'{row}_after_median']:.3f} / {scores[f'{row}_after_p90']:.3f}"
+    if f"{row}_before_median" not in scores:
+        return after
+    return f"{scores[f'{row}_before_median']:.3f} / {scores[f'{row}_before_p90']:.3f} -> {after}"
+
+
+def markdown(result: dict) -> str:
+    lines = [
+        "| set (split) | samples | weights | " + " | ".join(f"{r} median / p90 px" for r in ROWS) + " |",
+        "|---|---|---|" + "---|" * len(ROWS),
+    ]
+    for name, entry in result["sets"].items():
+        for weights, scores in entry["scores"].items():
+            lines.append(
+                f"| {name} ({entry['split']}) | {entry['samples']:,} | {weights} | "
+                + " | ".join(row_text(scores, r) for r in ROWS)
+                + " |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--cache", type=Path, required=True, help="a train-samples cache (its --output)")
+    parser.add_argument(
+        "--weights",
+        nargs="+",
+        default=["v9=xrefine_small_second"],
+        metavar="[NAME=]WEIGHTS",
+        help="shipped names or paths (.pt of ours, .pth official)",
+    )
+    parser.add_argument("--sets", nargs="+", help="only these photo sets (default: all in the cache)")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument("--output", type=Path, default=Path("outputs/bench_real_samples.json"))
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    config = recorded_config(args.cache, "second")
+    shards = build_cache(args.cache, "second", config)
+    models = {name: load_weights(spec) for name, spec in parse_weights(args.weights).items()}
+    result = {"command": "pipelines/bench_real_samples.py " + " ".join(argv or []), "sets": {}}
+    for split, paths in shards.items():
+        for path in paths:
+            name = path.stem.removeprefix("real_")
+            if args.sets and name not in args.sets:
+                continue
+            samples = SampleSet.load(path)
+            result["sets"][name] = {
+                "split": split,
+                "samples": len(samples),
+                "scores": {weights: summarise(model, samples) for weights, model in models.items()},
+            }
+    table = markdown(result)
+    print(table, end="")
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text(json.dumps(result, indent=1) + "\n")
+    args.output.with_suffix(".md").write_text(table)
+    return result
+
+
+if __name__ == "__main__":
+    main()
