@@ -77,24 +77,22 @@ def test_the_trainer_reads_the_cache_and_a_rerun_redoes_nothing(scene_cache, cap
     assert "| room | 5 / 5 |" in capsys.readouterr().out
 
 
-def test_other_settings_on_an_existing_cache_are_refused(scene_cache, capsys):
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--min-track-length", "4"], "the cache was made with other settings"),
+        (["--fixed-focal", "room", "--focal", "room=500"], "set room was made with"),
+    ],
+)
+def test_other_settings_on_an_existing_cache_are_refused(scene_cache, capsys, extra, message):
     cache, shard, _ = scene_cache
     before = shard.read_bytes()
-    code = cli_main(
-        [
-            "train-samples",
-            "--photos",
-            str(cache.parent / "photos"),
-            "--output",
-            str(cache),
-            "--min-track-length",
-            "4",
-            "--quiet",
-        ]
-    )
+    photos = str(cache.parent / "photos")
+    code = cli_main(["train-samples", "--photos", photos, "--output", str(cache), *extra, "--quiet"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1
     assert err[0].startswith(f"xrefine-sfm train-samples: error: {cache / 'samples/second/config.json'}: ")
+    assert message in err[0]
     assert shard.read_bytes() == before
 
 
@@ -115,6 +113,8 @@ def photo_folder(root: Path, name: str, count: int) -> Path:
         (["--camera-model", "a=FISHEYE"], "camera model FISHEYE: expected one of"),
         (["--val-sets", "c"], "--val-sets: c not among the sets (a, b)"),
         (["--min-track-length", "1"], "--min-track-length 1: a track has at least 2 views"),
+        (["--fixed-focal", "c"], "--fixed-focal: c not among the sets (a, b)"),
+        (["--fixed-focal", "a"], "--fixed-focal: a set whose focal length is held fixed needs its --focal"),
     ],
 )
 def test_bad_options_fail_in_one_line_and_write_nothing(tmp_path: Path, capsys, extra, message):

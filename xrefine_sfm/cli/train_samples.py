@@ -61,6 +61,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         f"{SFM.camera_model}; wide lenses need OPENCV, or their distortion ends up in the labels)",
     )
     parser.add_argument(
+        "--fixed-focal",
+        nargs="+",
+        default=[],
+        metavar="SET",
+        help="sets whose --focal bundle adjustment holds fixed: top-down surveys of flat ground cannot tell "
+        "the focal length from the flying height",
+    )
+    parser.add_argument(
         "--max-features",
         type=int,
         default=SFM.max_features,
@@ -126,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
         val_sets=args.val_sets,
         focal=args.focal,
         camera_model=args.camera_model,
+        fixed_focal=args.fixed_focal,
         sfm=SfmOptions(max_features=args.max_features, max_matches=args.max_matches, seed=args.seed),
         rule=TrackRule(args.min_track_length, args.max_reprojection, args.min_triangulation_angle),
         counts=SampleCounts(0, *args.samples_per_pair),

@@ -75,8 +75,15 @@ def per_set(values: list[str], what: str, parse, sets: dict[str, Path]) -> tuple
     return default, named
 
 
-def check_cache(path: Path, config: CacheConfig) -> dict:
-    """The photo sets recorded in ``path`` (config.json), refusing other settings or a synthetic cache."""
+def with_sfm_defaults(entry: dict) -> dict:
+    """A recorded set entry with the SfM options added since filled in as their defaults."""
+    return {**entry, "sfm": {**asdict(DEFAULT_SFM), **entry["sfm"]}}
+
+
+def check_cache(path: Path, config: CacheConfig, head: str) -> dict:
+    """The photo sets recorded in ``path`` (config.json) whose shards exist, refusing other settings, a
+    synthetic cache, or a set whose shard was made with other options (a set whose shard and reconstruction
+    were deleted is made again)."""
     if not path.is_file():
         return {}
     recorded = with_later_settings(json.loads(path.read_text()))
@@ -87,13 +94,20 @@ def check_cache(path: Path, config: CacheConfig) -> dict:
             f"{path}: the cache was made with other settings ({others}); use another --output or the same "
             "settings"
         )
+    cache_dir = path.parents[2]
+    done = {
+        name: entry
+        for name, entry in recorded["photo_sets"].items()
+        if photo_set_shard(cache_dir, head, name, entry["split"]).is_file()
+    }
     for name, entry in wanted["photo_sets"].items():
-        if name in recorded["photo_sets"] and recorded["photo_sets"][name] != entry:
+        if name in done and with_sfm_defaults(done[name]) != entry:
             raise XRefineError(
-                f"{path}: set {name} was made with {recorded['photo_sets'][name]}; use another --output, the "
-                f"same options, or delete its shard and reconstruction"
+                f"{path}: set {name} was made with {done[name]}; use another --output, the same options, "
+                f"or delete its shard ({photo_set_shard(cache_dir, head, name, done[name]['split'])}) and "
+                "reconstruction"
             )
-    return recorded["photo_sets"]
+    return done
 
 
 def write_json(path: Path, data: dict) -> None:
@@ -179,6 +193,7 @@ def main(
     val_sets: list[str] | None = None,
     focal: list[str] | None = None,
     camera_model: list[str] | None = None,
+    fixed_focal: list[str] | None = None,
     sfm: SfmOptions = DEFAULT_SFM,
     rule: TrackRule = DEFAULT_RULE,
     counts: SampleCounts = DEFAULT_COUNTS,
@@ -197,12 +212,16 @@ def main(
         raise XRefineError(f"--val-sets: {', '.join(unknown)} not among the sets ({', '.join(every)})")
     default_focal, focals = per_set(focal or [], "focal", float, every)
     default_model, models = per_set(camera_model or [], "camera-model", str, every)
+    unknown = [name for name in fixed_focal or [] if name not in every]
+    if unknown:
+        raise XRefineError(f"--fixed-focal: {', '.join(unknown)} not among the sets ({', '.join(every)})")
     options = {
         name: SfmOptions(
             **{
                 **asdict(sfm),
                 "camera_model": models.get(name, default_model or sfm.camera_model),
                 "focal": focals.get(name, default_focal),
+                "fixed_focal": name in (fixed_focal or []),
             }
         )
         for name in found
@@ -223,14 +242,19 @@ def main(
         tracks=rule,
     )
     config_path = output / "samples" / head / "config.json"
-    done = check_cache(config_path, config)
+    done = check_cache(config_path, config, head)
     rows = {}
     bar = tqdm(found.items(), desc="photo sets", disable=quiet)
     for name, image_dir in bar:
         bar.set_postfix_str(name)
         folder = output / "reconstructions" / name
         recorded = folder / "report.json"
-        if recorded.is_file() and json.loads(recorded.read_text())["options"] != asdict(options[name]):
+        used = (
+            {**asdict(DEFAULT_SFM), **json.loads(recorded.read_text())["options"]}
+            if recorded.is_file()
+            else None
+        )
+        if used is not None and used != asdict(options[name]):
             raise XRefineError(
                 f"{recorded}: {name} was reconstructed with other options; delete {folder} to redo it"
             )

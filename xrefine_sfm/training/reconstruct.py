@@ -36,6 +36,9 @@ class SfmOptions:
 
     camera_model: str = "SIMPLE_RADIAL"
     focal: float | None = None  # px at the images' size; None: EXIF, else COLMAP's 1.2 x the long edge
+    # Hold the focal length at its prior in every bundle adjustment: a top-down survey of nearly flat ground
+    # cannot tell the focal length from the flying height (garfield_park's drifted from 1264 to 648 px).
+    fixed_focal: bool = False
     max_features: int = 4096  # SIFT keypoints per image: bounds the exhaustive matching's cost
     max_matches: int = 8192  # per image pair
     # The initial pair's triangulation angle (deg; COLMAP: 16) and forward motion (COLMAP: 0.95): a street
@@ -51,6 +54,8 @@ class SfmOptions:
             )
         if self.focal is not None and not self.focal > 0:
             raise XRefineError(f"focal length {self.focal}: must be positive (px)")
+        if self.fixed_focal and self.focal is None:
+            raise XRefineError("--fixed-focal: a set whose focal length is held fixed needs its --focal")
 
 
 def image_names(image_dir: Path) -> list[str]:
@@ -129,6 +134,8 @@ def map_database(database: Path, image_dir: Path, model_dir: Path, options: SfmO
     mapping.random_seed = options.seed
     mapping.mapper.init_min_tri_angle = options.init_min_tri_angle
     mapping.mapper.init_max_forward_motion = options.init_max_forward_motion
+    mapping.ba_refine_focal_length = not options.fixed_focal
+    mapping.mapper.abs_pose_refine_focal_length = not options.fixed_focal
     pycolmap.set_random_seed(options.seed)
     models = pycolmap.incremental_mapping(database, image_dir, scratch, mapping)
     if not models:
