@@ -160,6 +160,16 @@ def set_samples(
     return report
 
 
+def recorded_rows(output: Path, head: str, name: str, entry: dict) -> dict:
+    """The report of a set made by an earlier run (its reconstruction's report.json, its shard's sidecar)."""
+    return {
+        "reconstruction": json.loads((output / "reconstructions" / name / "report.json").read_text()),
+        "samples": json.loads(
+            photo_set_shard(output, head, name, entry["split"]).with_suffix(".json").read_text()
+        )["samples"],
+    }
+
+
 def fmt(value, digits: int = 2) -> str:
     return "–" if value is None else f"{value:.{digits}f}"
 
@@ -203,7 +213,8 @@ def main(
     threads: int = 1,
     quiet: bool = True,
 ) -> dict:
-    """Reconstruct and sample every chosen set; returns (and writes to ``output``) the per-set report."""
+    """Reconstruct and sample every chosen set; returns their report. ``output``'s train_samples.json and
+    .md (printed) list every set of the cache, those of earlier runs too."""
     every = find_sets(photos)  # per-set options may name sets of a later run (--sets)
     found = chosen_sets(every, sets, photos)
     val_sets = val_sets or []
@@ -272,8 +283,13 @@ def main(
             f"{reconstruction['points']} points, {rows[name]['samples']['samples']} samples"
         )
     report = {"photos": str(photos), "head": head, "config": config.todict(), "sets": rows}
-    write_json(output / f"{REPORT_NAME}.json", report)
-    table = markdown(rows)
+    cache_rows = {
+        name: rows.get(name) or recorded_rows(output, head, name, done[name])
+        for name in every
+        if name in done
+    }
+    write_json(output / f"{REPORT_NAME}.json", {**report, "sets": cache_rows})
+    table = markdown(cache_rows)
     (output / f"{REPORT_NAME}.md").write_text(table)
     print(table, end="")
     return report
