@@ -20,6 +20,7 @@ import argparse
 import json
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from xrefine_sfm.network.weights import load_weights
@@ -69,6 +70,9 @@ def main(argv: list[str] | None = None) -> dict:
         help="shipped names or paths (.pt of ours, .pth official)",
     )
     parser.add_argument("--sets", nargs="+", help="only these photo sets (default: all in the cache)")
+    parser.add_argument(
+        "--max-samples", type=int, default=20000, help="per set: a fixed random subset of this many samples"
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--output", type=Path, default=Path("outputs/bench_real_samples.json"))
     args = parser.parse_args(argv)
@@ -83,6 +87,9 @@ def main(argv: list[str] | None = None) -> dict:
             if args.sets and name not in args.sets:
                 continue
             samples = SampleSet.load(path)
+            if len(samples) > args.max_samples:
+                keep = np.random.default_rng(0).permutation(len(samples))[: args.max_samples]
+                samples = samples.subset(np.sort(keep))
             result["sets"][name] = {
                 "split": split,
                 "samples": len(samples),
