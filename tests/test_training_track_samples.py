@@ -150,3 +150,24 @@ def test_train_uses_the_photo_cache_for_training_and_its_held_out_set_for_valida
     assert extra["train_samples"] == report["sets"]["room"]["samples"]["samples"]
     assert meta["data"]["val_cache"] == str(held_out) and meta["data"]["val_samples"] == 1000
     assert "pixel_after_median" in meta["validation"]
+
+
+def test_two_view_samples_meet_at_corresponding_points(synthetic_scene_small: Path, scene_cache, tmp_path):
+    cache, _, _ = scene_cache
+    shutil.copytree(cache / "reconstructions", tmp_path / "reconstructions")  # reused: only samples are made
+    focal = recorded_config(cache, "second").photo_sets["room"]["sfm"]["focal"]
+    photo_sets.main(cache.parent / "photos", tmp_path, focal=[str(focal)], head="two-view")
+    shard = photo_set_shard(tmp_path, "two-view", "room", "train")
+    samples = SampleSet.load(shard)
+    pairs = json.loads(shard.with_suffix(".json").read_text())["pairs"]
+    gt = SceneGroundTruth.load(synthetic_scene_small)
+    folder = Path(IMAGE_DIR).name
+    target1, target2 = samples.base1 + samples.gt1, samples.base2 + samples.gt2
+    truth = np.full_like(target1, np.nan)
+    for row, (name1, name2) in enumerate(pairs):
+        index = np.flatnonzero(samples.pair == row)
+        truth[index] = gt.correspondences(f"{folder}/{name1}", target1[index], f"{folder}/{name2}")[0]
+    error = np.linalg.norm(target2 - truth, axis=1)
+    assert len(samples) > 4000 and np.isfinite(error).mean() > 0.98
+    assert np.median(error[np.isfinite(error)]) < 0.12  # the two targets are one surface point
+    assert np.abs(samples.gt1).max() > 0.1  # both keypoints move
