@@ -17,7 +17,6 @@ photos of ``bench_real.py``).
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -95,11 +94,9 @@ def main(argv: list[str] | None = None) -> dict:
                 "samples": len(samples),
                 "scores": {weights: summarise(model, samples) for weights, model in models.items()},
             }
-    table = markdown(result)
-    print(table, end="")
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(result, indent=1) + "\n")
-    args.output.with_suffix(".md").write_text(table)
+    import doc_tables  # pipelines/, this script's folder, is on sys.path
+
+    doc_tables.write_results(args.output, result, markdown(result))
     return result
 
 

@@ -183,11 +183,9 @@ def main(argv: list[str] | None = None) -> dict:
         "scenes": scenes,
         "pooled": pooled,
     }
-    table = markdown(result)
-    print(table, end="")
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(result, indent=1) + "\n")
-    args.output.with_suffix(".md").write_text(table)
+    import doc_tables  # pipelines/, this script's folder, is on sys.path
+
+    doc_tables.write_results(args.output, result, markdown(result))
     return result
 
 

@@ -26,6 +26,14 @@ DOCS = Path(__file__).resolve().parent.parent / "docs"
 DEFAULT_DOC = DOCS / "benchmarks.md"
 
 
+def write_results(output: Path, result: dict, table: str) -> None:
+    """A benchmark's ending: its table printed, its JSON at ``output`` and the table next to it (.md)."""
+    print(table, end="")
+    output.parent.mkdir(parents=True, exist_ok=True)
+    output.write_text(json.dumps(result, indent=1) + "\n")
+    output.with_suffix(".md").write_text(table)
+
+
 def markdown_table(headers: list[str], rows: list[list[str]]) -> str:
     """A GitHub markdown table."""
     lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
