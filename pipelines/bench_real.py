@@ -398,7 +398,8 @@ def run_stereo(work: Path, refiner: Refiner, quick: bool) -> dict:
 def triangulate_weighted(cams: np.ndarray, rays: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """A 3D point from ``cams`` [K, 3, 4] (cam_from_world) and normalised image points ``rays`` [K, 2]:
     linear DLT, then Gauss-Newton on the reprojection error, each view's residual scaled by ``weights``
-    (its focal length: residuals in about pixels)."""
+    (its focal length: residuals in about pixels). Gauss-Newton stops where a view sees the point at or behind
+    its centre (rays through one centre: no depth): the estimate then is what the caller judges."""
     a = np.concatenate([rays[:, :1] * cams[:, 2] - cams[:, 0], rays[:, 1:] * cams[:, 2] - cams[:, 1]])
     a *= np.r_[weights, weights][:, None]
     point = np.linalg.svd(a)[2][-1]
@@ -406,6 +407,8 @@ def triangulate_weighted(cams: np.ndarray, rays: np.ndarray, weights: np.ndarray
     for _ in range(GAUSS_NEWTON_STEPS):
         cam = cams[:, :, :3] @ xyz + cams[:, :, 3]  # [K, 3]
         z = cam[:, 2:3]
+        if not (np.all(np.isfinite(cam)) and np.all(z > 1e-12)):
+            break
         residual = (cam[:, :2] / z - rays) * weights[:, None]
         jac = cams[:, :2, :3] / z[:, :, None] - cam[:, :2, None] * cams[:, None, 2, :3] / z[:, :, None] ** 2
         jac = (jac * weights[:, None, None]).reshape(-1, 3)
@@ -419,7 +422,7 @@ def triangulate_weighted(cams: np.ndarray, rays: np.ndarray, weights: np.ndarray
 def held_out_errors(rec: pycolmap.Reconstruction, min_views: int = MIN_VIEWS) -> np.ndarray:
     """Pixel distance of every observation of every track with >= ``min_views`` views to its point as
     triangulated from the track's other observations and projected into the held-out view (inf when the
-    point lands behind that camera)."""
+    point lands behind that camera or has no depth)."""
     errors = []
     for point in rec.points3D.values():
         elements = point.track.elements
@@ -440,7 +443,7 @@ def held_out_errors(rec: pycolmap.Reconstruction, min_views: int = MIN_VIEWS) ->
             others = np.arange(len(elements)) != k
             xyz = triangulate_weighted(cams[others], rays[others], weights[others])
             cam = cams[k, :, :3] @ xyz + cams[k, :, 3]
-            if cam[2] <= 0:
+            if not (np.all(np.isfinite(cam)) and cam[2] > 0):
                 errors.append(np.inf)
                 continue
             projected = np.asarray(cameras[k].img_from_cam(cam[None]), np.float64).reshape(2)

@@ -86,6 +86,15 @@ def test_held_out_shows_an_offset_on_one_view(bench, cube_points):
     assert stats["n"] == len(errors) and stats["median"] < 1e-6 and stats["behind"] == 0
 
 
+def test_views_without_depth_give_an_estimate_not_an_error(bench):
+    """Three views through one centre along one ray fix no depth: the DLT point sits on the centre (z = 0),
+    where Gauss-Newton divided by zero and lstsq raised LinAlgError (bench_real stopped with a fine-tune's
+    keypoints). It stops instead, and the held-out check counts such a point as behind (inf)."""
+    camera = np.hstack([np.eye(3), np.zeros((3, 1))])
+    xyz = bench.triangulate_weighted(np.stack([camera] * 3), np.zeros((3, 2)), np.full(3, FOCAL))
+    assert xyz.shape == (3,) and not (np.all(np.isfinite(xyz)) and xyz[2] > 0)
+
+
 def test_held_out_skips_short_tracks(bench, cube_points):
     rec = synthetic_model(2, cube_points)  # 2-view tracks: nothing to triangulate from when one is held out
     assert len(bench.held_out_errors(rec)) == 0
