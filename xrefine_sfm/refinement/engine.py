@@ -41,6 +41,7 @@ from ..network.images import check_image_folder, missing_images, working_size
 from ..network.model import XRefineNet
 from ..network.weights import load_weights, shipped_weights
 from ..sfm.reconstruction_tracks import GEOMETRY_STRATEGIES, ModelObservations, read_observations
+from .fusion import fused_pass
 from .gates import scale_change_ok
 from .options import (
     as_record,
@@ -212,7 +213,8 @@ def _refine_passes(run: RunContext, label: str) -> Refinement:
     later pass re-cuts the member patches at the refined positions. With
     ``swapped_run`` each pass runs ungated and ``swapped_pass`` gates its own estimate. Members whose
     detection scale differs too much from their reference's are refined on patches cut at the reference's
-    scale (``_patch_steps``) and keep their forward placement."""
+    scale (``_patch_steps``) and keep their forward placement. With ``fusion`` > 1 each pass is a
+    ``fused_pass`` instead: every keypoint placed by a solve over several alignments per keypoint."""
     tracks, options = run.tracks, run.options
     current = run  # a later pass starts from the keypoints the pass before refined
     kept = np.ones(len(tracks), bool)  # by the gates in every pass, so still where the database had them
@@ -223,7 +225,10 @@ def _refine_passes(run: RunContext, label: str) -> Refinement:
     runs = options.passes * (2 if options.swapped_run else 1)
     with tqdm(total=runs, desc=f"refining {label}", unit="run", disable=options.quiet) as progress:
         for _ in range(options.passes):
-            result = refine_pass(replace(current, options=forward), patch_step, progress)
+            if options.fusion > 1:
+                result = fused_pass(current, _patch_steps, options.fusion, progress)
+            else:
+                result = refine_pass(replace(current, options=forward), patch_step, progress)
             if options.swapped_run:
                 others = replace(result, accepted=result.accepted & (patch_step == 1))
                 checked = swapped_pass(current, others, progress)

@@ -98,6 +98,16 @@ class RefineOptions:
         "ETH3D-protocol scenes: accuracy at 1 cm +0.4 points with SIFT, +3.0 with XFeat; on real "
         "stereo it made the harmful tail worse; see docs/refinement.md)",
     )
+    fusion: int = option(
+        1,
+        check=between(1, 4, "use 1 to 4"),
+        help="anchors per track: 1 refines every member towards the one reference (--reference); K > 1 "
+        "aligns every keypoint of a track to each of its K best-connected keypoints by the network (K "
+        "network runs per keypoint, instead of the swapped check's 2) and places all of them, references "
+        "included, by a robust (Huber) least-squares solve per track, so one poor reference no longer "
+        "spoils its track. Replaces --symmetric and --min-similarity; needs --reference-mode resample; "
+        "measured in docs/refinement.md",
+    )
     symmetric: bool = option(
         True,
         flag="--no-symmetric",
@@ -173,10 +183,19 @@ class RefineOptions:
         check_options(self)
         if self.reference in MODEL_STRATEGIES and self.tracks_from is None:
             raise XRefineError(f"--reference {self.reference}: needs a reconstruction (--tracks-from)")
+        if self.fusion > 1 and self.reference_mode != "resample":
+            raise XRefineError(
+                f"--fusion {self.fusion}: needs --reference-mode resample (the network's offsets must be "
+                "measured from each anchor itself)"
+            )
 
     @property
     def swapped_run(self) -> bool:
         """Whether the network runs a second time with the roles swapped (``passes.swapped_pass``): for the
-        symmetric estimate or the similarity gate. Only in the ``resample`` mode, where the reference patch
+        symmetric estimate or the similarity gate. Not with ``fusion`` > 1, whose solve replaces it. Only in the ``resample`` mode, where the reference patch
         is cut at the reference itself; the other modes keep the published model's placement as it is."""
-        return self.reference_mode == "resample" and (self.symmetric or self.min_similarity > -1)
+        return (
+            self.fusion == 1
+            and self.reference_mode == "resample"
+            and (self.symmetric or self.min_similarity > -1)
+        )

@@ -54,6 +54,9 @@ class RefinementReport:
     swapped_checked: int = 0  # members the swapped run checked (last pass)
     keypoints_dissimilar: int = 0  # of those, kept: patch similarity below --min-similarity
     symmetric_shift_px_median: float | None = None  # --symmetric: median move back (working px, last pass)
+    fused_edges: int = 0  # --fusion: network alignments the track solve used (last pass)
+    fused_edges_downweighted: int = 0  # of those, down-weighted by the Huber loss (residual > 0.5 px)
+    fused_residual_px_median: float | None = None  # median edge residual after the solve (working px)
     shift_px_median: float | None = None
     shift_px_p95: float | None = None
     shift_px_max: float | None = None
@@ -130,6 +133,11 @@ class RefinementReport:
                 )
             if self.symmetric_shift_px_median is not None:
                 checks.append(f"symmetric move back median {self.symmetric_shift_px_median:.3f} px")
+            if self.fused_edges:
+                checks.append(
+                    f"fused solve: {self.fused_edges_downweighted} of {self.fused_edges} alignments "
+                    f"down-weighted, median residual {self.fused_residual_px_median:.3f} px"
+                )
             lines.append("gates: " + "; ".join(checks))
             if self.keypoints_outside:
                 lines.append(f"{self.keypoints_outside} matched keypoints outside their image left unrefined")

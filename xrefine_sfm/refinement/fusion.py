@@ -1,0 +1,213 @@
+"""The fused pass (``--fusion K``): every keypoint of a track placed by a robust solve over K network
+alignments per keypoint, instead of by one alignment to one fixed reference.
+
+With one reference a track inherits that reference's own detection error, and a poor reference spoils all
+of its members. Here each track gets K anchors (its reference, then its best-connected other keypoints) and
+one *star* per anchor: the anchor as the reference, every other keypoint of the track as a member. One
+``refine_pass`` over all stars (``K T`` network runs per track of length T, anchors refined against each
+other too; stars of a track complete after the same image, so whole tracks still go to the network
+chunk by chunk) gives for each edge (anchor a, member i) the offset o_ai = p_ai - x_i by which the network
+moves i when a stays at its start. If the detections are off by e_n, then o_ai ~ e_a - e_i: a translation
+synchronisation problem, one per track. ``solve_tracks`` finds the corrections c_n (working pixels) that
+satisfy c_i - c_a = o_ai, with a Huber loss on each edge (a wrong alignment is down-weighted, not averaged
+in) and a weak Huber prior ``PRIOR_WEIGHT * |c_n|^2`` on every keypoint, which fixes the track's frame
+softly at the robust mean of its detections instead of at one view. The local maps between views are taken
+as the identity (views at similar scale at the working resolution, what the network assumes too).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+from tqdm import tqdm
+
+from .gates import gate_members
+from .passes import PassResult, _node_xy, _nodes_by_image, _per_node, inside_image, refine_pass, ungated
+from .run_context import RunContext
+from .tracks import Tracks
+
+HUBER_DELTA = 0.5  # working px: edges (and priors) with larger residuals count linearly, not squared
+PRIOR_WEIGHT = 0.1  # of one edge's weight, on each keypoint's correction: fixes the frame, barely pulls
+IRLS_ITERATIONS = 5
+
+
+def anchor_rank(tracks: Tracks) -> np.ndarray:
+    """[N] each node's rank as an anchor of its track: 0 for the reference, then by degree (most matches in
+    the track first), ties in (image, keypoint) order, as the ``degree`` reference breaks them."""
+    position = np.arange(len(tracks))
+    order = np.lexsort((position, -tracks.degree, ~tracks.is_reference, tracks.track))
+    rank = np.empty(len(tracks), np.int64)
+    rank[order] = position - tracks.offsets[:-1][tracks.track[order]]
+    return rank
+
+
+@dataclass(frozen=True)
+class Stars:
+    """One track per (track, anchor): the anchor as reference, all other nodes of the track as members."""
+
+    tracks: Tracks  # the star tracks, nodes indexing their own keypoint rows (``star_run``)
+    node_of: np.ndarray  # [S] the original node of each star node
+    anchor_of: np.ndarray  # [S] the original node of each star node's star reference
+
+
+def build_stars(tracks: Tracks, fusion: int) -> Stars:
+    """The stars of every track: min(``fusion``, length) of them, in track then anchor order."""
+    rank = anchor_rank(tracks)
+    lengths = tracks.lengths
+    num_anchors = np.minimum(lengths, fusion)
+    star_track = np.repeat(np.arange(tracks.num_tracks), num_anchors)
+    star_rank = np.arange(len(star_track)) - np.repeat(np.cumsum(num_anchors) - num_anchors, num_anchors)
+    star_len = lengths[star_track]
+    offsets = np.zeros(len(star_track) + 1, np.int64)
+    np.cumsum(star_len, out=offsets[1:])
+    node_of = np.repeat(tracks.offsets[:-1][star_track] - offsets[:-1], star_len) + np.arange(offsets[-1])
+    member_rank = np.repeat(star_rank, star_len)
+    is_reference = rank[node_of] == member_rank
+    anchor_node = np.flatnonzero(rank < fusion)  # sorted by node, so by track, then place them by rank
+    anchor_table = np.full((tracks.num_tracks, fusion), -1, np.int64)
+    anchor_table[tracks.track[anchor_node], rank[anchor_node]] = anchor_node
+    star = Tracks(
+        image_id=tracks.image_id[node_of],
+        keypoint=np.zeros(len(node_of), np.int64),
+        track=np.repeat(np.arange(len(star_track), dtype=np.int64), star_len),
+        offsets=offsets,
+        degree=tracks.degree[node_of],
+        is_reference=is_reference,
+    )
+    return Stars(star, node_of, anchor_table[star_track, star_rank][star.track])
+
+
+def star_run(run: RunContext, stars: Stars) -> RunContext:
+    """The run over the stars: each star node gets its own keypoint row, a copy of its original's (all
+    columns, so detection scales and the scale check work on it as on the database's keypoints)."""
+    star = stars.tracks
+    keypoints = {}
+    for image, nodes in _nodes_by_image(star):
+        star.keypoint[nodes] = np.arange(len(nodes))
+        original = stars.node_of[nodes]
+        keypoints[image] = run.contents.keypoints[image][run.tracks.keypoint[original]]
+    return replace(
+        run,
+        tracks=star,
+        contents=replace(run.contents, keypoints=keypoints),
+        scales=run.scales[stars.node_of],
+        options=ungated(run.options),
+    )
+
+
+@dataclass
+class TrackSolution:
+    """What ``solve_tracks`` found: each node's correction and each edge's final residual and weight."""
+
+    correction: np.ndarray  # [N, 2]
+    residual: np.ndarray  # [E] |c_i - c_a - o_ai|
+    weight: np.ndarray  # [E] Huber weight of the last iteration (1: inlier)
+
+
+def _huber_weight(residual: np.ndarray, delta: float) -> np.ndarray:
+    return np.minimum(1.0, delta / np.maximum(residual, 1e-12))
+
+
+def solve_tracks(
+    track: np.ndarray,
+    anchor: np.ndarray,
+    member: np.ndarray,
+    offset: np.ndarray,
+    delta: float = HUBER_DELTA,
+    prior: float = PRIOR_WEIGHT,
+    iterations: int = IRLS_ITERATIONS,
+) -> TrackSolution:
+    """Corrections c [N, 2] with c[member] - c[anchor] ~ offset [E, 2] for edges inside each track.
+
+    ``track`` [N] is each node's track (non-decreasing); nodes without edges keep c = 0. Minimises, by
+    iteratively reweighted least squares, sum_e huber(|c_i - c_a - o_e|) + prior * sum_n huber(|c_n|); the
+    x and y coordinates decouple, so each track is one T x T system per axis, solved batched per length.
+    """
+    num = len(track)
+    correction = np.zeros((num, 2))
+    edge_weight = np.ones(len(anchor))
+    node_weight = np.full(num, prior)
+    groups = _length_groups(track, anchor, member)
+    for _ in range(iterations):
+        for nodes, g, a, i, edges in groups:
+            w = edge_weight[edges]
+            system = np.zeros(nodes.shape + nodes.shape[1:])
+            np.add.at(system, (g, i, i), w)
+            np.add.at(system, (g, a, a), w)
+            np.add.at(system, (g, i, a), -w)
+            np.add.at(system, (g, a, i), -w)
+            diagonal = np.arange(nodes.shape[1])
+            system[:, diagonal, diagonal] += node_weight[nodes]
+            rhs = np.zeros((*nodes.shape, 2))
+            np.add.at(rhs, (g, i), w[:, None] * offset[edges])
+            np.add.at(rhs, (g, a), -w[:, None] * offset[edges])
+            correction[nodes] = np.linalg.solve(system, rhs)
+        residual = np.linalg.norm(correction[member] - correction[anchor] - offset, axis=1)
+        edge_weight = _huber_weight(residual, delta)
+        node_weight = prior * _huber_weight(np.linalg.norm(correction, axis=1), delta)
+    return TrackSolution(correction, residual, edge_weight)
+
+
+def _length_groups(track: np.ndarray, anchor: np.ndarray, member: np.ndarray) -> list[tuple[np.ndarray, ...]]:
+    """Tracks of one length at a time: their nodes [G, L], and each of their edges' track row, anchor and
+    member index inside the track, and index into the edge arrays."""
+    offsets = (
+        np.r_[0, np.cumsum(np.bincount(track))].astype(np.int64) if len(track) else np.zeros(1, np.int64)
+    )
+    lengths = np.diff(offsets)
+    local = np.arange(len(track)) - offsets[track]
+    edge_track = track[member]
+    groups = []
+    for length in np.unique(lengths[lengths > 0]).tolist():
+        tracks_here = np.flatnonzero(lengths == length)
+        row = np.full(len(lengths), -1, np.int64)
+        row[tracks_here] = np.arange(len(tracks_here))
+        edges = np.flatnonzero(row[edge_track] >= 0)
+        nodes = offsets[tracks_here][:, None] + np.arange(length)
+        groups.append((nodes, row[edge_track[edges]], local[anchor[edges]], local[member[edges]], edges))
+    return groups
+
+
+def fused_pass(
+    run: RunContext,
+    patch_steps: Callable[[RunContext], np.ndarray],
+    fusion: int,
+    progress: tqdm | None = None,
+) -> PassResult:
+    """Every node of ``run``'s tracks placed by the fused solve (references included), judged by the
+    confidence and shift gates; ``patch_steps`` gives the stars' patch spacing (``engine._patch_steps``:
+    members far from their anchor's detection scale are cut at the anchor's scale)."""
+    tracks, options, report = run.tracks, run.options, run.report
+    stars = build_stars(tracks, fusion)
+    stars_run = star_run(run, stars)
+    step = patch_steps(stars_run)
+    report.keypoints_rescaled = int((step != 1).sum())
+    star_result = refine_pass(stars_run, step, progress)
+    edges = np.flatnonzero(star_result.accepted & ~stars.tracks.is_reference)
+    anchor, member = stars.anchor_of[edges], stars.node_of[edges]
+    scales = run.scales
+    start = _node_xy(tracks, run.contents, np.arange(len(tracks))) * scales
+    offset = star_result.new_xy[edges] * scales[member] - start[member]
+    with report.timed("fusion_solve"):
+        solution = solve_tracks(tracks.track, anchor, member, offset)
+    confidence = np.full(len(tracks), np.nan, np.float32)
+    counts = np.bincount(member, minlength=len(tracks))
+    has_edge = counts > 0
+    confidence[has_edge] = (
+        np.bincount(member, star_result.confidence[edges], minlength=len(tracks))[has_edge] / counts[has_edge]
+    )
+    placed = start + solution.correction
+    accept = has_edge & gate_members(placed, start, np.nan_to_num(confidence, nan=1.0), options)
+    placed /= scales
+    size = _per_node(tracks, run.images, lambda im: (im.width, im.height))
+    result = PassResult.empty(len(tracks))
+    result.new_xy[:] = placed
+    result.accepted[:] = accept & inside_image(placed, size)
+    result.gated[:] = has_edge & ~accept & ~tracks.is_reference
+    result.confidence[:] = confidence
+    report.fused_edges = len(edges)
+    report.fused_edges_downweighted = int((solution.weight < 1).sum())
+    report.fused_residual_px_median = float(np.median(solution.residual)) if len(edges) else None
+    return result
