@@ -139,3 +139,15 @@ def test_fusion_needs_the_resample_mode_and_is_off_by_default(grid_scene, tmp_pa
             check=True,
         )
         assert "--fusion" in shown.stdout, command
+
+
+def test_the_eth3d_runner_compares_fused_and_single_reference_methods():
+    from xrefine_sfm.eth3d.runner import check_method
+
+    assert check_method("xrefine") == {} and check_method("xrefine-fusion3") == {"fusion": 3}
+    with pytest.raises(XRefineError, match="'xrefine-fusion5': --fusion 5: use 1 to 4"):
+        check_method("xrefine-fusion5")
+    shown = subprocess.run(
+        [sys.executable, "-m", "xrefine_sfm", "eth3d", "--help"], capture_output=True, text=True, check=True
+    )
+    assert "xrefine-fusionK: refine --fusion K" in " ".join(shown.stdout.split())

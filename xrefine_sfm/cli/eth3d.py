@@ -7,7 +7,7 @@ from pathlib import Path
 
 from ..eth3d import benchmark
 from ..eth3d.dataset import TRAINING_SCENES
-from ..eth3d.runner import REFINE_METHODS, UNCHECKED_METHOD
+from ..eth3d.runner import FUSION_METHOD, REFINE_METHODS, UNCHECKED_METHOD
 from ..sfm.features import DETECTORS
 
 DESCRIPTION = benchmark.__doc__
@@ -39,7 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="none,xrefine",
         help=f"comma-separated refinement methods ({', '.join(REFINE_METHODS)}; "
         f"{UNCHECKED_METHOD}: the network's move without the default checks, as refine "
-        "--no-symmetric --min-similarity -1 --max-scale-change 0; or xrefine-<mode> for a reference mode "
+        f"--no-symmetric --min-similarity -1 --max-scale-change 0; {FUSION_METHOD}K: refine --fusion K, "
+        "the fused track solve with K anchors per track (2 to 4); or xrefine-<mode> for a reference mode "
         "other than the default, e.g. xrefine-official, which runs without the checks)",
     )
     parser.add_argument(

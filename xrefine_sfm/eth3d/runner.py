@@ -35,11 +35,13 @@ from .dataset import Scene
 
 REFINE_METHODS = ("none", "xrefine")  # also "xrefine-<mode>" for any refine.REFERENCE_MODES mode
 UNCHECKED_METHOD = "xrefine-unchecked"  # the network's move without the default checks
+FUSION_METHOD = "xrefine-fusion"  # + K: refine --fusion K, the fused track solve with K anchors per track
 
 
 def check_method(method: str) -> dict | None:
     """The refine options a method name asks for (None for "none"), or an error naming the choices."""
-    from ..refinement.refine_options import REFERENCE_MODES, UNCHECKED
+    from ..refinement.options import with_changes
+    from ..refinement.refine_options import REFERENCE_MODES, UNCHECKED, RefineOptions
 
     if method == "none":
         return None
@@ -47,9 +49,19 @@ def check_method(method: str) -> dict | None:
         return {}
     if method == UNCHECKED_METHOD:
         return dict(UNCHECKED)
+    anchors = method[len(FUSION_METHOD) :]
+    if method.startswith(FUSION_METHOD) and anchors.isdigit():
+        options = {"fusion": int(anchors)}
+        try:
+            with_changes(RefineOptions(), **options).check()
+        except XRefineError as err:
+            raise XRefineError(f"refinement method {method!r}: {err}") from None
+        return options
     if method.startswith("xrefine-") and method[len("xrefine-") :] in REFERENCE_MODES:
         return {"reference_mode": method[len("xrefine-") :]}
-    choices = ", ".join(["none", "xrefine", UNCHECKED_METHOD] + [f"xrefine-{m}" for m in REFERENCE_MODES])
+    choices = ", ".join(
+        ["none", "xrefine", UNCHECKED_METHOD, f"{FUSION_METHOD}K"] + [f"xrefine-{m}" for m in REFERENCE_MODES]
+    )
     raise XRefineError(f"unknown refinement method {method!r}; choose from {choices}")
 
 
