@@ -132,17 +132,22 @@ def solve_tracks(
     groups = _length_groups(track, anchor, member)
     for _ in range(iterations):
         for nodes, g, a, i, edges in groups:
+            count, length = nodes.shape
             w = edge_weight[edges]
-            system = np.zeros(nodes.shape + nodes.shape[1:])
-            np.add.at(system, (g, i, i), w)
-            np.add.at(system, (g, a, a), w)
-            np.add.at(system, (g, i, a), -w)
-            np.add.at(system, (g, a, i), -w)
-            diagonal = np.arange(nodes.shape[1])
+            cell = (g * length)[:, None] * length + np.c_[
+                i * length + i, a * length + a, i * length + a, a * length + i
+            ]
+            values = np.c_[w, w, -w, -w]
+            system = np.bincount(cell.ravel(), values.ravel(), count * length * length)
+            system = system.reshape(count, length, length)
+            diagonal = np.arange(length)
             system[:, diagonal, diagonal] += node_weight[nodes]
-            rhs = np.zeros((*nodes.shape, 2))
-            np.add.at(rhs, (g, i), w[:, None] * offset[edges])
-            np.add.at(rhs, (g, a), -w[:, None] * offset[edges])
+            rhs = np.empty((count, length, 2))
+            for axis in range(2):
+                wo = w * offset[edges, axis]
+                rhs[..., axis] = np.bincount(
+                    np.r_[g * length + i, g * length + a], np.r_[wo, -wo], count * length
+                ).reshape(count, length)
             correction[nodes] = np.linalg.solve(system, rhs)
         residual = np.linalg.norm(correction[member] - correction[anchor] - offset, axis=1)
         edge_weight = _huber_weight(residual, delta)
