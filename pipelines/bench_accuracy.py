@@ -149,15 +149,10 @@ def stats(err: np.ndarray) -> dict:
     }
 
 
-def main(
-    weights: Path, output: Path, num_images: int, width: int, presets: tuple[str, ...], eth3d: bool = True
-) -> dict:
-    output.mkdir(parents=True, exist_ok=True)
-    scratch = output / "scratch"
-    scratch.mkdir(exist_ok=True)
-    model = load_weights(weights)
-    rng = np.random.default_rng(0)
-    rows = []
+def heldout_scenes(output: Path, presets: tuple[str, ...], num_images: int, width: int):
+    """(preset, scene folder, ground truth) of each held-out scene under ``output/scenes``, rendered unless
+    it is there; ``output`` and its ``scratch`` folder are made first."""
+    (output / "scratch").mkdir(parents=True, exist_ok=True)
     for preset in presets:
         scene_dir = output / "scenes" / f"heldout_{preset}"
         if not (scene_dir / "ground_truth" / "scene.json").is_file():
@@ -170,7 +165,17 @@ def main(
                 quiet=True,
                 overwrite=True,
             )
-        gt = SceneGroundTruth.load(scene_dir)
+        yield preset, scene_dir, SceneGroundTruth.load(scene_dir)
+
+
+def main(
+    weights: Path, output: Path, num_images: int, width: int, presets: tuple[str, ...], eth3d: bool = True
+) -> dict:
+    scratch = output / "scratch"
+    model = load_weights(weights)
+    rng = np.random.default_rng(0)
+    rows = []
+    for preset, scene_dir, gt in heldout_scenes(output, presets, num_images, width):
         scene = Scene(scene_dir.name, scene_dir)
         for start, detector in STARTS.items():
             matches_db = output / f"{preset}_{detector}_matches.db"
@@ -239,6 +244,14 @@ def main(
     return result
 
 
+def add_scene_arguments(parser: argparse.ArgumentParser, output: Path) -> None:
+    """--output (default ``output``), --images, --width, --presets: the held-out scenes (``heldout_scenes``)."""
+    parser.add_argument("--output", type=Path, default=output, help="work/result folder")
+    parser.add_argument("--images", type=int, default=8, help="images per held-out scene")
+    parser.add_argument("--width", type=int, default=960, help="image width of the held-out scenes")
+    parser.add_argument("--presets", default="indoor,outdoor", help="comma-separated scene presets")
+
+
 def markdown(rows: list[dict]) -> str:
     lines = ["| scene | start | method | median px | mean px | p90 px | n |", "|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -252,12 +265,7 @@ def markdown(rows: list[dict]) -> str:
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--weights", type=Path, required=True, help="second-only weights to evaluate")
-    parser.add_argument(
-        "--output", type=Path, default=Path("outputs/bench_accuracy"), help="work/result folder"
-    )
-    parser.add_argument("--images", type=int, default=8, help="images per held-out scene")
-    parser.add_argument("--width", type=int, default=960, help="image width of the held-out scenes")
-    parser.add_argument("--presets", default="indoor,outdoor", help="comma-separated scene presets")
+    add_scene_arguments(parser, Path("outputs/bench_accuracy"))
     parser.add_argument("--no-eth3d", action="store_true", help="skip the ETH3D-protocol table")
     args = parser.parse_args()
     main(

@@ -18,14 +18,23 @@ import json
 from pathlib import Path
 
 import numpy as np
-from bench_accuracy import HELD_OUT, engine_tracks, member_xy, read_copy, stats, truth_of_members, write_start
+from bench_accuracy import (
+    add_scene_arguments,
+    engine_tracks,
+    heldout_scenes,
+    member_xy,
+    read_copy,
+    stats,
+    truth_of_members,
+    write_start,
+)
 
 from xrefine_sfm.eth3d.dataset import Scene
 from xrefine_sfm.eth3d.runner import RunConfig, build_matches_database
 from xrefine_sfm.network.weights import load_weights
 from xrefine_sfm.refinement.engine import RefineOptions, refine_database
 from xrefine_sfm.refinement.tracks import Tracks
-from xrefine_sfm.synthetic import SceneGroundTruth, generate_scene
+from xrefine_sfm.synthetic import SceneGroundTruth
 
 STARTS = ("sift", "gt+N(0,1px)")
 NETWORK = ("inference", "fusion_solve")  # the network and the solve; decoding and cutting come on top
@@ -55,24 +64,11 @@ def pair_errors(gt: SceneGroundTruth, names: dict[int, str], tracks: Tracks, key
 def main(
     weights: str, output: Path, num_images: int, width: int, presets: tuple[str, ...], ks: tuple[int, ...]
 ):
-    output.mkdir(parents=True, exist_ok=True)
     scratch = output / "scratch"
-    scratch.mkdir(exist_ok=True)
     model = load_weights(weights)
     rng = np.random.default_rng(0)
     rows = []
-    for preset in presets:
-        scene_dir = output / "scenes" / f"heldout_{preset}"
-        if not (scene_dir / "ground_truth" / "scene.json").is_file():
-            generate_scene(
-                scene_dir,
-                preset=preset,
-                num_images=num_images,
-                width=width,
-                seed=HELD_OUT[preset],
-                quiet=True,
-            )
-        gt = SceneGroundTruth.load(scene_dir)
+    for preset, scene_dir, gt in heldout_scenes(output, presets, num_images, width):
         matches_db = output / f"{preset}_sift_matches.db"
         if not matches_db.exists():
             build_matches_database(
@@ -132,18 +128,14 @@ def line(row: dict) -> str:
 
 
 def markdown(rows: list[dict]) -> str:
-    lines = [
-        "| scene | start | method | pairs median / p90 px | members median / p90 px "
-        "| time per keypoint: network + solve / with decoding |",
-        "|---|---|---|---|---|---|",
-    ]
+    header = ["scene", "start", "method", "pairs median / p90 px", "members median / p90 px"]
+    header.append("time per keypoint: network + solve / with decoding")
+    table = [header, ["---"] * len(header)]
     for r in rows:
         ratio = " / ".join(f"{x:.2f}x" for x in r["time_ratio"]) if r["time_ratio"] else ""
-        lines.append(
-            f"| {r['preset']} | {r['start']} | {r['method']} | {r['pairs']['median']:.3f} / "
-            f"{r['pairs']['p90']:.3f} | {r['members']['median']:.3f} / {r['members']['p90']:.3f} | {ratio} |"
-        )
-    return "\n".join(lines) + "\n"
+        errors = [f"{r[kind]['median']:.3f} / {r[kind]['p90']:.3f}" for kind in ("pairs", "members")]
+        table.append([r["preset"], r["start"], r["method"], *errors, ratio])
+    return "".join("| " + " | ".join(cells) + " |\n" for cells in table)
 
 
 if __name__ == "__main__":
@@ -151,12 +143,7 @@ if __name__ == "__main__":
     parser.add_argument(
         "--weights", default="xrefine_small_second", help="second-only weights (name or path)"
     )
-    parser.add_argument(
-        "--output", type=Path, default=Path("outputs/bench_fusion"), help="work/result folder"
-    )
-    parser.add_argument("--images", type=int, default=8, help="images per held-out scene")
-    parser.add_argument("--width", type=int, default=960, help="image width of the held-out scenes")
-    parser.add_argument("--presets", default="indoor,outdoor", help="comma-separated scene presets")
+    add_scene_arguments(parser, Path("outputs/bench_fusion"))
     parser.add_argument("--fusion", default="1,2,3", help="comma-separated K (1 = single reference, first)")
     args = parser.parse_args()
     main(
