@@ -5,8 +5,9 @@ ground truth + N(0, 1 px) for the members) and per K: the track consistency erro
 over every ordered pair of keypoints (i, j) of a track (no keypoint is privileged, as a fused track has no
 fixed reference), the member-to-reference error of ``bench_accuracy.py`` (each member against the true
 projection of its degree reference as the refined database holds it) and the refinement time per track
-keypoint (network and solve, then with image decoding and patch cutting) as ratios to K = 1 (today's
-default, with its checks), one torch thread.
+keypoint (network and solve, then with image decoding and patch cutting) as ratios to K = 1 in one pass
+(today's default, with its checks), one torch thread; each K also with ``--passes 2`` (the patches re-cut
+at the refined positions, where the network works near zero offset).
 
     python pipelines/bench_fusion.py --weights xrefine_small_second --presets indoor
 """
@@ -62,7 +63,13 @@ def pair_errors(gt: SceneGroundTruth, names: dict[int, str], tracks: Tracks, key
 
 
 def main(
-    weights: str, output: Path, num_images: int, width: int, presets: tuple[str, ...], ks: tuple[int, ...]
+    weights: str,
+    output: Path,
+    num_images: int,
+    width: int,
+    presets: tuple[str, ...],
+    ks: tuple[int, ...],
+    passes_list: tuple[int, ...] = (1,),
 ):
     scratch = output / "scratch"
     model = load_weights(weights)
@@ -81,18 +88,19 @@ def main(
             names = {im.image_id: im.name for im in contents.images}
             tracks = engine_tracks(contents)
             variants = {"before": (contents.keypoints, None)}
-            for k in ks:
-                out = output / f"{preset}_{start}_fusion{k}.db"
-                out.unlink(missing_ok=True)
-                report = refine_database(
-                    start_db, scene_dir / "images", out, RefineOptions(fusion=k, quiet=True), model, threads=1
-                )
-                network = sum(report.seconds.get(p, 0.0) for p in NETWORK)
-                seconds = np.array([network, network + report.seconds["decode_patches"]])
-                variants[f"fusion {k}"] = (
-                    read_copy(out, scratch).keypoints,
-                    seconds / report.keypoints_in_tracks,
-                )
+            for passes in passes_list:
+                for k in ks:
+                    label = f"fusion {k}" + (f", {passes} passes" if passes > 1 else "")
+                    out = output / f"{preset}_{start}_fusion{k}_passes{passes}.db"
+                    out.unlink(missing_ok=True)
+                    options = RefineOptions(fusion=k, passes=passes, quiet=True)
+                    report = refine_database(start_db, scene_dir / "images", out, options, model, threads=1)
+                    network = sum(report.seconds.get(p, 0.0) for p in NETWORK)
+                    seconds = np.array([network, network + report.seconds["decode_patches"]])
+                    variants[label] = (
+                        read_copy(out, scratch).keypoints,
+                        seconds / report.keypoints_in_tracks,
+                    )
             baseline = variants.get("fusion 1", (None, None))[1]
             for label, (keypoints, per_keypoint) in variants.items():
                 timed = per_keypoint is not None
@@ -145,6 +153,7 @@ if __name__ == "__main__":
     )
     add_scene_arguments(parser, Path("outputs/bench_fusion"))
     parser.add_argument("--fusion", default="1,2,3", help="comma-separated K (1 = single reference, first)")
+    parser.add_argument("--passes", default="1,2", help="comma-separated --passes of each K (first: 1)")
     args = parser.parse_args()
     main(
         args.weights,
@@ -153,4 +162,5 @@ if __name__ == "__main__":
         args.width,
         tuple(args.presets.split(",")),
         tuple(int(k) for k in args.fusion.split(",")),
+        tuple(int(p) for p in args.passes.split(",")),
     )
