@@ -359,9 +359,36 @@ def test_extra_caches_join_the_training_samples_under_their_own_settings(tmp_pat
     (extra,) = data["extra_caches"]
     assert extra["train_samples"] == counts[1] and extra["cache"] == wide.todict()
     assert wide_shards["train"][-1].exists()
+    assert main(args("share", "--extra-cache", str(tmp_path / "wide"), "--extra-share", "0.25")) == 0
+    data = json.loads((tmp_path / "share" / "best.json").read_text())["provenance"]["data"]
+    assert data["extra_samples_used"] == round(counts[0] / 3) and data["extra_share"] == 0.25
+    assert data["train_samples"] == counts[0] + round(counts[0] / 3)
+    assert main(args("other", "--extra-cache", str(tmp_path / "wide"), "--extra-share", "1")) == 2
     assert main(args("other", "--extra-cache", str(tmp_path / "missing"))) == 2  # never built: refused
     assert main(args("other", "--extra-cache", str(tmp_path / "main"))) == 2  # the main cache twice
     assert not (tmp_path / "other" / "last.ckpt").exists()
+
+
+def test_extra_share_draws_the_extra_samples_down_to_their_share(tiny_set):
+    from xrefine_sfm.training.samples import mix
+
+    base = tiny_set.subset(np.arange(60))
+    extras = [tiny_set.subset(np.arange(60, 100)), tiny_set.subset(np.arange(100, len(tiny_set)))]
+    mixed = mix(base, extras, 0.2)
+    assert len(mixed) == 60 + 15  # 15 / 75 = 0.2
+    np.testing.assert_array_equal(mixed.patch2[:60], base.patch2)  # the base set whole, first
+    pool = np.concatenate([e.base1 for e in extras])  # random keypoints: a sample's identity
+    assert len(np.unique(pool, axis=0)) == len(pool)
+    drawn = mixed.base1[60:]
+    assert all(np.any(np.all(pool == row, axis=1)) for row in drawn)  # drawn from the extras
+    assert len(np.unique(drawn, axis=0)) == 15  # without repeats
+    np.testing.assert_array_equal(mix(base, extras, 0.2).base1, mixed.base1)  # seeded
+    assert not np.array_equal(mix(base, extras, 0.2, seed=1).base1, mixed.base1)
+    assert len(mix(base, extras, 0.9)) == len(tiny_set)  # more than the extras hold: all of them
+    assert len(mix(base, extras, None)) == len(tiny_set)
+    assert len(mix(base, extras, 0.0)) == 60
+    with pytest.raises(XRefineError, match=r"extra share must be in \[0, 1\), got 1.0"):
+        mix(base, extras, 1.0)
 
 
 @pytest.mark.parametrize("key, other", [("noise", {"noise": 2.0}), ("detector", {"detector": "xfeat"})])

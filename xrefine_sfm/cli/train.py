@@ -20,7 +20,7 @@ from ..network.model import HEADS, VARIANTS
 from ..sfm.features import DETECTORS
 from ..training.cache import CacheConfig, build_cache, load_split, recorded_config
 from ..training.pairs import MEMBER_RULES, MemberRule, SampleCounts
-from ..training.samples import SampleSet
+from ..training.samples import mix
 from ..training.trainer import FAR_DETECTION_PX, LOSSES, REFERENCE_TARGETS, TrainConfig, train
 
 DEFAULT_CACHE = Path("/tmp/xrefine_train_cache")
@@ -242,6 +242,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "completed); validation stays on --cache-dir's held-out scenes",
     )
     parser.add_argument(
+        "--extra-share",
+        type=float,
+        default=None,
+        metavar="FRACTION",
+        help="draw the --extra-cache samples (seeded, without repeats) down to this share of all training "
+        "samples, e.g. 0.3 so that a large real-photo cache does not outweigh the synthetic one; "
+        "default: every sample of every cache",
+    )
+    parser.add_argument(
         "--val-cache",
         type=Path,
         default=None,
@@ -266,6 +275,8 @@ def run(args: argparse.Namespace) -> int:
         counts=SampleCounts(*args.samples_per_pair),
         members=MemberRule(args.detected_members, args.detection_radius, args.member_noise, args.detector),
     )
+    if args.extra_share is not None and not 0.0 <= args.extra_share < 1.0:
+        raise XRefineError(f"--extra-share {args.extra_share}: give a share in [0, 1)")
     folders = [Path(folder).resolve() for folder in (args.cache_dir, *args.extra_cache)]
     if len(set(folders)) != len(folders):
         raise XRefineError("--extra-cache: a cache is given twice (or is the --cache-dir itself)")
@@ -281,7 +292,9 @@ def run(args: argparse.Namespace) -> int:
     if args.build_only:
         return 0
     extra_sets = [load_split(extra, "train") for extra in extra_shards]
-    train_set = SampleSet.concatenate([load_split(shards, "train"), *extra_sets])
+    base_set = load_split(shards, "train")
+    train_set = mix(base_set, extra_sets, args.extra_share, seed=args.seed)
+    extra_used = len(train_set) - len(base_set)
     if val_config is not None:
         shards["val"] = build_cache(args.val_cache, args.head, val_config, quiet=args.quiet)["val"]
     val_set = load_split(shards, "val")
@@ -289,7 +302,10 @@ def run(args: argparse.Namespace) -> int:
         val_set = val_set.subset(
             np.sort(np.random.default_rng(0).permutation(len(val_set))[: args.val_samples])
         )
-    logger.info(f"{len(train_set)} training and {len(val_set)} validation samples")
+    logger.info(
+        f"{len(train_set)} training ({extra_used} of them from --extra-cache) and {len(val_set)} "
+        "validation samples"
+    )
     config = TrainConfig(
         head=args.head,
         variant=args.variant,
@@ -317,6 +333,8 @@ def run(args: argparse.Namespace) -> int:
             "train_samples": len(train_set),
             "val_samples": len(val_set),
             "val_cache": None if args.val_cache is None else str(args.val_cache),
+            "extra_share": args.extra_share,
+            "extra_samples_used": extra_used,
             "extra_caches": [
                 {"dir": str(extra), "cache": config.todict(), "train_samples": len(samples)}
                 for extra, config, samples in zip(args.extra_cache, extra_configs, extra_sets)

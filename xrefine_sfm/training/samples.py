@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import XRefineError
+
 # real-*: tracks of a reconstruction of real photos (``tracks``); new kinds go at the end (shards store indices)
 KINDS = (
     "scene-random",
@@ -138,3 +140,18 @@ def empty() -> SampleSet:
 
 def load_shards(paths: list[Path]) -> SampleSet:
     return SampleSet.concatenate([SampleSet.load(p) for p in paths])
+
+
+def mix(base: SampleSet, extras: list[SampleSet], share: float | None, seed: int = 0) -> SampleSet:
+    """``base`` and ``extras`` as one set, the extras drawn down (seeded, without repeats) to ``share`` of
+    the result, so that a large extra cache (e.g. real photos) does not outweigh the synthetic samples;
+    ``share`` None keeps every sample. A share the extras cannot fill keeps them all."""
+    extra = SampleSet.concatenate(extras)
+    if share is not None:
+        if not 0.0 <= share < 1.0:
+            raise XRefineError(f"extra share must be in [0, 1), got {share}")
+        wanted = round(share / (1.0 - share) * len(base))
+        if wanted < len(extra):
+            keep = np.random.default_rng(seed).permutation(len(extra))[:wanted]
+            extra = extra.subset(np.sort(keep))
+    return SampleSet.concatenate([base, extra])
