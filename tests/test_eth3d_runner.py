@@ -68,8 +68,8 @@ def test_cli_rejects_unknown_methods_before_any_work(synthetic_scene_small, tmp_
         cli_main(["eth3d", "--dataset-root", root, "--refine", "none,magic", "--output", str(tmp_path)]) == 2
     )
     assert (
-        "unknown refinement method 'magic'; choose from none, xrefine, xrefine-unchecked, xrefine-resample"
-        in capsys.readouterr().err
+        "unknown refinement method 'magic'; choose from none, xrefine, xrefine-unchecked, xrefine-fusionK, "
+        "xrefine-resample" in capsys.readouterr().err
     )
     assert not any(tmp_path.iterdir())
 
