@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import os
 import sqlite3
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -205,9 +205,7 @@ def snapshot(conn: sqlite3.Connection, target: Path) -> None:
 
 def read_database(path: Path, label: Path, matches: str = "verified") -> DatabaseContents:
     """Images, keypoints and the chosen matches of a private copy ``path``; errors name ``label``."""
-    if matches not in MATCH_SOURCES:
-        raise XRefineError(f"unknown match source {matches!r}; choose from {', '.join(MATCH_SOURCES)}")
-    check_blobs(path, label, MATCH_TABLES[matches])
+    check_blobs(path, label, match_table(matches))
     try:
         contents = _read(path, label, matches)
     except XRefineError:
@@ -219,7 +217,37 @@ def read_database(path: Path, label: Path, matches: str = "verified") -> Databas
     return contents
 
 
-def check_blobs(path: Path, label: Path, match_table: str) -> None:
+def match_table(matches: str) -> str:
+    """The table that holds ``matches`` (a ``MATCH_SOURCES`` name); one clear error for another name."""
+    if matches not in MATCH_SOURCES:
+        raise XRefineError(f"unknown match source {matches!r}; choose from {', '.join(MATCH_SOURCES)}")
+    return MATCH_TABLES[matches]
+
+
+def missing_camera(label: Path, name: str, camera_id: int) -> XRefineError:
+    return XRefineError(f"{label}: image {name!r} refers to camera {camera_id}, which the database lacks")
+
+
+def warn_unconfigured(label: Path, count: int) -> None:
+    """Two-view geometries without a configuration are refined, but COLMAP 4.2 will not triangulate them."""
+    if count:
+        logger.warning(
+            "%s: %d two-view geometries have no configuration (written by an outdated tool); they are "
+            "refined, but COLMAP 4.2 skips them when triangulating",
+            label,
+            count,
+        )
+
+
+def check_not_empty(label: Path, num_images: int, keypoint_counts: Iterable[int]) -> None:
+    """One clear error for a database with nothing to refine."""
+    if not num_images:
+        raise XRefineError(f"{label}: no images")
+    if not any(keypoint_counts):
+        raise XRefineError(f"{label}: no keypoints (run feature extraction first)")
+
+
+def check_blobs(path: Path, label: Path, table: str) -> None:
     """One clear error for a keypoint or match blob shorter or longer than its rows x cols (pycolmap stops
     with a C++ check on it); read with ``sqlite3`` before pycolmap opens the copy ``path``."""
     conn = sqlite3.connect(f"{Path(path).resolve().as_uri()}?mode=ro", uri=True)
@@ -236,7 +264,7 @@ def check_blobs(path: Path, label: Path, match_table: str) -> None:
                 f"floats need {rows * cols * 4} bytes, the stored blob has {size or 0}"
             )
         bad = conn.execute(
-            f"SELECT pair_id, rows, cols, length(data) FROM {match_table} WHERE rows > 0 AND "
+            f"SELECT pair_id, rows, cols, length(data) FROM {table} WHERE rows > 0 AND "
             "(data IS NULL OR length(data) != rows * cols * 4) LIMIT 1"
         ).fetchone()
     finally:
@@ -245,7 +273,7 @@ def check_blobs(path: Path, label: Path, match_table: str) -> None:
         pair_id, rows, cols, size = bad
         i, j = pycolmap.pair_id_to_image_pair(pair_id)
         raise XRefineError(
-            f"{label}: the {match_table} of images {i} and {j} are damaged: {rows} x {cols} "
+            f"{label}: the {table} of images {i} and {j} are damaged: {rows} x {cols} "
             f"indices need {rows * cols * 4} bytes, the stored blob has {size or 0}"
         )
 
@@ -263,24 +291,18 @@ def _read(path: Path, label: Path, matches: str) -> DatabaseContents:
         for im in sorted(db.read_all_images(), key=lambda im: im.image_id):
             camera = cameras.get(im.camera_id)
             if camera is None:
-                raise XRefineError(
-                    f"{label}: image {im.name!r} refers to camera {im.camera_id}, which the database lacks"
-                )
+                raise missing_camera(label, im.name, im.camera_id)
             images.append(ImageInfo(im.image_id, im.name, im.camera_id, camera.width, camera.height))
         keypoints = {im.image_id: keypoint_array(db.read_keypoints(im.image_id)) for im in images}
         if matches == "verified":
             pair_ids, geometries = db.read_two_view_geometries()
-            undefined = sum(
-                g.config == pycolmap.TwoViewGeometryConfiguration.UNDEFINED and len(g.inlier_matches) > 0
-                for g in geometries
+            warn_unconfigured(
+                label,
+                sum(
+                    g.config == pycolmap.TwoViewGeometryConfiguration.UNDEFINED and len(g.inlier_matches) > 0
+                    for g in geometries
+                ),
             )
-            if undefined:
-                logger.warning(
-                    "%s: %d two-view geometries have no configuration (written by an outdated "
-                    "tool); they are refined, but COLMAP 4.2 skips them when triangulating",
-                    label,
-                    undefined,
-                )
             pair_matches = [g.inlier_matches for g in geometries]
         else:
             pair_ids, pair_matches = db.read_all_matches()
@@ -310,10 +332,7 @@ def check_finite_keypoints(keypoints: np.ndarray, image: str, label: Path | str)
 
 def validate(contents: DatabaseContents, label: Path) -> None:
     """One clear error for the first problem that would make refinement meaningless or crash."""
-    if not contents.images:
-        raise XRefineError(f"{label}: no images")
-    if not any(len(k) for k in contents.keypoints.values()):
-        raise XRefineError(f"{label}: no keypoints (run feature extraction first)")
+    check_not_empty(label, len(contents.images), (len(k) for k in contents.keypoints.values()))
     for im in contents.images:
         check_image_keypoints(im, contents.keypoints[im.image_id], label)
     counts = {im.image_id: len(contents.keypoints[im.image_id]) for im in contents.images}

@@ -18,15 +18,17 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import XRefineError, logger
+from .. import XRefineError
 from .database import (
-    MATCH_SOURCES,
-    MATCH_TABLES,
     ImageInfo,
     check_blobs,
     check_image_keypoints,
+    check_not_empty,
     check_pair_matches,
     keypoint_array,
+    match_table,
+    missing_camera,
+    warn_unconfigured,
 )
 
 PAIR_ID_FACTOR = 2147483647  # COLMAP's kMaxNumImages: pair_id = i * PAIR_ID_FACTOR + j, with i < j
@@ -111,9 +113,7 @@ def open_streamed(path: Path, label: Path, matches: str = "verified") -> Streame
     """The images and the pair sizes of a private copy ``path``, every keypoint checked as
     ``database.validate`` does (image by image); the match indices are checked as ``iter_pairs`` reads
     them. Errors name ``label``."""
-    if matches not in MATCH_SOURCES:
-        raise XRefineError(f"unknown match source {matches!r}; choose from {', '.join(MATCH_SOURCES)}")
-    table = MATCH_TABLES[matches]
+    table = match_table(matches)
     check_blobs(path, label, table)
     try:
         conn = _connect(path)
@@ -131,27 +131,18 @@ def open_streamed(path: Path, label: Path, matches: str = "verified") -> Streame
         )
     finally:
         conn.close()
-    if not images:
-        raise XRefineError(f"{label}: no images")
     keypoints = StoredKeypoints(path, [im.image_id for im in images])
     counts = {}
     for im in images:
         kps = keypoints[im.image_id]
         check_image_keypoints(im, kps, label)
         counts[im.image_id] = len(kps)
-    if not any(counts.values()):
-        raise XRefineError(f"{label}: no keypoints (run feature extraction first)")
+    check_not_empty(label, len(images), counts.values())
     pair_ids = np.array([p for p, _ in pairs], np.int64)
     unknown = np.setdiff1d(np.concatenate(pair_images(pair_ids)), list(counts))
     if len(unknown):
         raise XRefineError(f"{label}: matches refer to image id {int(unknown[0])}, which the database lacks")
-    if undefined:
-        logger.warning(
-            "%s: %d two-view geometries have no configuration (written by an outdated tool); they are "
-            "refined, but COLMAP 4.2 skips them when triangulating",
-            label,
-            undefined,
-        )
+    warn_unconfigured(label, undefined)
     return StreamedDatabase(
         path=Path(path),
         label=Path(label),
@@ -172,9 +163,7 @@ def _read_images(conn: sqlite3.Connection, label: Path) -> list[ImageInfo]:
     )
     for image_id, name, camera_id, width, height in rows:
         if width is None:
-            raise XRefineError(
-                f"{label}: image {name!r} refers to camera {camera_id}, which the database lacks"
-            )
+            raise missing_camera(label, name, camera_id)
         images.append(ImageInfo(image_id, name, camera_id, int(width), int(height)))
     return images
 
