@@ -23,6 +23,8 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
+from eval_eth3d.outputs import write_atomically
+
 from .. import XRefineError, logger
 from .cache import CacheConfig, photo_set_shard, with_later_settings
 from .pairs import MemberRule, SampleCounts
@@ -111,9 +113,7 @@ def check_cache(path: Path, config: CacheConfig, head: str) -> dict:
 
 
 def write_json(path: Path, data: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1) + "\n")
-    tmp.replace(path)
+    write_atomically(path, json.dumps(data, indent=1) + "\n")
 
 
 def label_offsets(samples: SampleSet) -> np.ndarray:

@@ -19,12 +19,12 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pycolmap
 
 from .. import XRefineError, logger
 from ..colmap.database import open_database
+from ..sfm.features import read_image
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
 CAMERA_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV", "PINHOLE", "SIMPLE_PINHOLE")
@@ -69,10 +69,8 @@ def image_names(image_dir: Path) -> list[str]:
 
 
 def image_size(path: Path) -> tuple[int, int]:
-    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
-    if image is None:
-        raise XRefineError(f"{path}: cannot read the image (missing, truncated or not an image)")
-    return image.shape[1], image.shape[0]
+    height, width = read_image(path).shape
+    return width, height
 
 
 def set_focal_prior(database: Path, options: SfmOptions) -> None:
