@@ -27,6 +27,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         f"{__name__}.refine",
         "Refine a COLMAP database's keypoints along its feature tracks (n-view XRefine)",
     ),
+    "restore-keypoints": (
+        f"{__name__}.restore_keypoints",
+        "Write back the keypoints kept by refine --write rows (its backup, or refined rows it could not write)",
+    ),
     "refine-hloc": (
         f"{__name__}.refine_hloc",
         "Refine hloc features.h5 keypoints along its matches into a new features file",

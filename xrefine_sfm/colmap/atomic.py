@@ -16,17 +16,25 @@ All work happens on a private copy in the target's folder (same filesystem, so `
    ``NAME.bak.1``, ... : an existing backup is never replaced), then ``os.replace`` the copy onto the file
    (the file a symlink points to, so the link stays a link).
 On any error before ``commit`` the copy is deleted and the user's file was never written.
+
+A large database is refined in place without that copy (``write="rows"``, or ``"auto"`` above
+``COPY_LIMIT_BYTES``): its keypoints rows change in one SQLite transaction, the rows replaced kept in
+``NAME.keypoints.bak`` (``keypoints_rows``), at the cost of the keypoints, not of the descriptors. Steps 1, 2
+and the refusals stay; the run reads the database itself under its write lock (nobody commits meanwhile), and
+``write`` replaces the rows in one exclusive transaction unless another process has the file open.
 """
 
 from __future__ import annotations
 
 import glob
 import itertools
+import json
 import os
 import re
 import shutil
 import sqlite3
 import tempfile
+from collections.abc import Iterable
 from pathlib import Path
 
 from eval_eth3d.outputs import check_outputs
@@ -40,9 +48,38 @@ from .database import (
     read_runs,
     snapshot,
 )
+from .keypoints_rows import (
+    BACKUP,
+    REFINED,
+    KeypointsChange,
+    KeypointsFile,
+    changed_rows,
+    check_same_images,
+    lock_exclusively,
+    open_locked,
+    others_have_open,
+    read_keypoints_file,
+    record_run,
+    refined_run,
+    replace_rows,
+    restore_backup,
+    stored_change,
+)
 
 TMP_SUFFIX = ".xrefine-tmp"
 BACKUP_SUFFIX = ".bak"
+ROWS_BACKUP_SUFFIX = ".keypoints.bak"  # the rows a run in place replaced (``write="rows"``)
+REFINED_ROWS_SUFFIX = ".refined-keypoints"  # the rows of a run that found the database busy
+# How a run in place writes: name -> what it does (``--write``).
+WRITE_MODES = {
+    "auto": "copy for a database file up to 1 GiB, rows above",
+    "copy": "refine a private copy of the whole file and replace the database with it; the original "
+    "file kept as NAME.bak (disk: the database's size)",
+    "rows": "replace the refined keypoints rows in the database itself in one SQLite transaction; the "
+    "rows replaced kept in NAME.keypoints.bak (restore: xrefine-sfm restore-keypoints); disk: at most "
+    "twice the keypoints, whatever the descriptors",
+}
+COPY_LIMIT_BYTES = 1 << 30  # ``auto``: copying 1 GiB takes seconds; descriptors make larger files
 SIDE_SUFFIXES = ("-wal", "-shm", "-journal")  # SQLite's files beside a database, deleted or replayed on open
 # The end of a working copy's name after ".NAME": the process that made it, mkstemp's letters (no dots).
 _WORK_NAME = re.compile(r"\.(\d+)\.[a-z0-9_]+" + re.escape(TMP_SUFFIX) + r"(-wal|-shm|-journal)?$")
@@ -55,7 +92,9 @@ class DatabaseUpdate:
 
     ``scratch`` (a dry run): the copy goes to the system's temporary folder and cannot be committed.
     ``overwrite``: an existing ``output`` may be replaced. ``update.runs`` are the refinements recorded in the
-    database (read under the lock, before the copy).
+    database (read under the lock, before the copy). ``write``: how a run in place (or a dry run) works
+    (``WRITE_MODES``); with ``rows``, ``work_path`` is the database itself (read it, never write it) and
+    ``write`` is the one way to change it.
     """
 
     def __init__(
@@ -65,6 +104,7 @@ class DatabaseUpdate:
         backup: bool = True,
         scratch: bool = False,
         overwrite: bool = False,
+        write: str = "auto",
     ):
         self.database = Path(database)
         self.output = Path(output) if output is not None else None
@@ -82,10 +122,13 @@ class DatabaseUpdate:
         self._identity: tuple[int, int] | None = None
         self._done = False
         self.overwrite = overwrite
+        if write not in WRITE_MODES:
+            raise XRefineError(f"--write {write}: choose from {', '.join(WRITE_MODES)}")
         if self.output is not None:
             check_output(self.output, self.database, overwrite)
         elif self.in_place and self.database.is_file():
             check_in_place(self.database)
+        self.rows = self.output is None and _writes_rows(self.database, write, self.in_place)
 
     @property
     def target(self) -> Path:
@@ -97,7 +140,8 @@ class DatabaseUpdate:
             if os.access(target.parent, os.W_OK | os.X_OK):
                 remove_stale_copies(target)
         before = _identity(self.database)
-        connection = open_checked(self.database, writable=self.in_place)
+        writable = self.in_place or (self.rows and _can_write(self.database))
+        connection = open_checked(self.database, writable=writable)
         try:
             check_integrity(connection, self.database)
             self.runs = read_runs(connection)
@@ -108,15 +152,15 @@ class DatabaseUpdate:
                     f"{self.database}: was replaced while being opened (by another refinement "
                     "finishing?); run again"
                 )
-            if self.in_place:
+            if self.in_place or self.rows:
                 self._lock = connection  # kept until the commit: nobody else commits meanwhile
-            self.work_path = self._copy(connection)
-            if not self.in_place:
+            self.work_path = Path(os.path.realpath(self.database)) if self.rows else self._copy(connection)
+            if not self._lock:
                 connection.close()
         except BaseException:
             connection.close()
             self._lock = None
-            _remove_copy(self.work_path)
+            self._remove_copy()
             raise
         return self
 
@@ -136,10 +180,53 @@ class DatabaseUpdate:
             snapshot(connection, path)
         return path
 
+    def write(self, image_ids: Iterable[int], change: KeypointsChange, run: dict) -> None:
+        """Replace the keypoints of ``image_ids`` by ``change(image_id, stored keypoints)`` (one image in
+        memory at a time) and record ``run``, atomically: in the copy, then ``commit``; with ``rows``, in one
+        transaction on the database. Refuses, keeping the result, when another process has it open."""
+        if not self.rows:
+            _replace_in_copy(self.work_path, image_ids, change)
+            self.commit(run)
+            return
+        if self.scratch or self._lock is None:
+            raise RuntimeError("a scratch update cannot be committed")
+        if _identity(self.database) != self._identity:
+            self._keep_rows(image_ids, change, run, _REPLACED)
+        if others_have_open(self.database) or not lock_exclusively(self._lock):
+            self._keep_rows(image_ids, change, run, _BUSY_ROWS)
+        self.backup_path = replace_in_transaction(
+            self._lock, self.target, image_ids, change, run, self.backup
+        )
+        self._release()
+        self._done = True
+
+    def _keep_rows(self, image_ids: Iterable[int], change: KeypointsChange, run: dict, why: str) -> None:
+        """Stop, keeping the refined rows in ``NAME.refined-keypoints`` (with ``run``), the database as it was."""
+        if self._lock.in_transaction:
+            self._lock.rollback()
+        names = dict(self._lock.execute("SELECT image_id, name FROM images"))
+        staging = _new_work_path(self.target.parent, f"{self.target.name}{REFINED_ROWS_SUFFIX}")
+        kept = KeypointsFile.create(staging, REFINED, self.target)
+        try:
+            for image_id, _, kps in changed_rows(self._lock, image_ids, change):
+                kept.add(image_id, names[image_id], *kps.shape, kps.tobytes())
+            kept.set(run=json.dumps(run))
+        finally:
+            kept.close()
+            self._release()
+        self.kept_path = _place(
+            staging, Path(f"{self.target}{REFINED_ROWS_SUFFIX}"), replace=False, number=True
+        )
+        self._done = True
+        raise XRefineError(
+            f"{self.database}: {why}; the refined keypoints are in {self.kept_path} (`xrefine-sfm "
+            f"restore-keypoints --database {self.database} --from {self.kept_path}` writes them)"
+        )
+
     def commit(self, run: dict) -> None:
         """Record ``run`` in the copy and make it the target (atomically), keeping a backup of an in-place
         original. Refuses (keeping the refined copy) when another process has the database open."""
-        if self.scratch or self.work_path is None:
+        if self.scratch or self.work_path is None or self.rows:
             raise RuntimeError("a scratch update cannot be committed")
         finish_copy(self.work_path, run, wal=self._wal)
         for suffix in ("-wal", "-journal"):
@@ -163,7 +250,7 @@ class DatabaseUpdate:
         else:
             busy = not self._lock_exclusively()  # a rollback-journal reader holds a shared lock
         if busy:
-            self._keep("another process has the database open, so it is not replaced")
+            self._keep(_BUSY)
         self._check_not_replaced()  # (again: in WAL mode our lock is gone now)
         if self.backup:
             self.backup_path = _backup(target)
@@ -174,21 +261,14 @@ class DatabaseUpdate:
     def _check_not_replaced(self) -> None:
         """Under our lock nobody changes the file, but another run finishing can rename a new one onto it."""
         if _identity(self.database) != self._identity:
-            self._keep(
-                "was replaced by another process during this run (another refinement?), so it is not "
-                "replaced again"
-            )
+            self._keep(_REPLACED)
 
     def _lock_exclusively(self) -> bool:
         """Trade the write lock for an exclusive one (no reader either); False when a reader holds the file."""
-        version = self._lock.execute("PRAGMA data_version").fetchone()[0]
-        self._lock.rollback()
-        try:
-            self._lock.execute("BEGIN EXCLUSIVE")
-        except sqlite3.OperationalError:
-            self._release()
-            return False
-        return self._lock.execute("PRAGMA data_version").fetchone()[0] == version
+        if lock_exclusively(self._lock):
+            return True
+        self._release()
+        return False
 
     def _keep(self, why: str) -> None:
         """Stop the commit, keeping the refined copy under a visible name (stale copies are deleted)."""
@@ -200,6 +280,10 @@ class DatabaseUpdate:
     def __exit__(self, *exc) -> None:
         self._release()
         if not self._done:
+            self._remove_copy()
+
+    def _remove_copy(self) -> None:
+        if not self.rows:  # (with rows, work_path is the database)
             _remove_copy(self.work_path)
 
     def _release(self) -> None:
@@ -207,6 +291,103 @@ class DatabaseUpdate:
             self._lock.rollback()
             self._lock.close()
             self._lock = None
+
+
+_BUSY = "another process has the database open, so it is not replaced"
+_BUSY_ROWS = "another process has the database open, so it is not changed"
+_REPLACED = (
+    "was replaced by another process during this run (another refinement?), so it is not replaced again"
+)
+
+
+def _writes_rows(database: Path, write: str, in_place: bool) -> bool:
+    """Whether a run in place (or a dry run) of ``database`` changes its rows instead of copying it."""
+    if write != "auto":
+        return write == "rows"
+    return (
+        database.is_file()
+        and database.stat().st_size > COPY_LIMIT_BYTES
+        and (in_place or _can_write(database))
+    )
+
+
+def _can_write(database: Path) -> bool:
+    """Whether this process can take the database's write lock (file and folder writable)."""
+    real = Path(os.path.realpath(database))
+    return os.access(real, os.W_OK) and os.access(real.parent, os.W_OK | os.X_OK)
+
+
+def _replace_in_copy(path: Path, image_ids: Iterable[int], change: KeypointsChange) -> None:
+    """The rows of a private copy replaced in one transaction (``commit`` then makes it the database)."""
+    conn = sqlite3.connect(path, isolation_level=None)
+    try:
+        conn.execute("BEGIN IMMEDIATE")
+        replace_rows(conn, image_ids, change, None)
+        conn.execute("COMMIT")
+    finally:
+        conn.close()
+
+
+def replace_in_transaction(
+    conn: sqlite3.Connection,
+    target: Path,
+    image_ids: Iterable[int],
+    change: KeypointsChange,
+    run: dict,
+    backup: bool,
+) -> Path | None:
+    """Inside ``conn``'s exclusive transaction on ``target``: replace the rows, record ``run`` and commit,
+    the rows replaced first flushed to a new ``NAME.keypoints.bak`` (returned; none without ``backup``)."""
+    staging = _new_work_path(target.parent, f"{target.name}{ROWS_BACKUP_SUFFIX}") if backup else None
+    kept = KeypointsFile.create(staging, BACKUP, target) if backup else None
+    placed = None
+    try:
+        count = replace_rows(conn, image_ids, change, kept)
+        run_id, created = record_run(conn, run)
+        if kept is not None:
+            kept.set(run_id=run_id, runs_table_created=created, images=count)
+            kept.close()
+            kept = None
+            placed = _place(staging, Path(f"{target}{ROWS_BACKUP_SUFFIX}"), replace=False, number=True)
+            _fsync(target.parent)
+        conn.execute("COMMIT")  # the one moment the database changes
+    except BaseException:
+        if kept is not None:
+            kept.conn.close()
+        conn.rollback()
+        for path in (staging, placed):
+            if path is not None:
+                path.unlink(missing_ok=True)
+        raise
+    return placed
+
+
+def restore_keypoints(database: Path, source: Path, backup: bool = True) -> tuple[str, int, Path | None]:
+    """Write the rows of a keypoints file into ``database`` in one transaction, under the checks of a run in
+    place: a backup (``NAME.keypoints.bak``) gives back the keypoints before its run and removes the run's
+    record; refined rows (``NAME.refined-keypoints``) are written as their run would have, with a backup.
+    Returns the file's kind, its number of images and the new backup (refined rows only)."""
+    database, source = Path(database), Path(source)
+    meta, rows = read_keypoints_file(source)
+    try:
+        check_in_place(database)
+        conn = open_locked(database)
+        try:
+            check_same_images(rows, conn, source, database)
+            if meta.get("kind") == BACKUP:
+                count = restore_backup(conn, rows, meta)
+                conn.execute("COMMIT")
+                return BACKUP, count, None
+            if meta.get("kind") != REFINED:
+                raise XRefineError(f"{source}: unknown kind of keypoints file {meta.get('kind')!r}")
+            image_ids, change = stored_change(rows)
+            target = Path(os.path.realpath(database))
+            kept = replace_in_transaction(conn, target, image_ids, change, refined_run(meta), backup)
+            return REFINED, len(image_ids), kept
+        finally:
+            conn.close()
+    finally:
+        rows.close()
 
 
 def _remove_copy(path: Path | None) -> None:

@@ -34,9 +34,9 @@ from ..colmap.database import (
     RUNS_TABLE,
     DatabaseContents,
     ImageInfo,
-    write_keypoints,
 )
 from ..colmap.database_stream import StoredKeypoints, StreamedDatabase, open_streamed
+from ..colmap.keypoints_rows import KeypointsChange
 from ..network.images import check_image_folder, missing_images, working_size
 from ..network.model import XRefineNet
 from ..network.weights import load_weights, shipped_weights
@@ -111,7 +111,7 @@ def refine_database(
     output = Path(output) if output is not None else None
     check_image_folder(image_path)
     update = DatabaseUpdate(
-        database, output, options.backup, options.dry_run, options.overwrite
+        database, output, options.backup, options.dry_run, options.overwrite, options.write
     )  # checks targets
     if model is None and not options.dry_run:
         model = load_network(options)  # before any heavy work: a wrong path should fail at once
@@ -135,6 +135,7 @@ def refine_database(
             _write_refined(update, run, refinement)
         report.written = True
         report.backup = str(update.backup_path) if update.backup_path else None
+        report.backup_rows = update.rows
     return report
 
 
@@ -249,14 +250,14 @@ def _refine_passes(run: RunContext, label: str) -> Refinement:
 
 
 def _write_refined(update: DatabaseUpdate, run: RunContext, refinement: Refinement) -> None:
-    """Write the moved keypoints into the working copy and commit it, with this run's record."""
-    refined, shifts = _updated_keypoints(run.tracks, run.contents, refinement.moved, refinement.new_xy)
+    """Write the moved keypoints (one image's array at a time) and commit, with this run's record."""
     if isinstance(run.contents.keypoints, StoredKeypoints):  # read from the file that is written next
         run.contents.keypoints.close()
+    shifts = np.empty(len(refinement.moved))
+    image_ids, change = _keypoints_change(run.tracks, refinement.moved, refinement.new_xy, shifts)
+    logger.info("writing %d refined keypoints of %d images", len(refinement.moved), len(image_ids))
+    update.write(image_ids, change, _run_record(run.report, run.options))
     run.report.set_shifts(shifts)
-    logger.info("writing %d refined keypoints of %d images", len(refinement.moved), len(refined))
-    write_keypoints(update.work_path, refined)
-    update.commit(_run_record(run.report, run.options))
 
 
 def _refuse_refined(database: Path, runs: list[dict]) -> None:
@@ -466,16 +467,33 @@ def _updated_keypoints(
 ) -> tuple[dict[int, np.ndarray], np.ndarray]:
     """Full keypoint arrays of the images with moved nodes (all columns, only x, y of those changed) and
     each moved node's shift in full-resolution pixels."""
-    refined: dict[int, np.ndarray] = {}
     shifts = np.empty(len(moved))
+    image_ids, change = _keypoints_change(tracks, moved, new_xy, shifts)
+    return {i: change(i, contents.keypoints[i]) for i in image_ids}, shifts
+
+
+def _keypoints_change(
+    tracks: Tracks, moved: np.ndarray, new_xy: np.ndarray, shifts: np.ndarray
+) -> tuple[list[int], KeypointsChange]:
+    """The images with moved nodes and ``change(image_id, keypoints)``: a copy of that image's keypoints
+    with the moved x, y (all other columns kept), filling ``shifts`` [len(moved)] with their shifts in
+    full-resolution pixels. The write applies it one image at a time: all arrays at once would be 19 GB at
+    10^5 images x 8k keypoints x 6 columns."""
     member_image = tracks.image_id[moved]
     order = np.argsort(member_image, kind="stable")
     ids, starts = np.unique(member_image[order], return_index=True)
-    for image_id, rows in zip(ids.tolist(), np.split(order, starts[1:])):
-        kps = contents.keypoints[image_id].copy()
+    ends = np.r_[starts[1:], len(order)]
+    span = {
+        image_id: (start, end) for image_id, start, end in zip(ids.tolist(), starts.tolist(), ends.tolist())
+    }
+
+    def change(image_id: int, keypoints: np.ndarray) -> np.ndarray:
+        rows = order[slice(*span[image_id])]
+        kps = np.array(keypoints)  # a copy: a stored blob is read-only
         index = tracks.keypoint[moved[rows]]
         new = new_xy[rows].astype(np.float32)
         shifts[rows] = np.hypot(*(new.astype(np.float64) - kps[index, :2].astype(np.float64)).T)
         kps[index, :2] = new
-        refined[image_id] = kps
-    return refined, shifts
+        return kps
+
+    return ids.tolist(), change

@@ -47,7 +47,12 @@ MIN_DTYPE = np.dtype(np.float32)  # refined keypoints are stored with at least t
 # network aligning other structure. Without this cap, refined features reached the main model of SfM from
 # scratch in 3-7 of 20 mapper seeds with the official checkpoint, 10-13 with it (raw 10-12; bench_hloc_sfm).
 HLOC_MAX_SHIFT = 1.0  # working-resolution px; refine-hloc's default --max-shift
-DATABASE_ONLY = ("backup", "previous_runs", "model_update")  # report fields only a database run fills
+DATABASE_ONLY = (
+    "backup",
+    "backup_rows",
+    "previous_runs",
+    "model_update",
+)  # report fields only a database run fills
 
 
 @dataclass

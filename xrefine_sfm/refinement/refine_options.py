@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .. import XRefineError
+from ..colmap.atomic import WRITE_MODES
 from ..colmap.database import MATCH_SOURCES
 from ..network import HEADS
 from ..network.inference_options import InferenceOptions
@@ -168,7 +169,15 @@ class RefineOptions:
         True,
         cli="refine",
         flag="--no-backup",
-        help="do not keep a backup (NAME.bak) of the database when refining in place",
+        help="do not keep a backup (NAME.bak, or NAME.keypoints.bak with --write rows) of the database when "
+        "refining in place",
+    )
+    write: str = option(
+        "auto",
+        cli="refine",
+        choices=WRITE_MODES,
+        help="how a run in place writes the refined keypoints (a dry run with rows reads the database "
+        "itself instead of a copy)",
     )
     tracks_from: str | Path | None = option(
         None,

@@ -65,6 +65,7 @@ class RefinementReport:
     )  # of the last pass: {"edges", "counts"}
     seconds: dict[str, float] = field(default_factory=lambda: {p: 0.0 for p in PHASES})
     backup: str | None = None  # where the database before this run was kept (in place)
+    backup_rows: bool = False  # the backup holds the keypoints rows replaced (--write rows), not the file
     written: bool = False  # False: a dry run, or a run in place that refined nothing (nothing was written)
     previous_runs: int = 0  # refinements recorded in the input database (its xrefine_runs table)
 
@@ -100,6 +101,15 @@ class RefinementReport:
 
     def to_json(self, path: Path) -> None:
         write_atomically(Path(path), json.dumps(self.to_dict(), indent=2) + "\n")
+
+    def _kept(self) -> str:
+        """Where this run kept what it replaced, and (rows) how to restore it."""
+        if not self.backup_rows:
+            return f"the database before this run kept as {self.backup}"
+        return (
+            f"its keypoints before this run kept in {self.backup}; restore them with `xrefine-sfm "
+            f"restore-keypoints --database {self.database} --from {self.backup}`"
+        )
 
     def summary(self) -> str:
         """A few lines for the terminal."""
@@ -149,7 +159,7 @@ class RefinementReport:
             if self.written:
                 lines.append(
                     f"written to {self.output or self.database}"
-                    + (f" (the database before this run kept as {self.backup})" if self.backup else "")
+                    + (f" ({self._kept()})" if self.backup else "")
                 )
             else:
                 lines.append(f"nothing refined: {self.database} was not written")
