@@ -101,8 +101,10 @@ def test_rows_refines_in_place_and_the_backup_restores_the_original(capsys, grid
     with closing(sqlite3.connect(db)) as conn:
         assert conn.execute("PRAGMA integrity_check").fetchone() == ("ok",)
         assert conn.execute("SELECT count(*) FROM xrefine_runs").fetchone() == (1,)
-    with closing(sqlite3.connect(backup)) as conn:  # only the rows this run replaced
-        assert sorted(r[0] for r in conn.execute("SELECT image_id FROM keypoints")) == sorted(changed)
+    with closing(sqlite3.connect(backup)) as conn:  # only the rows this run replaced, and of them x, y
+        stored = conn.execute("SELECT image_id, rows, data, length(xy) FROM keypoints").fetchall()
+    assert sorted(i for i, *_ in stored) == sorted(changed)
+    assert all(data is None and size == rows * 2 * 4 for _, rows, data, size in stored)
     assert restore(capsys, db, backup) == (0, [])
     assert dump(db) == original  # keypoints byte for byte, the run's record and table gone
     assert refine(capsys, db, grid_db.image_dir, "--write", "rows")[0] == 0  # not refused as refined
@@ -161,7 +163,8 @@ def test_another_process_with_the_database_open_is_refused_and_the_result_kept(
     assert restore(capsys, db, kept) == (0, [])  # written once the other process is gone, as the run would
     rows = keypoint_rows(db)
     with closing(sqlite3.connect(kept)) as conn:
-        assert {r[0]: r[1:] for r in conn.execute("SELECT * FROM keypoints")}.items() <= rows.items()
+        kept_rows = conn.execute("SELECT image_id, rows, cols, data FROM keypoints")
+        assert {r[0]: r[1:] for r in kept_rows}.items() <= rows.items()
     with closing(sqlite3.connect(db)) as conn:
         assert conn.execute("SELECT version FROM xrefine_runs").fetchall() != []
     assert restore(capsys, db, Path(f"{db}.keypoints.bak")) == (0, [])
@@ -195,6 +198,25 @@ def test_restore_refuses_another_database_and_an_open_one(capsys, grid_db, grid_
     assert dump(db) == refined
     with pytest.raises(XRefineError, match="not a keypoints file written by xrefine-sfm"):
         restore_keypoints(db, other)
+
+
+def test_a_backup_of_x_y_refuses_a_row_changed_otherwise(capsys, sift_scene, tmp_path):
+    """The backup keeps x, y and the blob's digest: if another column changed since, the old blob cannot be
+    rebuilt, and the restore says so and writes nothing."""
+    db = sift_scene.copy_to(tmp_path / "sift").database
+    assert refine(capsys, db, sift_scene.image_dir, "--write", "rows")[0] == 0
+    with closing(sqlite3.connect(db)) as conn:
+        rows, cols, data = conn.execute(
+            "SELECT rows, cols, data FROM keypoints WHERE image_id = 1"
+        ).fetchone()
+        kps = np.frombuffer(data, np.float32).reshape(rows, cols).copy()
+        kps[0, 2] += 1.0  # a shape column
+        conn.execute("UPDATE keypoints SET data = ? WHERE image_id = 1", (kps.tobytes(),))
+        conn.commit()
+    before = dump(db)
+    code, err = restore(capsys, db, Path(f"{db}.keypoints.bak"))
+    assert code == 2 and len(err) == 1 and "changed since that run beyond their x, y" in err[0], err
+    assert dump(db) == before
 
 
 CRASHING_WRITER = """

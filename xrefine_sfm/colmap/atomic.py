@@ -375,7 +375,7 @@ def restore_keypoints(database: Path, source: Path, backup: bool = True) -> tupl
         try:
             check_same_images(rows, conn, source, database)
             if meta.get("kind") == BACKUP:
-                count = restore_backup(conn, rows, meta)
+                count = restore_backup(conn, rows, meta, source, database)
                 conn.execute("COMMIT")
                 return BACKUP, count, None
             if meta.get("kind") != REFINED:

@@ -7,19 +7,21 @@ refinement changes only the x, y of keypoints, so here:
   copying the row it replaces into a *keypoints file* first. SQLite's journal (the database's own mode, rollback
   or WAL, ``synchronous=FULL``) makes a crash at any moment leave the old rows or all the new ones;
 - a keypoints file is a SQLite file that holds COLMAP's ``keypoints`` table for some images, their names, and
-  what it is (``KEYPOINTS_FILE_TABLE``): the *backup* of the rows a run replaced (``NAME.keypoints.bak``), or
-  the refined rows of a run that found the database busy (``NAME.refined-keypoints``);
+  what it is (``KEYPOINTS_FILE_TABLE``): the *backup* of the rows a run replaced (``NAME.keypoints.bak``: of
+  a row whose other columns stay, only its x, y and the blob's SHA-256), or the refined rows of a run that
+  found the database busy (``NAME.refined-keypoints``);
 - ``others_have_open`` sees another process's connection through the locks SQLite holds on the file;
 - ``restore_keypoints`` writes a keypoints file's rows back in one transaction (``xrefine-sfm
   restore-keypoints``): a backup restores the keypoints before its run, byte for byte, and removes the run's
   record; refined rows are written as their run would have, with a backup.
-Extra disk: the backup plus the journal, each about the size of the rows changed: at most 2x the keypoints
-table, whatever the descriptors.
+Extra disk: the backup (x, y: a third of 6-column keypoints) plus the journal (the pages changed): about
+1.4x the keypoints table, whatever the descriptors.
 """
 
 from __future__ import annotations
 
 import fcntl
+import hashlib
 import json
 import os
 import sqlite3
@@ -92,7 +94,7 @@ class KeypointsFile:
         conn.execute("BEGIN")
         conn.execute(
             "CREATE TABLE keypoints (image_id INTEGER PRIMARY KEY NOT NULL, rows INTEGER NOT NULL, "
-            "cols INTEGER NOT NULL, data BLOB)"
+            "cols INTEGER NOT NULL, data BLOB, xy BLOB, sha256 TEXT)"
         )
         conn.execute("CREATE TABLE images (image_id INTEGER PRIMARY KEY NOT NULL, name TEXT NOT NULL)")
         conn.execute(f"CREATE TABLE {KEYPOINTS_FILE_TABLE} (key TEXT PRIMARY KEY NOT NULL, value TEXT)")
@@ -101,7 +103,25 @@ class KeypointsFile:
         return keypoints_file
 
     def add(self, image_id: int, name: str, rows: int, cols: int, data: bytes | None) -> None:
-        self.conn.execute("INSERT INTO keypoints VALUES (?, ?, ?, ?)", (image_id, rows, cols, data))
+        """A whole row, as COLMAP stores it."""
+        self.conn.execute(
+            "INSERT INTO keypoints VALUES (?, ?, ?, ?, NULL, NULL)", (image_id, rows, cols, data)
+        )
+        self.conn.execute("INSERT INTO images VALUES (?, ?)", (image_id, name))
+
+    def add_replaced(self, image_id: int, name: str, old: tuple, new: np.ndarray) -> None:
+        """The row ``old`` (rows, cols, data) that ``new`` replaces: where only x, y change (a refinement),
+        only its x, y and the SHA-256 of its blob (a third of a 6-column row: the restore rebuilds the
+        blob from the row then in the database and checks it against the digest); else the whole row."""
+        rows, cols, data = old
+        stored = np.frombuffer(data or b"", np.float32).reshape(rows, cols)
+        if new.shape != stored.shape or cols < 2 or new[:, 2:].tobytes() != stored[:, 2:].tobytes():
+            self.add(image_id, name, rows, cols, data)
+            return
+        self.conn.execute(
+            "INSERT INTO keypoints VALUES (?, ?, ?, NULL, ?, ?)",
+            (image_id, rows, cols, stored[:, :2].tobytes(), hashlib.sha256(data or b"").hexdigest()),
+        )
         self.conn.execute("INSERT INTO images VALUES (?, ?)", (image_id, name))
 
     def set(self, **values) -> None:
@@ -147,7 +167,7 @@ def replace_rows(
     count = 0
     for image_id, old, kps in changed_rows(conn, image_ids, change):
         if backup is not None:
-            backup.add(image_id, names[image_id], *old)
+            backup.add_replaced(image_id, names[image_id], old, kps)
         conn.execute(
             "UPDATE keypoints SET rows = ?, cols = ?, data = ? WHERE image_id = ?",
             (kps.shape[0], kps.shape[1], kps.tobytes(), image_id),
@@ -242,11 +262,28 @@ def stored_change(source: sqlite3.Connection) -> tuple[list[int], KeypointsChang
     return image_ids, change
 
 
-def restore_backup(conn: sqlite3.Connection, source: sqlite3.Connection, meta: dict[str, str]) -> int:
-    """Inside ``conn``'s transaction: the backup's rows as they were (blobs byte for byte) and its run's
-    record removed (the runs table too when that run created it); returns the number of images."""
+def restore_backup(
+    conn: sqlite3.Connection, source: sqlite3.Connection, meta: dict[str, str], path: Path, database: Path
+) -> int:
+    """Inside ``conn``'s transaction: the backup's rows as they were (blobs byte for byte, checked against
+    their digests where only x, y were kept) and its run's record removed (the runs table too when that
+    run created it); returns the number of images."""
     count = 0
-    for image_id, rows, cols, data in source.execute("SELECT image_id, rows, cols, data FROM keypoints"):
+    backed_up = source.execute(
+        "SELECT k.image_id, i.name, rows, cols, data, xy, sha256 FROM keypoints k "
+        "JOIN images i USING (image_id)"
+    )
+    for image_id, name, rows, cols, data, xy, digest in backed_up:
+        if data is None and rows:
+            now = conn.execute("SELECT data FROM keypoints WHERE image_id = ?", (image_id,)).fetchone()[0]
+            kps = np.frombuffer(now, np.float32).reshape(rows, cols).copy()
+            kps[:, :2] = np.frombuffer(xy, np.float32).reshape(rows, 2)
+            data = kps.tobytes()
+            if hashlib.sha256(data).hexdigest() != digest:
+                raise XRefineError(
+                    f"{path}: the keypoints of image {name!r} in {database} changed since that run beyond their "
+                    "x, y: the backup cannot give back their old blob; nothing restored"
+                )
         conn.execute(
             "UPDATE keypoints SET rows = ?, cols = ?, data = ? WHERE image_id = ?",
             (rows, cols, data, image_id),
