@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
+from xrefine_sfm.refinement import tracks as tracks_module
 from xrefine_sfm.refinement.tracks import Tracks, edges_from_pairs
 
 
@@ -85,6 +88,48 @@ def test_matches_naive_kruskal_and_never_repeats_an_image(seed):
         images = tracks.image_id[tracks.offsets[t] : tracks.offsets[t + 1]]
         assert len(np.unique(images)) == len(images)
     assert np.all(np.diff(tracks.track) >= 0) and np.array_equal(np.bincount(tracks.track), tracks.lengths)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_components_in_small_chunks_are_scipys(monkeypatch, seed):
+    """The array union-find (edges hooked a chunk at a time) gives scipy's connected components, numbered
+    alike (by smallest node), on random graphs and on a path whose edges come largest node first."""
+    monkeypatch.setattr(tracks_module, "_HOOK_CHUNK", 97)
+    rng = np.random.default_rng(seed)
+    n = 5000
+    path = np.arange(n - 1, 0, -1, dtype=np.int32)
+    for node0, node1 in [
+        (rng.integers(0, n, 3000, dtype=np.int32), rng.integers(0, n, 3000, dtype=np.int32)),
+        (path, path - 1),
+    ]:
+        graph = coo_matrix((np.ones(len(node0)), (node0, node1)), shape=(n, n))
+        expected = connected_components(graph, directed=False)[1]
+        labels = tracks_module._components(node0, node1, n)
+        assert labels.dtype == np.int32 and np.array_equal(labels, expected)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_small_merge_batches_give_the_same_tracks(monkeypatch, seed):
+    """Conflicting components merged a few edges (whole components) at a time, their image sets dropped
+    after each batch, and edges hooked in chunks: still PixSfM's tracks."""
+    monkeypatch.setattr(tracks_module, "_EDGE_CHUNK", 5)
+    monkeypatch.setattr(tracks_module, "_HOOK_CHUNK", 13)
+    rng = np.random.default_rng(100 + seed)
+    edges, weight = random_edges(rng, num_images=10, num_points=400, wrong=0.2)
+    tracks = build(edges, weight)
+    assert as_sets(tracks) == naive_tracks([(*e, w) for e, w in zip(edges.tolist(), weight.tolist())])
+
+
+def test_track_columns_are_int32_and_the_slots_are_handed_over():
+    """16 bytes per node instead of 32; the builder empties the list of slots it is given, so that they
+    can be freed before the spanning forest (10^5 images: 1.8 GB)."""
+    # Image 7 holds slots 0-2, image 9 slots 3-5: 7:0-9:0, 7:1-9:1, then 7:2-9:1 repeats image 7.
+    slots = [np.array([0, 1, 2], np.int32), np.array([3, 4, 4], np.int32)]
+    tracks = Tracks.from_ordered_slots(slots, np.array([7, 9]), np.array([0, 3, 6]))
+    assert slots == []
+    assert as_sets(tracks) == {frozenset({(7, 0), (9, 0)}), frozenset({(7, 1), (9, 1)})}
+    for name in ("image_id", "keypoint", "track", "degree"):
+        assert getattr(tracks, name).dtype == np.int32, name
 
 
 def test_deterministic_and_independent_of_pair_order():

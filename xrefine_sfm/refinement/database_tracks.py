@@ -40,13 +40,9 @@ def database_tracks(
     image_offset = np.zeros(len(image_ids) + 1, np.int64)
     np.cumsum([database.keypoint_counts[i] for i in image_ids.tolist()], out=image_offset[1:])
     left_out: list[tuple[np.ndarray, np.ndarray]] = []
-    # The slots go straight into the builder, which frees them once it has numbered the nodes.
-    tracks = Tracks.from_ordered_slots(
-        *_ordered_slots(database, used, image_ids, image_offset, outside, left_out),
-        image_ids,
-        image_offset,
-        min_length,
-    )
+    # The slots go into the builder in a list it empties: it frees them once it has numbered the nodes.
+    slots = list(_ordered_slots(database, used, image_ids, image_offset, outside, left_out))
+    tracks = Tracks.from_ordered_slots(slots, image_ids, image_offset, min_length)
     outside_image, outside_keypoint = (
         (np.concatenate([a for a, _ in left_out]), np.concatenate([k for _, k in left_out]))
         if left_out

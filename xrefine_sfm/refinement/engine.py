@@ -50,8 +50,6 @@ from .options import (
 )
 from .passes import (
     _node_xy,
-    _nodes_by_image,
-    _per_node,
     keep_forward,
     refine_pass,
     swapped_pass,
@@ -325,16 +323,23 @@ def _build_tracks(
         left_out = _log_outside(contents, images, observations.image_id[out], observations.keypoint[out])
         tracks, node_observations = observations.subset(~out).tracks(skipped, options.min_track_length)
         described = f"the 3D points of {options.tracks_from}"
-    scales = _working_scales(tracks, images, options.max_edge)
-    detection_scales = _detection_scales(tracks, contents, scales)
+    # Detection scales and references before the working scales: the two [N] float64 arrays and the
+    # [N, 2] one never all at once (10^5 images: 1.5 x 10^8 nodes).
+    detection_scales = _detection_scales(
+        tracks, contents, _working_scales(tracks, images, options.max_edge, 1)
+    )
     if options.reference == "scale" and np.isnan(detection_scales).any():
         logger.warning("some keypoints have no scale (2 columns): references are chosen by degree")
     cost = (
-        node_observations.reference_cost(options.reference, scales.mean(axis=1))
+        node_observations.reference_cost(
+            options.reference, _working_scales(tracks, images, options.max_edge, 1)
+        )
         if options.reference in MODEL_STRATEGIES
         else None
     )
     tracks.select_references(options.reference, detection_scales, cost)
+    del detection_scales, cost
+    scales = _working_scales(tracks, images, options.max_edge)
     logger.info("%d tracks with %d keypoints from %s", tracks.num_tracks, len(tracks), described)
     if tracks.num_tracks == 0 and observations is not None:
         logger.warning(
@@ -437,29 +442,45 @@ def _patch_steps(run: RunContext) -> np.ndarray:
     return step
 
 
-def _working_scales(tracks: Tracks, images: dict[int, ImageInfo], max_edge: int) -> np.ndarray:
-    """[N, 2] per-node (w_work / w, h_work / h) of the node's image."""
+def _working_scales(
+    tracks: Tracks, images: dict[int, ImageInfo], max_edge: int, columns: int = 2
+) -> np.ndarray:
+    """[N, 2] per-node (w_work / w, h_work / h) of the node's image; ``columns`` 1: [N] their mean.
+
+    Looked up by image id in a table (no [N] int64 search result on the way)."""
 
     def scale(im: ImageInfo) -> tuple[float, float]:
         w, h = working_size(im.width, im.height, max_edge)
         return w / im.width, h / im.height
 
-    return _per_node(tracks, images, scale)
+    ids = np.unique(tracks.image_id)
+    table = np.zeros((int(ids.max(initial=0)) + 1, 2))
+    table[ids] = np.array([scale(images[i]) for i in ids.tolist()], np.float64).reshape(len(ids), 2)
+    return table[tracks.image_id] if columns == 2 else table.mean(axis=1)[tracks.image_id]
 
 
 def _detection_scales(tracks: Tracks, contents: DatabaseContents, scales: np.ndarray) -> np.ndarray:
     """[N] each node's detection scale at the working resolution; NaN where the keypoints have 2 columns.
+    ``scales``: the nodes' working scales, [N, 2] or their mean [N].
 
     4 columns are (x, y, scale, orientation); 6 are (x, y, a11, a12, a21, a22), scale as COLMAP computes it.
+    Nodes are grouped by image through one argsort and the images' node counts: the temporary arrays are 8
+    bytes per node, not 35 (10^5 images: 1.5 x 10^8 nodes).
     """
     out = np.full(len(tracks), np.nan)
-    for image_id, nodes in _nodes_by_image(tracks):
+    order = np.argsort(tracks.image_id, kind="stable")
+    counts = np.bincount(tracks.image_id)
+    ends = np.cumsum(counts)
+    for image_id in np.flatnonzero(counts).tolist():
+        nodes = order[ends[image_id] - counts[image_id] : ends[image_id]]
         kps = contents.keypoints[image_id][tracks.keypoint[nodes]].astype(np.float64)
         if kps.shape[1] == 4:
             out[nodes] = kps[:, 2]
         elif kps.shape[1] == 6:
             out[nodes] = 0.5 * (np.hypot(kps[:, 2], kps[:, 4]) + np.hypot(kps[:, 3], kps[:, 5]))
-    return out * scales.mean(axis=1)
+    del order
+    out *= scales.mean(axis=1) if scales.ndim == 2 else scales
+    return out
 
 
 def _updated_keypoints(
