@@ -300,3 +300,18 @@ def test_cli_free_poses_and_refusals(scene_model, default_weights, tmp_path, cap
         for i in source.reg_image_ids()
     ]
     assert 0 < max(moved) < 0.05  # poses adjusted, by little: the keypoints moved by about a pixel at most
+
+
+def test_observations_of_large_image_ids_map_to_their_nodes():
+    """Tracks hold int32 image ids: the (image, keypoint) key of a node is computed in int64, or image id
+    300,000 x 8,000 keypoints would wrap around and every node map to one observation."""
+    from xrefine_sfm.sfm.reconstruction_tracks import ModelObservations
+
+    image = np.array([300_000, 300_001, 300_000, 300_002])
+    keypoint = np.array([7999, 5, 6, 7999])
+    observations = ModelObservations(
+        image, keypoint, np.array([1, 1, 2, 2]), np.arange(4.0), np.full(4, np.nan), np.full(4, np.nan)
+    )
+    tracks, nodes = observations.tracks(set(), 2)
+    assert np.array_equal(nodes.image_id, tracks.image_id) and np.array_equal(nodes.keypoint, tracks.keypoint)
+    assert sorted(nodes.error.tolist()) == [0.0, 1.0, 2.0, 3.0]

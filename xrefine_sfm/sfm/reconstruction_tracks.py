@@ -62,7 +62,7 @@ class ModelObservations:
         )  # (image, keypoint) -> one integer; the pairs are unique
         key = kept.image_id * stride + kept.keypoint
         order = np.argsort(key)
-        node = order[np.searchsorted(key[order], tracks.image_id * stride + tracks.keypoint)]
+        node = order[np.searchsorted(key[order], tracks.image_id.astype(np.int64) * stride + tracks.keypoint)]
         return tracks, kept.subset(node)
 
     def reference_cost(self, strategy: str, working_scale: np.ndarray) -> np.ndarray:
