@@ -17,6 +17,7 @@ from pathlib import Path
 import cv2  # noqa: F401  (before pycolmap)
 import numpy as np
 import pytest
+from test_refine_safety_writes import refine  # `refine` on one thread, in this process
 
 from xrefine_sfm import XRefineError
 from xrefine_sfm.cli import main
@@ -25,23 +26,6 @@ from xrefine_sfm.colmap import database as database_module
 from xrefine_sfm.colmap.atomic import DatabaseUpdate, restore_keypoints
 
 RUN = {"time": "2026-01-01T00:00:00+00:00", "version": "test", "options": "{}", "keypoints_refined": 1}
-
-
-def refine(capsys, database: Path, image_dir: Path, *extra) -> tuple[int, list[str], str]:
-    capsys.readouterr()
-    argv = [
-        "refine",
-        "--database",
-        str(database),
-        "--image-path",
-        str(image_dir),
-        "--threads",
-        "1",
-        "--quiet",
-    ]
-    code = main([*argv, *map(str, extra)])
-    captured = capsys.readouterr()
-    return code, captured.err.strip().splitlines(), captured.out
 
 
 def restore(capsys, database: Path, source: Path) -> tuple[int, list[str]]:
