@@ -255,12 +255,17 @@ def test_a_write_killed_midway_leaves_the_original_and_a_finished_one_the_new_ro
             journal = Path(f"{db}-journal" if mode == "DELETE" else f"{db}-wal")
             assert journal.exists() and journal.stat().st_size > 0
             assert mode == "WAL" or db.read_bytes() != size
+            staging = [p.name for p in db.parent.glob("*xrefine-tmp")]  # the backup being written
+            assert len(staging) == 1 and staging[0].startswith(f".{db.name}.keypoints.bak.")
         with closing(sqlite3.connect(db)) as conn:
             assert conn.execute("PRAGMA integrity_check").fetchone() == ("ok",)
             runs = conn.execute("SELECT name FROM sqlite_master WHERE name = 'xrefine_runs'").fetchall()
         assert keypoint_rows(db) == (original if state == "old" else expected)
         assert bool(runs) == (state == "new")
         assert Path(f"{db}.keypoints.bak").exists() == (state == "new")
+        with DatabaseUpdate(db, write="rows"):  # the next run removes what the killed one left
+            pass
+        assert not list(db.parent.glob("*xrefine-tmp*"))
 
 
 def test_an_update_refuses_an_unknown_write_mode(grid_db):
