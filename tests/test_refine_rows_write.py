@@ -271,3 +271,24 @@ def test_a_write_killed_midway_leaves_the_original_and_a_finished_one_the_new_ro
 def test_an_update_refuses_an_unknown_write_mode(grid_db):
     with pytest.raises(XRefineError, match="--write fast: choose from auto, copy, rows"):
         DatabaseUpdate(grid_db.database, write="fast")
+
+
+def test_looking_for_other_processes_keeps_our_own_lock(grid_db):
+    """Closing any descriptor of a file drops every POSIX lock this process holds on it: the check reads
+    the kernel's lock table instead of opening the database, so our write lock still keeps writers out."""
+    from xrefine_sfm.colmap.keypoints_rows import others_have_open
+
+    db = grid_db.database
+    set_journal_mode(db, "DELETE")
+    with closing(sqlite3.connect(db, isolation_level=None)) as ours:
+        ours.execute("BEGIN IMMEDIATE")
+        assert not others_have_open(db)
+        code = "import sqlite3, sys; sqlite3.connect(sys.argv[1], timeout=0.2).execute('BEGIN IMMEDIATE')"
+        writer = subprocess.run([sys.executable, "-c", code, str(db)], capture_output=True, text=True)
+        assert writer.returncode != 0 and "database is locked" in writer.stderr
+        reader = hold(db, transaction=True)
+        try:
+            assert others_have_open(db)
+        finally:
+            reader.kill()
+            reader.wait()

@@ -20,13 +20,10 @@ Extra disk: the backup (x, y: a third of 6-column keypoints) plus the journal (t
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import json
 import os
 import sqlite3
-import struct
-import sys
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,23 +41,28 @@ REFINED = "refined"
 _PENDING_BYTE = 0x40000000
 _SHARED_FIRST = _PENDING_BYTE + 2
 _SHARED_SIZE = 510
-_FLOCK = "hhqqi4x"  # Linux's struct flock: type, whence, start, length, pid
 
 
 def others_have_open(path: Path) -> bool:
     """Whether another process has ``path`` open through SQLite: in WAL mode any connection (it holds a read
     lock as long as it is open), in rollback-journal mode one inside a transaction (an idle connection holds
-    no lock, and rereads the file at its next transaction). Our own process's locks are not seen (POSIX)."""
-    if not sys.platform.startswith("linux"):  # another struct flock: fall back to SQLite's side files
-        return any(Path(f"{path}{suffix}").exists() for suffix in ("-wal", "-journal"))
-    fd = os.open(path, os.O_RDONLY)
+    no lock, and rereads the file at its next transaction). Read from the kernel's table of locks
+    (``/proc/locks``), not by opening the file: closing any descriptor of a file drops every POSIX lock this
+    process holds on it, our own connection's included."""
     try:
-        length = _SHARED_FIRST + _SHARED_SIZE - _PENDING_BYTE  # the pending, reserved and shared bytes
-        probe = struct.pack(_FLOCK, fcntl.F_WRLCK, os.SEEK_SET, _PENDING_BYTE, length, 0)
-        held = struct.unpack(_FLOCK, fcntl.fcntl(fd, fcntl.F_GETLK, probe))[0]
-    finally:
-        os.close(fd)
-    return held != fcntl.F_UNLCK
+        table = Path("/proc/locks").read_text().splitlines()
+    except OSError:  # not Linux: SQLite's side files are all there is to see
+        return any(Path(f"{path}{suffix}").exists() for suffix in ("-wal", "-journal"))
+    info = os.stat(path)
+    file_id = f"{os.major(info.st_dev):02x}:{os.minor(info.st_dev):02x}:{info.st_ino}"
+    for line in table:
+        fields = [f for f in line.split() if f != "->"]  # "->": a request waiting for the lock above it
+        if len(fields) < 8 or fields[5] != file_id or fields[4] == str(os.getpid()):
+            continue
+        start, end = int(fields[6]), fields[7]
+        if start < _SHARED_FIRST + _SHARED_SIZE and (end == "EOF" or int(end) >= _PENDING_BYTE):
+            return True
+    return False
 
 
 def lock_exclusively(conn: sqlite3.Connection) -> bool:
