@@ -292,3 +292,15 @@ def test_looking_for_other_processes_keeps_our_own_lock(grid_db):
         finally:
             reader.kill()
             reader.wait()
+
+
+@pytest.mark.parametrize("write", ["copy", "rows"])
+def test_the_write_lock_holds_for_the_whole_run(grid_db, write):
+    """In place, no other process commits between the start of a run and its write (rollback journal: a
+    check that opened and closed the file would have dropped the lock)."""
+    db = grid_db.database
+    set_journal_mode(db, "DELETE")
+    code = "import sqlite3, sys; sqlite3.connect(sys.argv[1], timeout=0.2).execute('BEGIN IMMEDIATE')"
+    with DatabaseUpdate(db, write=write):
+        writer = subprocess.run([sys.executable, "-c", code, str(db)], capture_output=True, text=True)
+    assert writer.returncode != 0 and "database is locked" in writer.stderr

@@ -43,7 +43,6 @@ from .. import XRefineError, logger
 from .database import (
     check_integrity,
     finish_copy,
-    is_wal,
     open_checked,
     read_runs,
     snapshot,
@@ -145,7 +144,9 @@ class DatabaseUpdate:
         try:
             check_integrity(connection, self.database)
             self.runs = read_runs(connection)
-            self._wal = is_wal(self.database)
+            # Asked of the connection: opening and closing the file (the header's mode bytes) would drop
+            # every POSIX lock this process holds on it, the write lock just taken included.
+            self._wal = connection.execute("PRAGMA journal_mode").fetchone()[0].lower() == "wal"
             self._identity = _identity(self.database)
             if self._identity != before:
                 raise XRefineError(
@@ -170,8 +171,9 @@ class DatabaseUpdate:
         set_new_file_mode(path)
         if self.in_place:
             # Through a second (reading) connection of the same library: SQLite's backup cannot read from
-            # the connection that holds the write lock.
-            reader = open_checked(self.database, writable=False)
+            # the connection that holds the write lock. A plain one: ``open_checked`` reads the file's
+            # header, and closing a descriptor of the file would drop the write lock (POSIX locks).
+            reader = sqlite3.connect(f"{self.database.resolve().as_uri()}?mode=ro", uri=True)
             try:
                 snapshot(reader, path)
             finally:
