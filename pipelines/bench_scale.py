@@ -9,7 +9,7 @@ For each size:
   reads a scratch copy, and so does this tree's, so that the two differ only in the client), ``--repeats``
   times, alternating: wall time (the fastest run), the report's read and tracks phases (tracks = building
   them, their working scales and the references, what the refinement plans from) and peak RSS (the child's
-  ``ru_maxrss`` from ``wait4``). Both sides must give the same tracks (counts and track-length histogram);
+  ``VmHWM`` as it exits). Both sides must give the same tracks (counts and track-length histogram);
 - per write mode one process that opens the database as `refine` does (``DatabaseUpdate``) and writes every
   image's keypoints, x and y moved (a refinement changes nearly every image): wall time, bytes it wrote
   (``/proc/self/io`` ``wchar``) and the peak of extra disk in the database's folder (polled every 20 ms:
@@ -185,6 +185,20 @@ def export_tree(commit: str, target: Path) -> Path:
     return target
 
 
+# `python -m xrefine_sfm ARGS` that prints its peak RSS (VmHWM) as it exits. The child's own: ``wait4``'s
+# ru_maxrss counts the memory of the parent it was forked from (Linux keeps the larger of the two at exec),
+# which made every side of a large size read as the benchmark's own peak after generating the database.
+PEAK_RSS_WRAPPER = (
+    "import atexit, runpy, sys\n"
+    "def peak():\n"
+    "    line = next(l for l in open('/proc/self/status') if l.startswith('VmHWM'))\n"
+    "    print('peak RSS kB', line.split()[1], file=sys.stderr, flush=True)\n"
+    "atexit.register(peak)\n"
+    "sys.argv[0] = 'xrefine-sfm'\n"
+    "runpy.run_module('xrefine_sfm', run_name='__main__')\n"
+)
+
+
 def measure(tree: Path, database: Path, images: Path, work: Path) -> dict:
     """One ``refine --dry-run`` in its own process importing the package from ``tree`` (run in ``work``, so
     that the current folder does not come first on the import path): wall seconds, the
@@ -202,22 +216,23 @@ def measure(tree: Path, database: Path, images: Path, work: Path) -> dict:
     ).stdout.strip()
     if not Path(where).is_relative_to(tree):
         raise RuntimeError(f"the child imported {where}, not the package of {tree}")
-    argv = [sys.executable, "-m", "xrefine_sfm", "refine", "--dry-run", "--quiet"]
+    argv = [sys.executable, "-c", PEAK_RSS_WRAPPER, "refine", "--dry-run", "--quiet"]
     if (tree / "xrefine_sfm" / "colmap" / "keypoints_rows.py").exists():
         argv += ["--write", "copy"]  # as the baseline: read a scratch copy
     argv += ["--database", str(database), "--image-path", str(images), "--report", str(report)]
     started = time.perf_counter()
     child = subprocess.Popen(argv, env=env, cwd=work, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    output = child.stdout.read()
-    _, status, usage = os.wait4(child.pid, 0)
+    output = child.stdout.read().decode(errors="replace")
+    code = child.wait()
     seconds = time.perf_counter() - started
-    if os.waitstatus_to_exitcode(status) != 0:
-        raise RuntimeError(f"{tree}: refine --dry-run failed:\n{output.decode(errors='replace')[-2000:]}")
+    if code != 0:
+        raise RuntimeError(f"{tree}: refine --dry-run failed:\n{output[-2000:]}")
+    peak_kb = int(output.rsplit("peak RSS kB ", 1)[1].split()[0])
     data = json.loads(report.read_text())
     return {
         "seconds": seconds,
         "phases": {k: data["seconds"][k] for k in ("read", "tracks")},
-        "peak_rss_mb": usage.ru_maxrss / 1024,  # Linux: KiB
+        "peak_rss_mb": peak_kb / 1024,
         "tracks": data["num_tracks"],
         "keypoints_in_tracks": data["keypoints_in_tracks"],
         "track_length_histogram": data["track_length_histogram"],
