@@ -33,7 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--no-backup",
         dest="backup",
         action="store_false",
-        help="writing refined keypoints: keep no NAME.keypoints.bak of the rows they replace",
+        help="writing refined keypoints: keep no NAME.keypoints.bak of the rows they replace (by default one "
+        "is kept)",
     )
     parser.add_argument("--quiet", action="store_true", help="no log message, only errors")
 

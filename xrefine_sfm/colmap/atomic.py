@@ -75,8 +75,8 @@ WRITE_MODES = {
     "copy": "refine a private copy of the whole file and replace the database with it; the original "
     "file kept as NAME.bak (disk: the database's size)",
     "rows": "replace the refined keypoints rows in the database itself in one SQLite transaction; the "
-    "rows replaced kept in NAME.keypoints.bak (restore: xrefine-sfm restore-keypoints); disk: at most "
-    "twice the keypoints, whatever the descriptors",
+    "x, y replaced kept in NAME.keypoints.bak (restore: xrefine-sfm restore-keypoints); disk: about "
+    "1.4x the keypoints, whatever the descriptors",
 }
 COPY_LIMIT_BYTES = 1 << 30  # ``auto``: copying 1 GiB takes seconds; descriptors make larger files
 SIDE_SUFFIXES = ("-wal", "-shm", "-journal")  # SQLite's files beside a database, deleted or replayed on open
