@@ -13,6 +13,7 @@ from xrefine_sfm import XRefineError
 from xrefine_sfm.cli.refine import add_arguments, add_refinement_arguments, options_from_args
 from xrefine_sfm.network.inference import InferenceOptions
 from xrefine_sfm.refinement import options
+from xrefine_sfm.refinement.cluster_options import ClusterOptions
 from xrefine_sfm.refinement.engine import REFERENCE_MODES, RefineOptions
 
 
@@ -87,16 +88,18 @@ def test_record_and_changes_flatten_nested_options():
 
 
 def test_every_refine_option_reaches_the_cli_the_check_and_the_record():
-    """A new RefineOptions/InferenceOptions field needs no other edit: refine has its flag, the record has it."""
+    """A new field of RefineOptions or of the options it nests (InferenceOptions, ClusterOptions) needs no
+    other edit: refine has its flag, the record has it."""
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     dests = {action.dest for action in parser._actions}
     record = options.as_record(RefineOptions())
-    fields = [f.name for f in dataclasses.fields(RefineOptions) if f.name != "inference"]
-    fields += [f.name for f in dataclasses.fields(InferenceOptions)]
+    nested = {"inference": InferenceOptions, "cluster": ClusterOptions}
+    fields = [f.name for f in dataclasses.fields(RefineOptions) if f.name not in nested]
+    fields += [f.name for cls in nested.values() for f in dataclasses.fields(cls)]
     assert set(fields) <= dests and set(record) == set(fields)
     args = parser.parse_args(["--database", "d", "--image-path", "i"])
-    assert options.from_args(RefineOptions, args, (True, "refine", "tracks")) == RefineOptions()
+    assert options.from_args(RefineOptions, args, (True, "refine", "tracks", "cluster")) == RefineOptions()
 
 
 def test_refine_flags_become_the_same_options_as_the_library_arguments():

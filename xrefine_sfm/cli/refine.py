@@ -54,6 +54,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     options.add_arguments(parser, RefineOptions, section="refine")
     add_refinement_arguments(parser)
+    cluster = parser.add_argument_group(
+        "on a Dask cluster (pip install 'xrefine-sfm[dask]'; without these options this process refines)"
+    )
+    options.add_arguments(cluster, RefineOptions, section="cluster")
     model = parser.add_argument_group("tracks from a reconstruction")
     options.add_arguments(model, RefineOptions, section="tracks")
     model.add_argument(
@@ -85,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
     from ..refinement.along_reconstruction import main as refine_model
     from ..refinement.engine import refine_database  # torch: only when a run starts
 
-    refine_options = options.from_args(RefineOptions, args, (True, "refine", "tracks"))
+    refine_options = options.from_args(RefineOptions, args, (True, "refine", "tracks", "cluster"))
     refine_options.check()
     check_model_options(
         args.tracks_from,

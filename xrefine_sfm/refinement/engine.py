@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, replace
 from datetime import datetime, timezone
 from pathlib import Path
@@ -116,7 +117,7 @@ def refine_database(
     if model is None and not options.dry_run:
         model = load_network(options)  # before any heavy work: a wrong path should fail at once
     report = _new_report(database, output, image_path, options, model)
-    with update:
+    with _cluster(options) as cluster, update:  # connected first: an unreachable scheduler writes nothing
         report.previous_runs = len(update.runs)
         if not options.dry_run and not options.refine_again:
             _refuse_refined(database, update.runs)
@@ -127,7 +128,8 @@ def refine_database(
             report.keypoints_unchanged = report.keypoints_total
             return report
         run = RunContext(tracks, contents, images, image_path, scales, model, options, report)
-        refinement = _refine_passes(run, label or database.name)
+        label = label or database.name
+        refinement = _refine_passes(run, label) if cluster is None else cluster.refine(run, label)
         refinement.count(report, tracks)
         if len(refinement.moved) == 0 and output is None:
             return report  # nothing to write: the database and its backups stay as they are
@@ -136,6 +138,15 @@ def refine_database(
         report.written = True
         report.backup = str(update.backup_path) if update.backup_path else None
     return report
+
+
+def _cluster(options: RefineOptions):
+    """The Dask cluster of ``options.cluster`` as a context (``dask_runner``), or none: this process refines."""
+    if not options.cluster.enabled or options.dry_run:
+        return nullcontext()
+    from .dask_runner import DaskRefiner  # distributed: only for a run on a cluster
+
+    return DaskRefiner.connect(options.cluster)
 
 
 def _new_report(

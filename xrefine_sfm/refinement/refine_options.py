@@ -13,6 +13,7 @@ from .. import XRefineError
 from ..colmap.database import MATCH_SOURCES
 from ..network import HEADS
 from ..network.inference_options import InferenceOptions
+from .cluster_options import ClusterOptions
 from .options import at_least, between, float_or_none, nested, option, positive
 from .options import check as check_options
 from .tracks import MODEL_STRATEGIES, REFERENCE_STRATEGIES
@@ -140,6 +141,7 @@ class RefineOptions:
         help="tracks with fewer keypoints are left alone",
     )
     inference: InferenceOptions = nested(InferenceOptions)
+    cluster: ClusterOptions = nested(ClusterOptions)
     quiet: bool = option(False, help="only warnings and the final summary")
     skip_missing: bool = option(
         False,
@@ -181,6 +183,7 @@ class RefineOptions:
     def check(self) -> None:
         """Each option's own check (``options.check``), then the rule between two of them."""
         check_options(self)
+        self.cluster.check()
         if self.reference in MODEL_STRATEGIES and self.tracks_from is None:
             raise XRefineError(f"--reference {self.reference}: needs a reconstruction (--tracks-from)")
         if self.fusion > 1 and self.reference_mode != "resample":

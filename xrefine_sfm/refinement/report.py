@@ -67,6 +67,9 @@ class RefinementReport:
     backup: str | None = None  # where the database before this run was kept (in place)
     written: bool = False  # False: a dry run, or a run in place that refined nothing (nothing was written)
     previous_runs: int = 0  # refinements recorded in the input database (its xrefine_runs table)
+    # --dask-scheduler / --dask-workers: where it ran, its shards and the workers' summed seconds per phase
+    # (``seconds`` holds the client's: ``cluster`` is the wait for the shards)
+    cluster: dict | None = None
 
     @property
     def dry_run(self) -> bool:
@@ -145,6 +148,12 @@ class RefinementReport:
                 lines.append(
                     f"shift median {self.shift_px_median:.3f} px, 95% {self.shift_px_p95:.3f} px, "
                     f"max {self.shift_px_max:.3f} px"
+                )
+            if self.cluster:
+                c = self.cluster
+                lines.append(
+                    f"refined on {c['where']}: {c['shards']} shards, each image decoded by "
+                    f"{c['decodes_per_image']:.2f} of them on average"
                 )
             if self.written:
                 lines.append(

@@ -1,0 +1,208 @@
+"""Refinement on a Dask cluster (``refine --dask-scheduler`` / ``--dask-workers``): the client plans shards,
+the workers refine them, the client merges their results for the engine to write.
+
+- The client connects before the database is copied (an unreachable scheduler writes nothing), sends the
+  network to each worker once (``NetworkPlugin``: the weights travel with it, so workers need no copy of
+  them) and submits shards a few at a time (``shards.shard_work`` reads only their keypoints), so the
+  client never holds all of them at once.
+- A worker refines a shard as this process refines a database (``engine._refine_passes`` on the shard's
+  own run), reading the images from ``--image-path``, which every worker must see at that path.
+- A worker that dies: Dask gives its shards to the others (up to ``distributed.scheduler.allowed-failures``
+  deaths per shard). The results are merged by shard, not by arrival, so they are the same bytes whatever
+  ran where. A client that dies: nothing was written (the engine writes at the end, atomically).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from .. import XRefineError, logger
+
+try:
+    import distributed
+except ModuleNotFoundError as err:  # the optional extra
+    raise XRefineError(
+        f"--dask-scheduler and --dask-workers need Dask's distributed ({err.name} is not installed): "
+        "pip install 'xrefine-sfm[dask]'"
+    ) from None
+
+from ..network.model import XRefineNet
+from .cluster_options import ClusterOptions
+from .engine import Refinement, _refine_passes
+from .refine_options import RefineOptions
+from .report import RefinementReport
+from .run_context import RunContext
+from .shards import ShardResult, ShardWork, merge_results, plan_shards, shard_result, shard_work
+
+IN_FLIGHT_PER_THREAD = 2  # shards queued per worker thread: each has the next one waiting, no more
+
+
+class NetworkPlugin(distributed.WorkerPlugin):
+    """The network, unpickled once on each worker (and on workers that join later); every shard task of
+    the run finds it by ``name``."""
+
+    def __init__(self, model: XRefineNet, name: str):
+        self.model, self.name = model, name
+
+
+def refine_shard(work: ShardWork, image_path: Path, options: RefineOptions, plugin: str) -> ShardResult:
+    """On a worker: refine one shard with the worker's network, as one process would refine it alone."""
+    worker = distributed.get_worker()
+    device = options.inference.resolve_device()
+    report = RefinementReport(
+        database="",
+        output=None,
+        image_path=str(image_path),
+        options={},
+        weights=None,
+        device=str(device),
+        precision=options.inference.resolved_precision(device),
+    )
+    model = worker.plugins[plugin].model
+    run = RunContext(work.tracks, work.contents, work.images, image_path, work.scales, model, options, report)
+    refinement = _refine_passes(run, f"shard {work.index}")
+    confidence = np.full(len(work.tracks), np.nan, np.float32)
+    confidence[~work.tracks.is_reference] = refinement.confidence
+    result = shard_result(
+        work.index, refinement.moved, refinement.new_xy, confidence, refinement.kept, report
+    )
+    result.worker = worker.address
+    return result
+
+
+class DaskRefiner:
+    """A connected Dask client (and the local cluster it started, if any) that refines runs shard by shard."""
+
+    def __init__(self, client: distributed.Client, options: ClusterOptions, where: str):
+        self.client, self.options, self.where = client, options, where
+
+    @classmethod
+    @contextmanager
+    def connect(cls, options: ClusterOptions) -> Iterator[DaskRefiner]:
+        """The cluster of ``options``: a local one of ``dask_workers`` processes, started here and closed on
+        exit, or the scheduler at ``dask_scheduler`` (one line and exit 2 when it cannot be reached)."""
+        if options.dask_workers is not None:
+            cluster = distributed.LocalCluster(
+                n_workers=options.dask_workers,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=":0",  # any free port: 8787 may be taken
+                silence_logs=logging.ERROR,
+            )
+            with cluster, distributed.Client(cluster) as client:
+                yield cls(client, options, f"a local cluster of {options.dask_workers} workers")
+            return
+        try:
+            client = distributed.Client(options.dask_scheduler, timeout=options.dask_timeout)
+        except (OSError, TimeoutError, ValueError) as err:
+            reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+            raise XRefineError(
+                f"--dask-scheduler {options.dask_scheduler}: cannot reach it ({reason})"
+            ) from None
+        with client:
+            yield cls(client, options, f"the Dask cluster at {options.dask_scheduler}")
+
+    def refine(self, run: RunContext, label: str) -> Refinement:
+        """Every shard of ``run`` refined on the cluster and merged, under one progress bar over shards."""
+        start = time.perf_counter()
+        plan = plan_shards(run.tracks, self.options.shard_size)
+        planning = time.perf_counter() - start
+        logger.info(
+            "%d shards of about %d track keypoints; each image decoded by %.2f shards on average",
+            len(plan),
+            self.options.shard_size,
+            plan.decodes_per_image,
+        )
+        token = uuid.uuid4().hex[:12]  # this run's keys: other runs may share the cluster
+        plugin = f"xrefine-network-{token}"
+        worker_options = replace(run.options, quiet=True)  # a worker's bar would only clutter its log
+        self.client.register_plugin(NetworkPlugin(run.model, plugin))
+        nodes: dict[int, np.ndarray] = {}
+        results: dict[int, ShardResult] = {}
+        pending = distributed.as_completed()
+        submitted = 0
+
+        def submit_more() -> None:
+            nonlocal submitted
+            threads = sum(self.client.nthreads().values()) or 1
+            while submitted < len(plan) and pending.count() < IN_FLIGHT_PER_THREAD * threads:
+                work = shard_work(run, plan, submitted)
+                nodes[submitted] = work.nodes
+                pending.add(
+                    self.client.submit(
+                        refine_shard,
+                        work,
+                        run.image_path,
+                        worker_options,
+                        plugin,
+                        key=f"xrefine-shard-{token}-{submitted}",
+                        pure=False,
+                    )
+                )
+                submitted += 1
+
+        try:
+            with (
+                run.report.timed("cluster"),
+                tqdm(
+                    total=len(plan), desc=f"refining {label}", unit="shard", disable=run.options.quiet
+                ) as progress,
+            ):
+                submit_more()
+                for future in pending:
+                    result = _result(future)
+                    results[result.index] = result
+                    progress.update()
+                    submit_more()
+        finally:
+            self.client.unregister_worker_plugin(plugin)
+        moved, new_xy, confidence, kept = merge_results(run.tracks, nodes, results, run.report)
+        self._record(run.report, plan, planning, list(results.values()))
+        return Refinement(moved, new_xy, confidence, kept)
+
+    def _record(self, report: RefinementReport, plan, planning: float, results: list[ShardResult]) -> None:
+        """Where the run ran, in the report; the workers' device and precision replace the client's."""
+        devices = sorted({r.device for r in results})
+        precisions = sorted({r.precision for r in results})
+        if len(devices) > 1 or len(precisions) > 1:
+            logger.warning(
+                "workers ran on %s in %s: results differ from one kind of worker to another by float rounding",
+                ", ".join(devices),
+                ", ".join(precisions),
+            )
+        if results:
+            report.device, report.precision = ", ".join(devices), ", ".join(precisions)
+        per_worker: dict[str, int] = {}
+        for r in results:
+            per_worker[r.worker] = per_worker.get(r.worker, 0) + 1
+        report.cluster = {
+            "where": self.where,
+            "shards": len(plan),
+            "shard_size": self.options.shard_size,
+            "decodes_per_image": round(plan.decodes_per_image, 3),
+            "planning_seconds": round(planning, 3),
+            "worker_seconds": {
+                phase: round(sum(r.seconds.get(phase, 0.0) for r in results), 3)
+                for phase in ("decode_patches", "inference")
+            },
+            "shards_per_worker": dict(sorted(per_worker.items())),
+        }
+
+
+def _result(future: distributed.Future) -> ShardResult:
+    """The shard's result; a shard whose workers kept dying is one line."""
+    try:
+        return future.result()
+    except distributed.KilledWorker as err:
+        raise XRefineError(
+            f"a shard's workers died while refining it ({err}); see the workers' logs (memory limit?)"
+        ) from None

@@ -1,0 +1,216 @@
+"""Tracks cut into shards that workers refine on their own, and their results put back together.
+
+A shard is a set of whole tracks. Its refinement must not depend on anything outside it (which worker runs
+it, what else runs, how many workers there are), so that a run gives the same bytes on 1 or 100 workers:
+``plan_shards`` depends only on the tracks and ``shard_size``, and ``shard_work`` gives each shard its own
+nodes, keypoints and images, numbered from 0, so the network sees the same batches wherever it runs.
+
+Image locality: a worker decodes every image its shard's tracks touch, so an image shared by many shards is
+decoded many times. Images are ordered by reverse Cuthill-McKee on the graph of images that share a track
+(a reference and a member), which puts images that see the same points next to each other; tracks are then
+taken in the order of their reference image and cut into shards of about ``shard_size`` track keypoints.
+The shards' tracks then cover a narrow band of images each.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+from ..colmap.database import DatabaseContents, ImageInfo
+from .passes import _nodes_by_image
+from .report import RefinementReport
+from .run_context import RunContext
+from .tracks import Tracks
+
+_PAIR_CHUNK = 1 << 24  # reference-member pairs counted at a time: bounds the planner's memory
+
+
+@dataclass(frozen=True)
+class ShardPlan:
+    """Whole tracks of each shard, ascending; shards in the order their reference images come."""
+
+    tracks: list[np.ndarray]  # [S] track ids of each shard
+    decodes: int  # images decoded over all shards (an image counted once per shard that touches it)
+    images: int  # images with track keypoints
+
+    @property
+    def decodes_per_image(self) -> float:
+        return self.decodes / self.images if self.images else 0.0
+
+    def __len__(self) -> int:
+        return len(self.tracks)
+
+
+def plan_shards(tracks: Tracks, shard_size: int) -> ShardPlan:
+    """Shards of ``shard_size`` track keypoints up to the last track's end (whole tracks), with image
+    locality (see the module's docstring)."""
+    if tracks.num_tracks == 0:
+        return ShardPlan([], 0, 0)
+    image_ids, node_image = np.unique(tracks.image_id, return_inverse=True)
+    rank = np.empty(len(image_ids), np.int64)
+    rank[_image_order(tracks, node_image, len(image_ids))] = np.arange(len(image_ids))
+    reference_rank = rank[node_image[np.flatnonzero(tracks.is_reference)]]  # [T]
+    order = np.argsort(reference_rank, kind="stable")  # ties: track id
+    ends = np.cumsum(tracks.lengths[order])
+    marks = np.arange(1, ends[-1] // shard_size + 2) * shard_size  # a shard ends with the track over each
+    cuts = np.unique(np.minimum(np.searchsorted(ends, marks) + 1, len(order)))
+    shards = [np.sort(order[a:b]) for a, b in zip([0, *cuts[:-1]], cuts)]
+    decodes = sum(len(np.unique(node_image[_shard_nodes(tracks, s)])) for s in shards)
+    return ShardPlan(shards, decodes, len(image_ids))
+
+
+def _image_order(tracks: Tracks, node_image: np.ndarray, num_images: int) -> np.ndarray:
+    """Images (dense indices) in reverse Cuthill-McKee order of the graph linking each track's reference
+    image to its members' images; deterministic for given tracks."""
+    reference_image = node_image[tracks.reference_of_node()]
+    keys = []
+    for start in range(0, len(node_image), _PAIR_CHUNK):
+        a, b = reference_image[start : start + _PAIR_CHUNK], node_image[start : start + _PAIR_CHUNK]
+        low, high = np.minimum(a, b), np.maximum(a, b)
+        keys.append(np.unique((low * num_images + high)[low != high]))
+    pairs = np.unique(np.concatenate(keys))
+    low, high = pairs // num_images, pairs % num_images
+    graph = coo_matrix(
+        (np.ones(2 * len(pairs), np.int8), (np.r_[low, high], np.r_[high, low])), shape=(num_images,) * 2
+    ).tocsr()
+    return np.asarray(reverse_cuthill_mckee(graph, symmetric_mode=True), np.int64)
+
+
+def _shard_nodes(tracks: Tracks, shard: np.ndarray) -> np.ndarray:
+    """The nodes of the tracks ``shard`` (ascending), in track order."""
+    lengths = tracks.lengths[shard]
+    first = np.repeat(tracks.offsets[shard] - (np.cumsum(lengths) - lengths), lengths)
+    return first + np.arange(int(lengths.sum()))
+
+
+@dataclass(frozen=True)
+class ShardWork:
+    """What one worker needs to refine one shard, numbered on its own: its tracks (0..), each image's
+    keypoints that those tracks hold (``keypoint`` indexes these rows), the images and the working scales.
+    ``nodes`` stays with the client: the run's node of each shard node."""
+
+    index: int
+    nodes: np.ndarray
+    tracks: Tracks
+    contents: DatabaseContents
+    images: dict[int, ImageInfo]
+    scales: np.ndarray  # [n, 2]
+
+
+def shard_work(run: RunContext, plan: ShardPlan, index: int) -> ShardWork:
+    """Shard ``index`` of ``plan`` cut out of ``run``: only the keypoints its tracks hold are read (the
+    rows of each image in ascending order, so nodes stay in (image, keypoint) order inside a track)."""
+    tracks = run.tracks
+    shard = plan.tracks[index]
+    nodes = _shard_nodes(tracks, shard)
+    lengths = tracks.lengths[shard]
+    offsets = np.zeros(len(shard) + 1, np.int64)
+    np.cumsum(lengths, out=offsets[1:])
+    local = Tracks(
+        image_id=tracks.image_id[nodes],
+        keypoint=np.empty(len(nodes), np.int64),
+        track=np.repeat(np.arange(len(shard), dtype=np.int64), lengths),
+        offsets=offsets,
+        degree=tracks.degree[nodes],
+        is_reference=tracks.is_reference[nodes],
+    )
+    keypoints = {}
+    for image_id, rows in _nodes_by_image(local):
+        original = tracks.keypoint[nodes[rows]]
+        kept, local.keypoint[rows] = np.unique(original, return_inverse=True)
+        keypoints[image_id] = run.contents.keypoints[image_id][kept]
+    images = {i: run.images[i] for i in keypoints}
+    contents = DatabaseContents([images[i] for i in keypoints], keypoints)
+    return ShardWork(index, nodes, local, contents, images, run.scales[nodes])
+
+
+@dataclass
+class ShardResult:
+    """One shard's refinement (shard node numbers) and what its passes counted into their report."""
+
+    index: int
+    moved: np.ndarray  # [K] shard nodes that move
+    new_xy: np.ndarray  # [K, 2] full resolution
+    confidence: np.ndarray  # [N] of the last pass, NaN for references
+    kept: np.ndarray  # [N] bool: kept in place by the gates in every pass
+    counts: dict[str, int]  # RefinementReport's counters (``SUMMED``)
+    medians: dict[str, tuple[float, int]]  # RefinementReport's medians (``MEDIANS``) and what they were of
+    seconds: dict[str, float]
+    device: str = ""
+    precision: str = ""
+    worker: str = ""  # the address of the worker that refined it
+
+
+# Report fields the passes fill: counts add up over shards; a median over shards is the count-weighted median
+# of the shards' medians (the exact one would need every value back on the client).
+SUMMED = (
+    "keypoints_rescaled",
+    "swapped_checked",
+    "keypoints_dissimilar",
+    "fused_edges",
+    "fused_edges_downweighted",
+)
+MEDIANS = {"symmetric_shift_px_median": "swapped_checked", "fused_residual_px_median": "fused_edges"}
+
+
+def shard_result(index: int, moved, new_xy, confidence, kept, report: RefinementReport) -> ShardResult:
+    """A shard's outcome with the counters its ``report`` gathered."""
+    return ShardResult(
+        index,
+        moved,
+        new_xy,
+        confidence,
+        kept,
+        {name: getattr(report, name) for name in SUMMED},
+        {
+            name: (getattr(report, name), getattr(report, weight))
+            for name, weight in MEDIANS.items()
+            if getattr(report, name) is not None
+        },
+        {k: v for k, v in report.seconds.items() if v},
+        report.device,
+        report.precision,
+    )
+
+
+def merge_results(
+    tracks: Tracks,
+    works_nodes: dict[int, np.ndarray],
+    results: dict[int, ShardResult],
+    report: RefinementReport,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every shard's result in the run's node numbers: (moved [K] ascending, new_xy [K, 2], confidence
+    [members] in node order, kept [N]), the same whatever order the shards finished in; their counters
+    added up into ``report``."""
+    moved, new_xy = [], []
+    confidence = np.full(len(tracks), np.nan, np.float32)
+    kept = np.ones(len(tracks), bool)
+    for index in sorted(results):
+        result, nodes = results[index], works_nodes[index]
+        moved.append(nodes[result.moved])
+        new_xy.append(result.new_xy)
+        confidence[nodes] = result.confidence
+        kept[nodes] = result.kept
+    moved_nodes = np.concatenate(moved) if moved else np.zeros(0, np.int64)
+    order = np.argsort(moved_nodes, kind="stable")
+    xy = np.concatenate(new_xy)[order] if new_xy else np.zeros((0, 2))
+    _merge_counters(report, [results[i] for i in sorted(results)])
+    return moved_nodes[order], xy, confidence[~tracks.is_reference], kept
+
+
+def _merge_counters(report: RefinementReport, results: list[ShardResult]) -> None:
+    for name in SUMMED:
+        setattr(report, name, sum(r.counts[name] for r in results))
+    for name in MEDIANS:
+        values = np.array([r.medians[name] for r in results if name in r.medians], np.float64).reshape(-1, 2)
+        setattr(report, name, _weighted_median(values[:, 0], values[:, 1]) if len(values) else None)
+
+
+def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
+    order = np.argsort(values, kind="stable")
+    cumulative = np.cumsum(weights[order])
+    return float(values[order][np.searchsorted(cumulative, 0.5 * cumulative[-1])])
