@@ -8,8 +8,10 @@ nodes, keypoints and images, numbered from 0, so the network sees the same batch
 Image locality: a worker decodes every image its shard's tracks touch, so an image shared by many shards is
 decoded many times. Images are ordered by reverse Cuthill-McKee on the graph of images that share a track
 (a reference and a member), which puts images that see the same points next to each other; tracks are then
-taken in the order of their reference image and cut into shards of about ``shard_size`` track keypoints.
-The shards' tracks then cover a narrow band of images each.
+taken in the order of the mean place of their images and cut into shards of about ``shard_size`` track
+keypoints. The shards' tracks then cover a narrow band of images each: on tracks of 2-6 images along a
+sequence, 1.6 decodes per image with shards of 8 images' keypoints, against 3.8 in track id order
+(``tests/test_refine_dask.py``).
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ _PAIR_CHUNK = 1 << 24  # reference-member pairs counted at a time: bounds the pl
 
 @dataclass(frozen=True)
 class ShardPlan:
-    """Whole tracks of each shard, ascending; shards in the order their reference images come."""
+    """Whole tracks of each shard, ascending; shards in the order their images come."""
 
     tracks: list[np.ndarray]  # [S] track ids of each shard
     decodes: int  # images decoded over all shards (an image counted once per shard that touches it)
@@ -53,8 +55,8 @@ def plan_shards(tracks: Tracks, shard_size: int) -> ShardPlan:
     image_ids, node_image = np.unique(tracks.image_id, return_inverse=True)
     rank = np.empty(len(image_ids), np.int64)
     rank[_image_order(tracks, node_image, len(image_ids))] = np.arange(len(image_ids))
-    reference_rank = rank[node_image[np.flatnonzero(tracks.is_reference)]]  # [T]
-    order = np.argsort(reference_rank, kind="stable")  # ties: track id
+    centre = np.bincount(tracks.track, rank[node_image].astype(np.float64)) / tracks.lengths  # [T]
+    order = np.argsort(centre, kind="stable")  # ties: track id
     ends = np.cumsum(tracks.lengths[order])
     marks = np.arange(1, ends[-1] // shard_size + 2) * shard_size  # a shard ends with the track over each
     cuts = np.unique(np.minimum(np.searchsorted(ends, marks) + 1, len(order)))

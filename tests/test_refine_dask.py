@@ -1,0 +1,234 @@
+"""Refinement on a Dask cluster (issue 35): the same keypoints as one process, the same bytes whatever the
+number of workers or a worker killed mid-run, image-local shards, and one clear line when the cluster
+cannot be used. Real local clusters (worker processes), the real network, real databases and images."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+
+import distributed  # the dask extra, in dev: make venv installs it
+import numpy as np
+import pycolmap
+import pytest
+from conftest import build_planar_scene
+from test_refine_errors import refine_error
+
+from xrefine_sfm.cli import main
+from xrefine_sfm.refinement.engine import refine_database
+from xrefine_sfm.refinement.shards import plan_shards
+from xrefine_sfm.refinement.tracks import Tracks
+
+SHARD_SIZE = 400  # track keypoints: 7 shards of the scene below
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    """8 rendered views of a plane, 2,746 track keypoints."""
+    return build_planar_scene(tmp_path_factory.mktemp("dask_scene"), "grid", 8, 640, 480, seed=3)
+
+
+def keypoints(path: Path) -> dict[int, np.ndarray]:
+    with pycolmap.Database.open(path) as db:
+        return {im.image_id: db.read_keypoints(im.image_id) for im in db.read_all_images()}
+
+
+@pytest.fixture(scope="module")
+def one_process(scene, tmp_path_factory):
+    """The scene refined by this process, one thread: the reference every cluster run is held to."""
+    out = tmp_path_factory.mktemp("one") / "refined.db"
+    report = refine_database(scene.database, scene.image_dir, out, threads=1, quiet=True)
+    return report, keypoints(out)
+
+
+def max_difference(a: dict[int, np.ndarray], b: dict[int, np.ndarray]) -> float:
+    assert a.keys() == b.keys()
+    return max(float(np.abs(a[i].astype(np.float64) - b[i]).max()) for i in a)
+
+
+def identical(a: dict[int, np.ndarray], b: dict[int, np.ndarray]) -> bool:
+    return a.keys() == b.keys() and all(a[i].tobytes() == b[i].tobytes() for i in a)
+
+
+COUNTS = ("keypoints_refined", "keypoints_gated", "swapped_checked", "keypoints_dissimilar", "num_tracks")
+
+
+@pytest.fixture(scope="module")
+def two_workers(scene, tmp_path_factory):
+    """The scene refined through the CLI on a local cluster of 2 workers: (stdout, report, keypoints)."""
+    folder = tmp_path_factory.mktemp("two")
+    args = ["refine", "--database", str(scene.database), "--image-path", str(scene.image_dir)]
+    args += ["--output", str(folder / "refined.db"), "--threads", "1", "--quiet", "--dask-workers", "2"]
+    args += ["--shard-size", str(SHARD_SIZE), "--report", str(folder / "report.json")]
+    capture = io.StringIO()
+    with contextlib.redirect_stdout(capture):
+        assert main(args) == 0
+    report = json.loads((folder / "report.json").read_text())
+    return capture.getvalue(), report, keypoints(folder / "refined.db")
+
+
+def test_one_and_two_workers_write_the_same_bytes_as_one_process_within_1e4_px(
+    scene, one_process, two_workers, tmp_path
+):
+    reference, expected = one_process
+    printed, written, second = two_workers
+    one = tmp_path / "one_worker.db"
+    report = refine_database(
+        scene.database, scene.image_dir, one, threads=1, quiet=True, dask_workers=1, shard_size=SHARD_SIZE
+    )
+    assert "refined on a local cluster of 2 workers: 7 shards" in printed
+    assert written["cluster"]["shards"] == report.cluster["shards"] == 7
+    assert sum(written["cluster"]["shards_per_worker"].values()) == 7
+    assert len(report.cluster["shards_per_worker"]) == 1
+    for name in COUNTS:
+        assert getattr(report, name) == written[name] == getattr(reference, name), name
+    first = keypoints(one)
+    assert identical(first, second)
+    assert max_difference(first, expected) <= 1e-4
+    assert max_difference(first, keypoints(scene.database)) > 0.5  # it did refine
+
+
+def test_a_worker_killed_mid_shard_has_its_shard_retried_and_the_result_unchanged(
+    scene, one_process, tmp_path
+):
+    """A local cluster of 2 workers; the first worker seen refining a shard is killed (SIGKILL) then. The
+    scheduler gives that shard to the other worker (or to the restarted one); the bytes are those of the
+    cluster runs without a kill."""
+    with (
+        distributed.LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0"
+        ) as cluster,
+        distributed.Client(cluster) as client,
+    ):
+        pids = client.run(os.getpid)
+        killed: list[str] = []
+
+        def kill_first_busy_worker() -> None:
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline:
+                for address, keys in client.processing().items():
+                    shards = [k for k in keys if str(k).startswith("xrefine-shard-")]
+                    if shards:
+                        os.kill(pids[address], signal.SIGKILL)
+                        killed.append(str(shards[0]))
+                        return
+                time.sleep(0.005)
+
+        killer = threading.Thread(target=kill_first_busy_worker)
+        killer.start()
+        out = tmp_path / "killed.db"
+        report = refine_database(
+            scene.database,
+            scene.image_dir,
+            out,
+            threads=1,
+            quiet=True,
+            dask_scheduler=cluster.scheduler_address,
+            shard_size=SHARD_SIZE,
+        )
+        killer.join()
+        assert killed, "no shard was seen running"
+        processing = [t for t in cluster.scheduler.story(killed[0]) if t[2] == "processing"]
+        assert len(processing) >= 2  # sent to a worker, lost with it, sent again
+    assert report.cluster["shards"] == 7
+    assert max_difference(keypoints(out), one_process[1]) <= 1e-4
+    again = tmp_path / "again.db"
+    refine_database(
+        scene.database, scene.image_dir, again, threads=1, quiet=True, dask_workers=1, shard_size=SHARD_SIZE
+    )
+    assert identical(keypoints(out), keypoints(again))
+
+
+def sequence_tracks(num_images: int, seed: int) -> tuple[Tracks, np.ndarray]:
+    """Tracks along a sequence of images (as a video or a walk around a building): each of 60 points per
+    image is seen by 2-6 consecutive images from there on. Image ids are shuffled, so id order says nothing
+    of which images see the same points. Returns the tracks and each image id's place in the sequence."""
+    rng = np.random.default_rng(seed)
+    image_of_place = rng.permutation(num_images) + 1
+    starts = np.repeat(np.arange(num_images - 5), 60)
+    lengths = rng.integers(2, 7, len(starts))
+    label = np.repeat(np.arange(len(starts)), lengths)
+    place = (
+        np.repeat(starts, lengths) + np.arange(len(label)) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+    )
+    image = image_of_place[place]
+    keypoint = np.zeros(len(label), np.int64)
+    for i in np.unique(image):
+        keypoint[image == i] = np.arange((image == i).sum())
+    tracks = Tracks.from_labels(image, keypoint, label, np.ones(len(label), np.int64))
+    tracks.select_references("degree")
+    place_of_image = np.empty(num_images + 1, np.int64)
+    place_of_image[image_of_place] = np.arange(num_images)
+    return tracks, place_of_image
+
+
+def test_shards_cover_every_track_once_and_decode_each_image_about_once():
+    tracks, _ = sequence_tracks(300, seed=0)
+    plan = plan_shards(tracks, 2000)
+    every = np.concatenate(plan.tracks)
+    assert np.array_equal(np.sort(every), np.arange(tracks.num_tracks))
+    sizes = np.array([tracks.lengths[s].sum() for s in plan.tracks])
+    assert (np.abs(sizes[:-1] - 2000) < 6).all()  # a shard ends with the track over its mark
+    # A shard of 2,000 track keypoints holds the tracks centred on about 2000 / 240 = 8.3 images in sequence,
+    # whose tracks reach up to 5 images beyond them: about (8.3 + 5) / 8.3 = 1.6 decodes per image. Tracks
+    # in id order (lowest image id first) touch images all over the sequence.
+    assert plan.decodes_per_image < 1.7
+    naive = np.array_split(np.arange(tracks.num_tracks), len(plan))
+    image_index = np.unique(tracks.image_id, return_inverse=True)[1]
+    naive_decodes = sum(
+        len(np.unique(image_index[np.concatenate([np.arange(*tracks.offsets[[t, t + 1]]) for t in s])]))
+        for s in naive
+    )
+    assert naive_decodes / plan.images > 2 * plan.decodes_per_image
+
+
+def test_the_plan_depends_only_on_the_tracks():
+    """Rebuilt tracks give the same shards (nothing of the process, the time or a cluster goes in)."""
+    first = plan_shards(sequence_tracks(120, seed=1)[0], 1000)
+    second = plan_shards(sequence_tracks(120, seed=1)[0], 1000)
+    assert len(first) == len(second) > 3
+    assert all(np.array_equal(a, b) for a, b in zip(first.tracks, second.tracks))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_an_unreachable_scheduler_is_one_line_exit_2_and_nothing_written(grid_db, capsys, tmp_path):
+    address = f"tcp://127.0.0.1:{free_port()}"
+    message = refine_error(
+        capsys, grid_db.database, grid_db.image_dir, "--dask-scheduler", address, "--dask-timeout", "1"
+    )
+    assert f"--dask-scheduler {address}: cannot reach it" in message
+
+
+def test_both_cluster_options_are_refused(grid_db, capsys):
+    message = refine_error(
+        capsys,
+        grid_db.database,
+        grid_db.image_dir,
+        "--dask-scheduler",
+        "tcp://127.0.0.1:1",
+        "--dask-workers",
+        "2",
+    )
+    assert "--dask-scheduler and --dask-workers: give one" in message
+
+
+def test_without_distributed_the_cluster_options_say_what_to_install(grid_db, capsys, monkeypatch):
+    """A clone without the dask extra: ``distributed`` cannot be imported (None in sys.modules is how
+    Python itself marks a module that must not import)."""
+    monkeypatch.setitem(sys.modules, "distributed", None)
+    monkeypatch.delitem(sys.modules, "xrefine_sfm.refinement.dask_runner", raising=False)
+    message = refine_error(capsys, grid_db.database, grid_db.image_dir, "--dask-workers", "2")
+    assert "pip install 'xrefine-sfm[dask]'" in message
