@@ -10,6 +10,7 @@ import json
 import os
 import signal
 import socket
+import subprocess
 import sys
 import threading
 import time
@@ -232,3 +233,29 @@ def test_without_distributed_the_cluster_options_say_what_to_install(grid_db, ca
     monkeypatch.delitem(sys.modules, "xrefine_sfm.refinement.dask_runner", raising=False)
     message = refine_error(capsys, grid_db.database, grid_db.image_dir, "--dask-workers", "2")
     assert "pip install 'xrefine-sfm[dask]'" in message
+
+
+def test_a_killed_client_leaves_the_database_as_it_was_and_no_workers(scene, tmp_path, read_db):
+    """SIGKILL of `refine --dask-workers 1` while its shards are out: the database in place holds its
+    original keypoints, no backup was made, and the local cluster's processes end with their parent."""
+    import psutil
+
+    run = scene.copy_to(tmp_path / "run")
+    before = run.database.read_bytes()
+    command = [sys.executable, "-m", "xrefine_sfm", "refine", "--database", str(run.database)]
+    command += ["--image-path", str(run.image_dir), "--threads", "1", "--dask-workers", "1"]
+    command += ["--shard-size", str(SHARD_SIZE)]
+    proc = subprocess.Popen(command, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+    for line in proc.stderr:
+        if "shards of about" in line:  # the plan is made, the shards go out
+            break
+    children = psutil.Process(proc.pid).children(recursive=True)
+    assert children  # the cluster's worker process
+    proc.kill()
+    proc.wait()
+    gone, alive = psutil.wait_procs(children, timeout=30)
+    for orphan in alive:
+        orphan.kill()
+    assert not alive, [p.cmdline() for p in alive]
+    assert run.database.read_bytes() == before
+    assert not Path(f"{run.database}.bak").exists()

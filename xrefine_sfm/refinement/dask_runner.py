@@ -96,7 +96,7 @@ class DaskRefiner:
                 threads_per_worker=1,
                 processes=True,
                 dashboard_address=":0",  # any free port: 8787 may be taken
-                silence_logs=logging.ERROR,
+                silence_logs=logging.CRITICAL,  # a shard's error reaches the client as one line
             )
             with cluster, distributed.Client(cluster) as client:
                 yield cls(client, options, f"a local cluster of {options.dask_workers} workers")
