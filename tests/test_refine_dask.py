@@ -8,6 +8,7 @@ import contextlib
 import io
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -259,3 +260,25 @@ def test_a_killed_client_leaves_the_database_as_it_was_and_no_workers(scene, tmp
     assert not alive, [p.cmdline() for p in alive]
     assert run.database.read_bytes() == before
     assert not Path(f"{run.database}.bak").exists()
+
+
+def test_an_image_a_worker_cannot_decode_is_one_line_and_nothing_written(scene, tmp_path, capfd):
+    """The client only checks that the images exist; a worker that cannot decode one fails its shard, and
+    the run ends with that worker's message as the one line on stderr (the local cluster's own logs, which
+    told it with a traceback, are silenced), exit 2, the database untouched."""
+    images = tmp_path / "images"
+    shutil.copytree(scene.image_dir, images)
+    broken = sorted(images.iterdir())[0]
+    broken.write_bytes(b"not a PNG")
+    run = scene.copy_to(tmp_path / "run")
+    before = run.database.read_bytes()
+    args = ["refine", "--database", str(run.database), "--image-path", str(images), "--quiet"]
+    args += ["--threads", "1", "--dask-workers", "1", "--shard-size", str(SHARD_SIZE)]
+    capfd.readouterr()
+    assert main(args) == 2
+    err = capfd.readouterr().err.strip().splitlines()
+    assert err == [
+        f"xrefine-sfm refine: error: {broken}: cannot decode the image (truncated, corrupt or not an image)"
+    ], err
+    assert run.database.read_bytes() == before
+    assert sorted(p.name for p in run.database.parent.iterdir()) == [run.database.name]
