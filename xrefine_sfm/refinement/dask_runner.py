@@ -8,8 +8,9 @@ the workers refine them, the client merges their results for the engine to write
 - A worker refines a shard as this process refines a database (``engine._refine_passes`` on the shard's
   own run), reading the images from ``--image-path``, which every worker must see at that path.
 - A worker that dies: Dask gives its shards to the others (up to ``distributed.scheduler.allowed-failures``
-  deaths per shard). The results are merged by shard, not by arrival, so they are the same bytes whatever
-  ran where. A client that dies: nothing was written (the engine writes at the end, atomically).
+  deaths per shard). Each node's result comes from its one shard, so the merged result is the same bytes
+  whatever ran where, in whatever order. A client that dies: nothing was written (the engine writes at the
+  end, atomically).
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ from .engine import Refinement, _refine_passes
 from .refine_options import RefineOptions
 from .report import RefinementReport
 from .run_context import RunContext
-from .shards import ShardResult, ShardWork, merge_results, plan_shards, shard_result, shard_work
+from .shards import MergedShards, ShardResult, ShardStats, ShardWork, plan_shards, shard_stats, shard_work
 
 IN_FLIGHT_PER_THREAD = 2  # shards queued per worker thread: each has the next one waiting, no more
 
@@ -72,11 +73,8 @@ def refine_shard(work: ShardWork, image_path: Path, options: RefineOptions, plug
     refinement = _refine_passes(run, f"shard {work.index}")
     confidence = np.full(len(work.tracks), np.nan, np.float32)
     confidence[~work.tracks.is_reference] = refinement.confidence
-    result = shard_result(
-        work.index, refinement.moved, refinement.new_xy, confidence, refinement.kept, report
-    )
-    result.worker = worker.address
-    return result
+    stats = replace(shard_stats(report), worker=worker.address)
+    return ShardResult(work.index, refinement.moved, refinement.new_xy, confidence, refinement.kept, stats)
 
 
 class DaskRefiner:
@@ -126,8 +124,8 @@ class DaskRefiner:
         plugin = f"xrefine-network-{token}"
         worker_options = replace(run.options, quiet=True)  # a worker's bar would only clutter its log
         self.client.register_plugin(NetworkPlugin(run.model, plugin))
-        nodes: dict[int, np.ndarray] = {}
-        results: dict[int, ShardResult] = {}
+        nodes: dict[int, np.ndarray] = {}  # of the shards out
+        merged = MergedShards(run.tracks)
         pending = distributed.as_completed()
         submitted = 0
 
@@ -160,16 +158,18 @@ class DaskRefiner:
                 submit_more()
                 for future in pending:
                     result = _result(future)
-                    results[result.index] = result
+                    merged.add(nodes.pop(result.index), result)
                     progress.update()
                     submit_more()
         finally:
-            self.client.unregister_worker_plugin(plugin)
-        moved, new_xy, confidence, kept = merge_results(run.tracks, nodes, results, run.report)
-        self._record(run.report, plan, planning, list(results.values()))
+            pending.clear()  # on an error: the shards still out are released
+            if self.client.status == "running":
+                self.client.unregister_worker_plugin(plugin)
+        moved, new_xy, confidence, kept = merged.finish(run.report)
+        self._record(run.report, plan, planning, list(merged.stats.values()))
         return Refinement(moved, new_xy, confidence, kept)
 
-    def _record(self, report: RefinementReport, plan, planning: float, results: list[ShardResult]) -> None:
+    def _record(self, report: RefinementReport, plan, planning: float, results: list[ShardStats]) -> None:
         """Where the run ran, in the report; the workers' device and precision replace the client's."""
         devices = sorted({r.device for r in results})
         precisions = sorted({r.precision for r in results})

@@ -131,20 +131,27 @@ def shard_work(run: RunContext, plan: ShardPlan, index: int) -> ShardWork:
 
 
 @dataclass
+class ShardStats:
+    """What a shard's passes counted into their report, and where it ran."""
+
+    counts: dict[str, int]  # RefinementReport's counters (``SUMMED``)
+    medians: dict[str, tuple[float, int]]  # RefinementReport's medians (``MEDIANS``) and what they were of
+    seconds: dict[str, float]
+    device: str
+    precision: str
+    worker: str = ""  # the address of the worker that refined it
+
+
+@dataclass
 class ShardResult:
-    """One shard's refinement (shard node numbers) and what its passes counted into their report."""
+    """One shard's refinement, in shard node numbers."""
 
     index: int
     moved: np.ndarray  # [K] shard nodes that move
     new_xy: np.ndarray  # [K, 2] full resolution
-    confidence: np.ndarray  # [N] of the last pass, NaN for references
-    kept: np.ndarray  # [N] bool: kept in place by the gates in every pass
-    counts: dict[str, int]  # RefinementReport's counters (``SUMMED``)
-    medians: dict[str, tuple[float, int]]  # RefinementReport's medians (``MEDIANS``) and what they were of
-    seconds: dict[str, float]
-    device: str = ""
-    precision: str = ""
-    worker: str = ""  # the address of the worker that refined it
+    confidence: np.ndarray  # [n] of the last pass, NaN for references
+    kept: np.ndarray  # [n] bool: kept in place by the gates in every pass
+    stats: ShardStats
 
 
 # Report fields the passes fill: counts add up over shards; a median over shards is the count-weighted median
@@ -159,14 +166,9 @@ SUMMED = (
 MEDIANS = {"symmetric_shift_px_median": "swapped_checked", "fused_residual_px_median": "fused_edges"}
 
 
-def shard_result(index: int, moved, new_xy, confidence, kept, report: RefinementReport) -> ShardResult:
-    """A shard's outcome with the counters its ``report`` gathered."""
-    return ShardResult(
-        index,
-        moved,
-        new_xy,
-        confidence,
-        kept,
+def shard_stats(report: RefinementReport) -> ShardStats:
+    """The counters a shard's ``report`` gathered."""
+    return ShardStats(
         {name: getattr(report, name) for name in SUMMED},
         {
             name: (getattr(report, name), getattr(report, weight))
@@ -179,37 +181,41 @@ def shard_result(index: int, moved, new_xy, confidence, kept, report: Refinement
     )
 
 
-def merge_results(
-    tracks: Tracks,
-    works_nodes: dict[int, np.ndarray],
-    results: dict[int, ShardResult],
-    report: RefinementReport,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Every shard's result in the run's node numbers: (moved [K] ascending, new_xy [K, 2], confidence
-    [members] in node order, kept [N]), the same whatever order the shards finished in; their counters
-    added up into ``report``."""
-    moved, new_xy = [], []
-    confidence = np.full(len(tracks), np.nan, np.float32)
-    kept = np.ones(len(tracks), bool)
-    for index in sorted(results):
-        result, nodes = results[index], works_nodes[index]
-        moved.append(nodes[result.moved])
-        new_xy.append(result.new_xy)
-        confidence[nodes] = result.confidence
-        kept[nodes] = result.kept
-    moved_nodes = np.concatenate(moved) if moved else np.zeros(0, np.int64)
-    order = np.argsort(moved_nodes, kind="stable")
-    xy = np.concatenate(new_xy)[order] if new_xy else np.zeros((0, 2))
-    _merge_counters(report, [results[i] for i in sorted(results)])
-    return moved_nodes[order], xy, confidence[~tracks.is_reference], kept
+class MergedShards:
+    """The shards' results in the run's node numbers, placed as they arrive: 22 bytes per track keypoint
+    however many shards there are (a shard's arrays are let go once placed), and the same whatever order
+    they arrive in, since each node belongs to one shard."""
 
+    def __init__(self, tracks: Tracks):
+        self.tracks = tracks
+        self.moves = np.zeros(len(tracks), bool)
+        self.new_xy = np.zeros((len(tracks), 2))
+        self.confidence = np.full(len(tracks), np.nan, np.float32)
+        self.kept = np.ones(len(tracks), bool)
+        self.stats: dict[int, ShardStats] = {}
 
-def _merge_counters(report: RefinementReport, results: list[ShardResult]) -> None:
-    for name in SUMMED:
-        setattr(report, name, sum(r.counts[name] for r in results))
-    for name in MEDIANS:
-        values = np.array([r.medians[name] for r in results if name in r.medians], np.float64).reshape(-1, 2)
-        setattr(report, name, _weighted_median(values[:, 0], values[:, 1]) if len(values) else None)
+    def add(self, nodes: np.ndarray, result: ShardResult) -> None:
+        """Place shard ``result`` whose shard nodes are the run's ``nodes``."""
+        moved = nodes[result.moved]
+        self.moves[moved] = True
+        self.new_xy[moved] = result.new_xy
+        self.confidence[nodes] = result.confidence
+        self.kept[nodes] = result.kept
+        self.stats[result.index] = result.stats
+
+    def finish(self, report: RefinementReport) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(moved [K] ascending, new_xy [K, 2], confidence [members] in node order, kept [N]) as one
+        process's passes give them; the shards' counters added up into ``report``."""
+        stats = [self.stats[i] for i in sorted(self.stats)]
+        for name in SUMMED:
+            setattr(report, name, sum(s.counts[name] for s in stats))
+        for name in MEDIANS:
+            values = np.array([s.medians[name] for s in stats if name in s.medians], np.float64).reshape(
+                -1, 2
+            )
+            setattr(report, name, _weighted_median(values[:, 0], values[:, 1]) if len(values) else None)
+        moved = np.flatnonzero(self.moves)
+        return moved, self.new_xy[moved], self.confidence[~self.tracks.is_reference], self.kept
 
 
 def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
