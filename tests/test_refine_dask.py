@@ -77,6 +77,7 @@ def two_workers(scene, tmp_path_factory):
     return capture.getvalue(), report, keypoints(folder / "refined.db")
 
 
+@pytest.mark.slow  # starts a local cluster (worker processes: about 10 s each)
 def test_one_and_two_workers_write_the_same_bytes_as_one_process_within_1e4_px(
     scene, one_process, two_workers, tmp_path
 ):
@@ -98,6 +99,7 @@ def test_one_and_two_workers_write_the_same_bytes_as_one_process_within_1e4_px(
     assert max_difference(first, keypoints(scene.database)) > 0.5  # it did refine
 
 
+@pytest.mark.slow  # starts a local cluster (worker processes: about 10 s each)
 def test_a_worker_killed_mid_shard_has_its_shard_retried_and_the_result_unchanged(
     scene, one_process, tmp_path
 ):
@@ -236,6 +238,7 @@ def test_without_distributed_the_cluster_options_say_what_to_install(grid_db, ca
     assert "pip install 'xrefine-sfm[dask]'" in message
 
 
+@pytest.mark.slow  # starts a local cluster (worker processes: about 10 s each)
 def test_a_killed_client_leaves_the_database_as_it_was_and_no_workers(scene, tmp_path, read_db):
     """SIGKILL of `refine --dask-workers 1` while its shards are out: the database in place holds its
     original keypoints, no backup was made, and the local cluster's processes end with their parent."""
@@ -262,6 +265,7 @@ def test_a_killed_client_leaves_the_database_as_it_was_and_no_workers(scene, tmp
     assert not Path(f"{run.database}.bak").exists()
 
 
+@pytest.mark.slow  # starts a local cluster (worker processes: about 10 s each)
 def test_an_image_a_worker_cannot_decode_is_one_line_and_nothing_written(scene, tmp_path, capfd):
     """The client only checks that the images exist; a worker that cannot decode one fails its shard, and
     the run ends with that worker's message as the one line on stderr (the local cluster's own logs, which
