@@ -5,8 +5,9 @@ the workers refine them, the client merges their results for the engine to write
   network to each worker once (``NetworkPlugin``: the weights travel with it, so workers need no copy of
   them) and submits shards a few at a time (``shards.shard_work`` reads only their keypoints), so the
   client never holds all of them at once.
-- A worker refines a shard as this process refines a database (``engine._refine_passes`` on the shard's
-  own run), reading the images from ``--image-path``, which every worker must see at that path.
+- A worker refines a shard as this process refines a database (the engine hands over its
+  ``_refine_passes``, run on the shard's own run; this module does not import the engine, which imports it),
+  reading the images from ``--image-path``, which every worker must see at that path.
 - A worker that dies: Dask gives its shards to the others (up to ``distributed.scheduler.allowed-failures``
   deaths per shard). Each node's result comes from its one shard, so the merged result is the same bytes
   whatever ran where, in whatever order. A client that dies: nothing was written (the engine writes at the
@@ -18,10 +19,11 @@ from __future__ import annotations
 import logging
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -38,12 +40,13 @@ except ModuleNotFoundError as err:  # the optional extra
 
 from ..network.model import XRefineNet
 from .cluster_options import ClusterOptions
-from .engine import Refinement, _refine_passes
 from .refine_options import RefineOptions
 from .report import RefinementReport
 from .run_context import RunContext
 from .shards import MergedShards, ShardResult, ShardStats, ShardWork, plan_shards, shard_stats, shard_work
 
+# engine._refine_passes: a shard's run and a label -> its Refinement (moved, new_xy, confidence, kept)
+RefinePasses = Callable[[RunContext, str], Any]
 IN_FLIGHT_PER_THREAD = 2  # shards queued per worker thread: each has the next one waiting, no more
 
 
@@ -55,7 +58,9 @@ class NetworkPlugin(distributed.WorkerPlugin):
         self.model, self.name = model, name
 
 
-def refine_shard(work: ShardWork, image_path: Path, options: RefineOptions, plugin: str) -> ShardResult:
+def refine_shard(
+    work: ShardWork, image_path: Path, options: RefineOptions, plugin: str, refine_passes: RefinePasses
+) -> ShardResult:
     """On a worker: refine one shard with the worker's network, as one process would refine it alone."""
     worker = distributed.get_worker()
     device = options.inference.resolve_device()
@@ -70,7 +75,7 @@ def refine_shard(work: ShardWork, image_path: Path, options: RefineOptions, plug
     )
     model = worker.plugins[plugin].model
     run = RunContext(work.tracks, work.contents, work.images, image_path, work.scales, model, options, report)
-    refinement = _refine_passes(run, f"shard {work.index}")
+    refinement = refine_passes(run, f"shard {work.index}")
     confidence = np.full(len(work.tracks), np.nan, np.float32)
     confidence[~work.tracks.is_reference] = refinement.confidence
     stats = replace(shard_stats(report), worker=worker.address)
@@ -109,8 +114,11 @@ class DaskRefiner:
         with client:
             yield cls(client, options, f"the Dask cluster at {options.dask_scheduler}")
 
-    def refine(self, run: RunContext, label: str) -> Refinement:
-        """Every shard of ``run`` refined on the cluster and merged, under one progress bar over shards."""
+    def refine(
+        self, run: RunContext, label: str, refine_passes: RefinePasses
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every shard of ``run`` refined on the cluster by ``refine_passes`` (``engine._refine_passes``) and
+        merged, under one progress bar over shards: (moved, new_xy, confidence, kept) of ``Refinement``."""
         start = time.perf_counter()
         plan = plan_shards(run.tracks, self.options.shard_size)
         planning = time.perf_counter() - start
@@ -142,6 +150,7 @@ class DaskRefiner:
                         run.image_path,
                         worker_options,
                         plugin,
+                        refine_passes,
                         key=f"xrefine-shard-{token}-{submitted}",
                         pure=False,
                     )
@@ -165,9 +174,9 @@ class DaskRefiner:
             pending.clear()  # on an error: the shards still out are released
             if self.client.status == "running":
                 self.client.unregister_worker_plugin(plugin)
-        moved, new_xy, confidence, kept = merged.finish(run.report)
+        refined = merged.finish(run.report)
         self._record(run.report, plan, planning, list(merged.stats.values()))
-        return Refinement(moved, new_xy, confidence, kept)
+        return refined
 
     def _record(self, report: RefinementReport, plan, planning: float, results: list[ShardStats]) -> None:
         """Where the run ran, in the report; the workers' device and precision replace the client's."""

@@ -129,7 +129,10 @@ def refine_database(
             return report
         run = RunContext(tracks, contents, images, image_path, scales, model, options, report)
         label = label or database.name
-        refinement = _refine_passes(run, label) if cluster is None else cluster.refine(run, label)
+        if cluster is None:
+            refinement = _refine_passes(run, label)
+        else:  # the same passes, shard by shard on the workers
+            refinement = Refinement(*cluster.refine(run, label, _refine_passes))
         refinement.count(report, tracks)
         if len(refinement.moved) == 0 and output is None:
             return report  # nothing to write: the database and its backups stay as they are
