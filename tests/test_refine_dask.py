@@ -91,6 +91,7 @@ def test_one_and_two_workers_write_the_same_bytes_as_one_process_within_1e4_px(
     assert written["cluster"]["shards"] == report.cluster["shards"] == 7
     assert sum(written["cluster"]["shards_per_worker"].values()) == 7
     assert len(report.cluster["shards_per_worker"]) == 1
+    assert report.cluster["where"] == "a local cluster of 1 worker"
     for name in COUNTS:
         assert getattr(report, name) == written[name] == getattr(reference, name), name
     first = keypoints(one)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from .. import XRefineError
 from .options import at_least, option, positive
 
-DEFAULT_SHARD_SIZE = 100_000  # track keypoints per shard: about a minute of one CPU core's network time
+DEFAULT_SHARD_SIZE = 100_000  # track keypoints per shard: under a minute of one CPU core
 DEFAULT_TIMEOUT = 20.0  # seconds to reach the scheduler
 
 

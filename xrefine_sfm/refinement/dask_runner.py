@@ -102,7 +102,11 @@ class DaskRefiner:
                 silence_logs=logging.CRITICAL,  # a shard's error reaches the client as one line
             )
             with cluster, distributed.Client(cluster) as client:
-                yield cls(client, options, f"a local cluster of {options.dask_workers} workers")
+                yield cls(
+                    client,
+                    options,
+                    f"a local cluster of {options.dask_workers} worker{'s' if options.dask_workers > 1 else ''}",
+                )
             return
         try:
             client = distributed.Client(options.dask_scheduler, timeout=options.dask_timeout)
