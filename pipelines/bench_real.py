@@ -60,6 +60,7 @@ SIFT_MATCH_WINDOW_PX = 2.0  # matched right SIFT keypoints farther from the trut
 NOISE_SEED = 0
 MIN_VIEWS = 3  # tracks with at least this many observations are scored by held-out reprojection
 GAUSS_NEWTON_STEPS = 5
+DLT_RANK_TOLERANCE = 1e-9  # a second singular value this small (relative): a line of solutions, no depth
 STARTS = ("quantised", "sift", "gt+N(0,1px)")
 LEARNED_SETS = ("xfeat", "aliked", "disk")  # detectors of features.DETECTORS, each a keypoint set
 QUICK_STEREO_KEYPOINTS, QUICK_PHOTOS, QUICK_MAX_EDGE, QUICK_FEATURES = 400, 8, 800, 4096
@@ -398,11 +399,17 @@ def run_stereo(work: Path, refiner: Refiner, quick: bool) -> dict:
 def triangulate_weighted(cams: np.ndarray, rays: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """A 3D point from ``cams`` [K, 3, 4] (cam_from_world) and normalised image points ``rays`` [K, 2]:
     linear DLT, then Gauss-Newton on the reprojection error, each view's residual scaled by ``weights``
-    (its focal length: residuals in about pixels). Gauss-Newton stops where a view sees the point at or behind
-    its centre (rays through one centre: no depth): the estimate then is what the caller judges."""
+    (its focal length: residuals in about pixels). NaN where the views fix no point (one ray through one
+    centre: the DLT's null space has more than one dimension, any depth fits). Gauss-Newton stops where a view
+    sees the point at or behind its centre: the estimate then is what the caller judges."""
     a = np.concatenate([rays[:, :1] * cams[:, 2] - cams[:, 0], rays[:, 1:] * cams[:, 2] - cams[:, 1]])
     a *= np.r_[weights, weights][:, None]
-    point = np.linalg.svd(a)[2][-1]
+    if not np.all(np.isfinite(a)):
+        return np.full(3, np.nan)
+    _, singular, vt = np.linalg.svd(a)
+    if singular[-2] <= DLT_RANK_TOLERANCE * singular[0]:
+        return np.full(3, np.nan)
+    point = vt[-1]
     xyz = point[:3] / point[3] if abs(point[3]) > 1e-12 else point[:3] * 1e12
     for _ in range(GAUSS_NEWTON_STEPS):
         cam = cams[:, :, :3] @ xyz + cams[:, :, 3]  # [K, 3]
@@ -452,7 +459,8 @@ def held_out_errors(rec: pycolmap.Reconstruction, min_views: int = MIN_VIEWS) ->
 
 
 def held_out_stats(errors: np.ndarray) -> dict:
-    """Median / mean / p90 over the finite errors; ``behind`` counts points behind the held-out camera."""
+    """Median / mean / p90 over the finite errors; ``behind`` counts the observations left out (point behind
+    the held-out camera or without depth)."""
     finite = errors[np.isfinite(errors)]
     if not len(finite):
         return {"n": 0, "median": None, "mean": None, "p90": None, "behind": int(len(errors))}
@@ -736,16 +744,17 @@ def markdown(result: dict) -> str:
             f"## Multi-view ({len(multiview['images'])} photos of {multiview['photos']})",
             "",
             "Held-out reprojection, px (tracks with >= 3 views, model bundle-adjusted on the set's "
-            "keypoints):",
+            "keypoints; `no depth`: held-out observations left out, their point behind the camera or "
+            "without a depth from the other views):",
             "",
-            "| keypoints | method | n | median | mean | p90 |",
-            "|---|---|---|---|---|---|",
+            "| keypoints | method | n | no depth | median | mean | p90 |",
+            "|---|---|---|---|---|---|---|",
         ]
         for r in multiview["rows"]:
             h = r["held_out"]
             lines.append(
-                f"| {r['set']} | {r['method']} | {h['n']} | {fmt(h['median'])} | {fmt(h['mean'])} | "
-                f"{fmt(h['p90'])} |"
+                f"| {r['set']} | {r['method']} | {h['n']} | {h['behind']} | {fmt(h['median'])} | "
+                f"{fmt(h['mean'])} | {fmt(h['p90'])} |"
             )
         for key, title in (
             ("known_pose", "Known-pose triangulation (the mapped poses)"),

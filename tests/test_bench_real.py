@@ -95,6 +95,47 @@ def test_views_without_depth_give_an_estimate_not_an_error(bench):
     assert xyz.shape == (3,) and not (np.all(np.isfinite(xyz)) and xyz[2] > 0)
 
 
+def test_held_out_counts_a_track_without_depth_and_scores_the_rest(bench, cube_points):
+    """A track whose other views share one centre (three photos from one spot, as a fine-tune's keypoints
+    made on Sacre Coeur) fixes no depth for the fourth: that observation is left out and counted as behind,
+    the other tracks are scored, and the markdown table shows the count (it raised LinAlgError before)."""
+    rec = synthetic_model(4, cube_points)
+    camera = rec.cameras[1]
+    on_axis = rec.add_point3D(np.array([0.0, 0.0, 5.0]), pycolmap.Track())
+    for i in range(5, 8):  # three views at the world origin looking down +z: the point on their axis
+        image = pycolmap.Image(
+            name=f"{i}.png",
+            camera_id=1,
+            image_id=i,
+            points2D=pycolmap.Point2DList([pycolmap.Point2D([320, 240])]),
+        )
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d())
+        rec.add_observation(on_axis, pycolmap.TrackElement(i, 0))
+    projected = camera.img_from_cam(rec.images[1].cam_from_world() * np.array([[0.0, 0.0, 5.0]]))[0]
+    rec.images[1].points2D.append(pycolmap.Point2D(projected))
+    rec.add_observation(on_axis, pycolmap.TrackElement(1, len(rec.images[1].points2D) - 1))
+    errors = bench.held_out_errors(rec)
+    assert len(errors) == 4 * len(cube_points) + 4
+    assert np.sum(~np.isfinite(errors)) == 1  # image 1's view held out: the others see no depth
+    stats = bench.held_out_stats(errors)
+    assert stats["behind"] == 1 and stats["n"] == len(errors) - 1 and stats["p90"] < 1e-6
+    row = {"set": "sift", "method": "raw", "held_out": stats}
+    empty = {"images": 0, "points": 0, "track_length": None, "reprojection_error": None}
+    result = {
+        "cpu": {"model_name": "cpu", "amx": False},
+        "wall_s": 1.0,
+        "quick": True,
+        "methods": [],
+        "multiview": {
+            "images": [],
+            "photos": "photos",
+            "notes": [],
+            "rows": [{**row, "known_pose": empty, "from_scratch": empty}],
+        },
+    }
+    assert f"| sift | raw | {stats['n']} | 1 |" in bench.markdown(result)
+
+
 def test_held_out_skips_short_tracks(bench, cube_points):
     rec = synthetic_model(2, cube_points)  # 2-view tracks: nothing to triangulate from when one is held out
     assert len(bench.held_out_errors(rec)) == 0
