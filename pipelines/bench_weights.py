@@ -17,6 +17,10 @@ Two-view weights (both keypoints move) are scored by how far the refined pair is
 |refined2 - true correspondence of refined1| (exact, by ray casting), under the method name ``<name> [match]``.
 A second table splits every all-scene row by the unrefined member's distance to the truth (0-1, 1-2, 2-3,
 3-4 px): the few matches that start far off are where networks differ most and decide ETH3D's 2/5 cm entries.
+Standard errors: a seeded bootstrap over the view pairs (``--bootstrap`` draws; a pair's matches share its
+images, so pairs, not matches, are the independent units), the same draws for every method of a row, so
+each method's difference to ``--baseline`` (default: the first ``--weights``) gets a paired standard error
+too: a candidate is worse than the baseline beyond the noise where its difference exceeds about two of them.
 
     .venv/bin/python pipelines/bench_weights.py --output outputs/bench_weights.json
 """
@@ -44,6 +48,8 @@ OFFICIAL = {
 }
 BENCH_SCENES, BENCH_IMAGES, BENCH_WIDTH = 4, 6, 800
 MAX_ERROR = 4.0  # px
+BOOTSTRAP_DRAWS, BOOTSTRAP_SEED = 200, 0
+STATISTICS = ("median", "p90", "mean")
 INITIAL_ERROR_BINS = (0.0, 1.0, 2.0, 3.0, MAX_ERROR)  # px, the last bin closed
 
 
@@ -95,6 +101,47 @@ def stats(errors: np.ndarray) -> dict:
     }
 
 
+def statistic_draws(pairs: list[np.ndarray], draws: np.ndarray) -> np.ndarray:
+    """[draws, 3]: median, p90 and mean of the errors of the view pairs each bootstrap draw picked."""
+    out = np.empty((len(draws), len(STATISTICS)))
+    for d, picked in enumerate(draws):
+        errors = np.concatenate([pairs[i] for i in picked])
+        out[d] = np.median(errors), np.percentile(errors, 90), errors.mean()
+    return out
+
+
+def with_standard_errors(
+    per_pair: dict[str, list[np.ndarray]],
+    baselines: dict[str, str] | None = None,
+    num_draws: int = BOOTSTRAP_DRAWS,
+    seed: int = BOOTSTRAP_SEED,
+) -> dict[str, dict]:
+    """``stats`` of each method's errors (``per_pair``: one array per view pair, the same pairs for every
+    method) with bootstrap standard errors over the pairs (key ``se``) and, for every method ``baselines``
+    maps to another, the paired difference to it (``vs_baseline``: method minus baseline, its standard error)."""
+    num_pairs = {len(pairs) for pairs in per_pair.values()}
+    if len(num_pairs) != 1:
+        raise ValueError(f"methods scored on different numbers of view pairs: {sorted(num_pairs)}")
+    size = num_pairs.pop()
+    draws = np.random.default_rng(seed).integers(0, size, (num_draws, size))
+    boot = {method: statistic_draws(pairs, draws) for method, pairs in per_pair.items()}
+    table = {}
+    for method, pairs in per_pair.items():
+        row = stats(np.concatenate(pairs))
+        row["se"] = dict(zip(STATISTICS, boot[method].std(axis=0, ddof=1).tolist()))
+        baseline = (baselines or {}).get(method)
+        if baseline is not None:
+            diff = boot[method] - boot[baseline]
+            base = stats(np.concatenate(per_pair[baseline]))
+            row["vs_baseline"] = {"baseline": baseline} | {
+                key: value
+                for name, se in zip(STATISTICS, diff.std(axis=0, ddof=1))
+                for key, value in ((name, row[name] - base[name]), (f"{name}_se", float(se)))
+            }
+        table[method] = row
+    return table
+
+
 def initial_error_bin(initial: np.ndarray) -> np.ndarray:
     """Bin index of each unrefined member's distance to the truth (``INITIAL_ERROR_BINS``, the top edge in the last)."""
     return np.digitize(initial, INITIAL_ERROR_BINS[1:-1])
@@ -110,10 +157,14 @@ def main(
     candidates: dict[str, str],
     max_error: float = MAX_ERROR,
     threads: int = 1,
+    baseline: str | None = None,
+    num_draws: int = BOOTSTRAP_DRAWS,
 ) -> dict:
+    """``baseline``: the network (a name of ``candidates`` or OFFICIAL) every other is differenced against."""
     torch.set_num_threads(threads)
     models = {name: load_weights(official_dir / file) for name, file in OFFICIAL.items()}
     models.update({name: load_weights(spec) for name, spec in candidates.items()})
+    network_of: dict[str, tuple[str, str]] = {}  # method -> (network, what follows its name)
     specs = split_specs("bench", BENCH_SCENES, BENCH_IMAGES, BENCH_WIDTH)
     errors: dict[tuple[str, str, str], list[np.ndarray]] = {}  # rows of (initial error, error)
     for spec, folder in zip(specs, render_scenes(cache_dir / "scenes", specs)):
@@ -138,6 +189,9 @@ def main(
                         rows[f"{name} +ref offset"] = refined2 + offset
                         rows[f"{name} resampled ref"] = resampled_reference(model, pair, ref, member)
                 for method, xy in rows.items():
+                    network = next((n for n in models if method == n or method.startswith(f"{n} ")), None)
+                    if network is not None:
+                        network_of[method] = (network, method[len(network) :])
                     xy, target = xy if isinstance(xy, tuple) else (xy, truth)
                     err = np.linalg.norm(xy - target, axis=1)
                     finite = np.isfinite(err)
@@ -145,12 +199,20 @@ def main(
                         errors.setdefault((preset, kind, method), []).append(
                             np.stack([initial[finite], err[finite]], axis=1)
                         )
+    baselines = {
+        method: f"{baseline}{suffix}"
+        for method, (network, suffix) in network_of.items()
+        if baseline is not None and network != baseline and f"{baseline}{suffix}" in network_of
+    }
     order = {"all": 0, "indoor": 1, "outdoor": 2, "pixel": 0, "sift": 1}
     keys = sorted(errors, key=lambda k: (order[k[0]], order[k[1]]))  # stable: methods keep their order
     table, by_initial = {}, {}
+    for group in dict.fromkeys(key[:2] for key in keys):
+        per_pair = {k[2]: [rows[:, 1] for rows in errors[k]] for k in keys if k[:2] == group}
+        scored = with_standard_errors(per_pair, baselines, num_draws)
+        table.update({f"{group[0]}/{group[1]}/{method}": row for method, row in scored.items()})
     for preset, kind, method in keys:
         rows = np.concatenate(errors[(preset, kind, method)])
-        table[f"{preset}/{kind}/{method}"] = stats(rows[:, 1])
         if preset != "all" or method == "unrefined":  # unrefined: the bin edges themselves
             continue
         bins = initial_error_bin(rows[:, 0])
@@ -162,15 +224,26 @@ def main(
     return {
         "scenes": [s.name for s in specs],
         "max_error_px": max_error,
+        "bootstrap": {"unit": "view pair", "draws": num_draws, "seed": BOOTSTRAP_SEED, "baseline": baseline},
         "rows": table,
         "by_initial_error": by_initial,
     }
 
 
 def print_table(result: dict) -> None:
-    print(f"{'scenes / keypoints / method':<62} {'median':>8} {'p90':>8} {'mean':>8} {'count':>7}")
+    draws = result["bootstrap"]["draws"]
+    print(f"px, ± the bootstrap standard error over view pairs ({draws} draws)")
+    print(f"{'scenes / keypoints / method':<62} {'median':>14} {'p90':>14} {'mean':>14} {'count':>7}")
     for key, row in result["rows"].items():
-        print(f"{key:<62} {row['median']:8.3f} {row['p90']:8.3f} {row['mean']:8.3f} {row['count']:7d}")
+        cells = "".join(f" {row[name]:7.3f}±{row['se'][name]:.3f}" for name in STATISTICS)
+        print(f"{key:<62}{cells} {row['count']:7d}")
+    paired = {key: row["vs_baseline"] for key, row in result["rows"].items() if "vs_baseline" in row}
+    if paired:
+        print(f"\nminus {result['bootstrap']['baseline']} on the same matches (paired bootstrap), px")
+        print(f"{'scenes / keypoints / method':<62} {'median':>16} {'p90':>16} {'mean':>16}")
+        for key, diff in paired.items():
+            cells = "".join(f" {diff[name]:+8.3f}±{diff[name + '_se']:.3f}" for name in STATISTICS)
+            print(f"{key:<62}{cells}")
     labels = [bin_label(b) for b in range(len(INITIAL_ERROR_BINS) - 1)]
     width = max(len(key) for key in result["by_initial_error"]) + 1
     print(
@@ -214,13 +287,33 @@ if __name__ == "__main__":
         default=MAX_ERROR,
         help="leave out matches whose unrefined member is farther than this from the truth (px)",
     )
+    parser.add_argument(
+        "--baseline",
+        help="network every other is differenced against, with paired standard errors (default: the first "
+        "--weights; a name of --weights or 'official second-only' / 'official two-view')",
+    )
+    parser.add_argument(
+        "--bootstrap",
+        type=int,
+        default=BOOTSTRAP_DRAWS,
+        help="bootstrap draws over the view pairs for the standard errors",
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument(
         "--output", type=Path, default=Path("outputs/bench_weights.json"), help="JSON result file"
     )
     args = parser.parse_args()
     candidates = dict(item.split("=", 1) for item in args.weights)
-    result = main(args.cache_dir, args.official_dir, candidates, args.max_error, args.threads)
+    if args.bootstrap < 2:
+        parser.error(f"--bootstrap {args.bootstrap}: give at least 2 draws")
+    baseline = args.baseline or next(iter(candidates))
+    if baseline not in {*candidates, *OFFICIAL}:
+        parser.error(
+            f"--baseline {baseline}: not one of the networks ({', '.join([*OFFICIAL, *candidates])})"
+        )
+    result = main(
+        args.cache_dir, args.official_dir, candidates, args.max_error, args.threads, baseline, args.bootstrap
+    )
     print_table(result)
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(json.dumps(result, indent=1) + "\n")
