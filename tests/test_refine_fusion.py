@@ -7,9 +7,11 @@ projections of one set of plane points in every view, so each keypoint's true po
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 
+import cv2
 import numpy as np
 import pycolmap
 import pytest
@@ -151,3 +153,35 @@ def test_the_eth3d_runner_compares_fused_and_single_reference_methods():
         [sys.executable, "-m", "xrefine_sfm", "eth3d", "--help"], capture_output=True, text=True, check=True
     )
     assert "xrefine-fusionK: refine --fusion K" in " ".join(shown.stdout.split())
+
+
+def test_fusion_keeps_a_keypoint_on_a_flat_patch_where_it_was_by_the_similarity_gate(
+    poisoned_scene, grid_scene, default_model, read_db, tmp_path
+):
+    """A member whose neighbourhood is painted flat has nothing to align: its refined patch cannot correlate
+    with its reference's, so the similarity gate must keep it where it was detected, with the fused solve as
+    with one reference. Without the check (the fused pass as it was) the solve moves it anyway."""
+    database, truth, _ = poisoned_scene
+    images = tmp_path / "images"
+    shutil.copytree(grid_scene.image_dir, images)
+    ids = sorted(truth)
+    view = ids[3]  # not an anchor: degrees tie, so the anchors are the lowest image ids
+    points = np.arange(0, len(truth[view]), 7)
+    keypoints = read_db(database).keypoints[view]
+    path = images / grid_scene.names[view]
+    pixels = cv2.imread(str(path))
+    for x, y in keypoints[points, :2].astype(int):
+        pixels[y - 8 : y + 9, x - 8 : x + 9] = 128
+    cv2.imwrite(str(path), pixels)
+    moved = {}
+    for name, changes in (("checked", {}), ("unchecked", {"symmetric": False, "min_similarity": -1.0})):
+        out = tmp_path / f"{name}.db"
+        report = refine_database(
+            database, images, out, RefineOptions(fusion=2, quiet=True, **changes), default_model
+        )
+        refined = read_db(out).keypoints[view][points, :2]
+        moved[name] = np.any(refined != keypoints[points, :2], axis=1)
+        if name == "checked":
+            assert report.swapped_checked > 0 and report.keypoints_dissimilar >= len(points)
+    assert not moved["checked"].any()
+    assert moved["unchecked"].all()

@@ -217,7 +217,8 @@ def _refine_passes(run: RunContext, label: str) -> Refinement:
     ``swapped_run`` each pass runs ungated and ``swapped_pass`` gates its own estimate. Members whose
     detection scale differs too much from their reference's are refined on patches cut at the reference's
     scale (``_patch_steps``) and keep their forward placement. With ``fusion`` > 1 each pass is a
-    ``fused_pass`` instead: every keypoint placed by a solve over several alignments per keypoint."""
+    ``fused_pass`` instead: every keypoint placed by a solve over several alignments per keypoint, then
+    swapped-checked as above."""
     tracks, options = run.tracks, run.options
     current = run  # a later pass starts from the keypoints the pass before refined
     kept = np.ones(len(tracks), bool)  # by the gates in every pass, so still where the database had them
@@ -228,14 +229,14 @@ def _refine_passes(run: RunContext, label: str) -> Refinement:
     runs = options.passes * (2 if options.swapped_run else 1)
     with tqdm(total=runs, desc=f"refining {label}", unit="run", disable=options.quiet) as progress:
         for _ in range(options.passes):
-            if options.fusion > 1:
+            if options.fusion > 1:  # runs its own swapped check, in each reference's frame
                 result = fused_pass(current, _patch_steps, options.fusion, progress)
             else:
                 result = refine_pass(replace(current, options=forward), patch_step, progress)
-            if options.swapped_run:
-                others = replace(result, accepted=result.accepted & (patch_step == 1))
-                checked = swapped_pass(current, others, progress)
-                result = keep_forward(current, checked, result, rescaled)
+                if options.swapped_run:
+                    others = replace(result, accepted=result.accepted & (patch_step == 1))
+                    checked = swapped_pass(current, others, progress)
+                    result = keep_forward(current, checked, result, rescaled)
             moved, new_xy = result.moved, result.new_xy[result.moved]
             kept &= result.gated
             if options.passes > 1:  # one pass is its own result

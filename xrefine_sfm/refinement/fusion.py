@@ -13,6 +13,13 @@ satisfy c_i - c_a = o_ai, with a Huber loss on each edge (a wrong alignment is d
 in) and a weak Huber prior ``PRIOR_WEIGHT * |c_n|^2`` on every keypoint, which fixes the track's frame
 softly at the robust mean of its detections instead of at one view. The local maps between views are taken
 as the identity (views at similar scale at the working resolution, what the network assumes too).
+
+Then, as for one reference, the swapped check (``check_in_reference_frame``: ``--symmetric``,
+``--min-similarity``), on the solved geometry seen from the track's reference where it started: each member
+at x_i + c_i - c_r, so that ``passes.swapped_pass`` runs unchanged against the reference patch the star pass
+cut, and the checked member then moves with the track's frame by c_r. That is one more network run per
+member (K + 1 in all); the similarity gate is what kept occlusion edges and flat patches from moving on
+real photos.
 """
 
 from __future__ import annotations
@@ -24,7 +31,16 @@ import numpy as np
 from tqdm import tqdm
 
 from .gates import gate_members
-from .passes import PassResult, _node_xy, _nodes_by_image, _per_node, inside_image, refine_pass, ungated
+from .passes import (
+    PassResult,
+    _node_xy,
+    _nodes_by_image,
+    _per_node,
+    inside_image,
+    refine_pass,
+    swapped_pass,
+    ungated,
+)
 from .run_context import RunContext
 from .tracks import Tracks
 
@@ -182,7 +198,8 @@ def fused_pass(
     progress: tqdm | None = None,
 ) -> PassResult:
     """Every node of ``run``'s tracks placed by the fused solve (references included), judged by the
-    confidence and shift gates; ``patch_steps`` gives the stars' patch spacing (``engine._patch_steps``:
+    confidence and shift gates and, with ``options.swapped_run``, by the swapped check
+    (``check_in_reference_frame``); ``patch_steps`` gives the stars' patch spacing (``engine._patch_steps``:
     members far from their anchor's detection scale are cut at the anchor's scale)."""
     tracks, options, report = run.tracks, run.options, run.report
     stars = build_stars(tracks, fusion)
@@ -205,14 +222,53 @@ def fused_pass(
     )
     placed = start + solution.correction
     accept = has_edge & gate_members(placed, start, np.nan_to_num(confidence, nan=1.0), options)
-    placed /= scales
     size = _per_node(tracks, run.images, lambda im: (im.width, im.height))
     result = PassResult.empty(len(tracks))
-    result.new_xy[:] = placed
-    result.accepted[:] = accept & inside_image(placed, size)
+    result.new_xy[:] = placed / scales
+    result.accepted[:] = accept & inside_image(result.new_xy, size)
     result.gated[:] = has_edge & ~accept & ~tracks.is_reference
     result.confidence[:] = confidence
     report.fused_edges = len(edges)
     report.fused_edges_downweighted = int((solution.weight < 1).sum())
     report.fused_residual_px_median = float(np.median(solution.residual)) if len(edges) else None
+    if options.swapped_run:
+        primary = stars.anchor_of == tracks.reference_of_node()[stars.node_of]  # the reference's stars
+        primary_step = np.ones(len(tracks))
+        primary_step[stars.node_of[primary]] = step[primary]
+        checked = result.accepted & ~tracks.is_reference & (primary_step == 1)  # gates never undone
+        first_star = np.cumsum(np.minimum(tracks.lengths, fusion)) - np.minimum(tracks.lengths, fusion)
+        reference_patches = star_result.reference_patches[first_star]
+        check_in_reference_frame(run, result, solution.correction, checked, reference_patches, progress)
     return result
+
+
+def check_in_reference_frame(
+    run: RunContext,
+    result: PassResult,
+    correction: np.ndarray,
+    checked: np.ndarray,
+    reference_patches: np.ndarray,
+    progress: tqdm | None = None,
+) -> None:
+    """The swapped check of the ``checked`` [N] bool members of a fused ``result``, in place.
+
+    ``passes.swapped_pass`` needs a reference that stays where it is, whose patch (``reference_patches``
+    [T], cut at the reference's start by the star pass) the member's is compared with. So each member is
+    checked at x_i + c_i - c_r (``correction`` [N, 2], working px): the solved geometry of the track seen
+    from its reference's start; the checked position then moves by the reference's c_r, with the rest of
+    the track. Members the check keeps in place stay where they were detected.
+    """
+    tracks, scales = run.tracks, run.scales
+    shift = correction[tracks.reference_of_node()]  # the frame's move, the reference's own correction
+    forward = PassResult.empty(len(tracks))
+    forward.new_xy[:] = result.new_xy - shift / scales
+    forward.accepted[:] = checked
+    forward.confidence[:] = result.confidence
+    forward.reference_patches = reference_patches
+    swapped = swapped_pass(run, forward, progress)
+    nodes = np.flatnonzero(checked)
+    placed = swapped.new_xy[nodes] + shift[nodes] / scales[nodes]
+    size = _per_node(tracks, run.images, lambda im: (im.width, im.height))[nodes]
+    result.new_xy[nodes] = placed
+    result.accepted[nodes] = swapped.accepted[nodes] & inside_image(placed, size)
+    result.gated[nodes] = swapped.gated[nodes]

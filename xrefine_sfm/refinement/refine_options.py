@@ -192,10 +192,7 @@ class RefineOptions:
     @property
     def swapped_run(self) -> bool:
         """Whether the network runs a second time with the roles swapped (``passes.swapped_pass``): for the
-        symmetric estimate or the similarity gate. Not with ``fusion`` > 1, whose solve replaces it. Only in the ``resample`` mode, where the reference patch
-        is cut at the reference itself; the other modes keep the published model's placement as it is."""
-        return (
-            self.fusion == 1
-            and self.reference_mode == "resample"
-            and (self.symmetric or self.min_similarity > -1)
-        )
+        symmetric estimate or the similarity gate (with ``fusion`` > 1 on the solved track, from its
+        reference: ``fusion.check_in_reference_frame``). Only in the ``resample`` mode, where the reference
+        patch is cut at the reference itself; the other modes keep the published model's placement as it is."""
+        return self.reference_mode == "resample" and (self.symmetric or self.min_similarity > -1)
