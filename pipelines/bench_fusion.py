@@ -3,7 +3,7 @@
 On the held-out synthetic scenes of ``bench_accuracy.py`` (exact geometry), per start (SIFT as detected,
 ground truth + N(0, 1 px) for the members) and per K: the track consistency error, |x_j - truth_ij(x_i)|
 over every ordered pair of keypoints (i, j) of a track (no keypoint is privileged, as a fused track has no
-fixed reference), the member-to-reference error of ``bench_accuracy.py`` (each member against the true
+fixed reference), overall and by track length (2, 3, 4 or more), the member-to-reference error of ``bench_accuracy.py`` (each member against the true
 projection of its degree reference as the refined database holds it) and the refinement time per track
 keypoint (network and solve, then with image decoding and patch cutting) as ratios to K = 1 in one pass
 (today's default, with its checks), one torch thread; each K also with ``--passes 2`` (the patches re-cut
@@ -38,11 +38,15 @@ from xrefine_sfm.refinement.tracks import Tracks
 from xrefine_sfm.synthetic import SceneGroundTruth
 
 STARTS = ("sift", "gt+N(0,1px)")
-NETWORK = ("inference", "fusion_solve")  # the network and the solve; decoding and cutting come on top
+NETWORK = ("inference", "fusion_solve")
+LONG_TRACK = 4  # tracks this long or longer are one row of the breakdown by track length  # the network and the solve; decoding and cutting come on top
 
 
-def pair_errors(gt: SceneGroundTruth, names: dict[int, str], tracks: Tracks, keypoints: dict) -> np.ndarray:
-    """|x_j - truth_ij(x_i)| for every ordered pair of nodes (i, j) of a track, where the truth is valid."""
+def pair_errors(
+    gt: SceneGroundTruth, names: dict[int, str], tracks: Tracks, keypoints: dict
+) -> tuple[np.ndarray, np.ndarray]:
+    """|x_j - truth_ij(x_i)| for every ordered pair of nodes (i, j) of a track, where the truth is valid, and
+    the length of each pair's track."""
     xy = np.array([keypoints[i][k, :2] for i, k in zip(tracks.image_id, tracks.keypoint)], np.float64)
     src, dst = [], []
     for t in range(tracks.num_tracks):
@@ -59,7 +63,14 @@ def pair_errors(gt: SceneGroundTruth, names: dict[int, str], tracks: Tracks, key
         i, j = int(tracks.image_id[src[rows[0]]]), int(tracks.image_id[dst[rows[0]]])
         target, valid = gt.correspondences(names[i], xy[src[rows]], names[j])
         errors[rows[valid]] = np.linalg.norm(xy[dst[rows[valid]]] - target[valid], axis=1)
-    return errors[~np.isnan(errors)]
+    valid = ~np.isnan(errors)
+    return errors[valid], tracks.lengths[tracks.track[src[valid]]]
+
+
+def by_length(errors: np.ndarray, lengths: np.ndarray) -> dict[str, dict]:
+    """``stats`` of the pair errors of tracks of length 2, 3 and LONG_TRACK or more."""
+    groups = {"2": lengths == 2, "3": lengths == 3, f"{LONG_TRACK}+": lengths >= LONG_TRACK}
+    return {name: stats(errors[chosen]) for name, chosen in groups.items() if chosen.any()}
 
 
 def main(
@@ -106,11 +117,13 @@ def main(
                 timed = per_keypoint is not None
                 target, valid = truth_of_members(gt, names, tracks, keypoints)
                 member = np.linalg.norm(member_xy(tracks, keypoints) - target, axis=1)[valid]
+                pairs, lengths = pair_errors(gt, names, tracks, keypoints)
                 row = {
                     "preset": preset,
                     "start": start,
                     "method": label,
-                    "pairs": stats(pair_errors(gt, names, tracks, keypoints)),
+                    "pairs": stats(pairs),
+                    "pairs_by_track_length": by_length(pairs, lengths),
                     "members": stats(member),
                     "us_per_keypoint": (1e6 * per_keypoint).tolist() if timed else None,
                     "time_ratio": (per_keypoint / baseline).tolist()
@@ -137,12 +150,15 @@ def line(row: dict) -> str:
 
 def markdown(rows: list[dict]) -> str:
     header = ["scene", "start", "method", "pairs median / p90 px", "members median / p90 px"]
-    header.append("time per keypoint: network + solve / with decoding")
+    header += ["pairs median / p90 px by track length", "time per keypoint: network + solve / with decoding"]
     table = [header, ["---"] * len(header)]
     for r in rows:
         ratio = " / ".join(f"{x:.2f}x" for x in r["time_ratio"]) if r["time_ratio"] else ""
         errors = [f"{r[kind]['median']:.3f} / {r[kind]['p90']:.3f}" for kind in ("pairs", "members")]
-        table.append([r["preset"], r["start"], r["method"], *errors, ratio])
+        lengths = ", ".join(
+            f"{n}: {e['median']:.3f} / {e['p90']:.3f}" for n, e in r["pairs_by_track_length"].items()
+        )
+        table.append([r["preset"], r["start"], r["method"], *errors, lengths, ratio])
     return "".join("| " + " | ".join(cells) + " |\n" for cells in table)
 
 
