@@ -3,6 +3,8 @@
 1. Time per refined keypoint for track lengths 2..64 at a fixed number of track keypoints: flat = linear.
 2. Peak RSS of whole runs from a small to a large job (each in its own process), images on disk.
 3. Throughput without image decoding, next to the network alone (``refine_tracks`` on random patches).
+   ``--fusion 1,2``: sections 1 and 2 for each ``refine --fusion K``, times as ratios to K = 1 (the default)
+   in the same run.
 4. Thread settings on an idle machine and under load (busy processes this benchmark starts, one per core):
    OpenMP's own wait policy against the passive one the package sets, with torch's thread count and with one
    thread; each run in its own process, times as ratios to one thread under the same load.
@@ -117,11 +119,13 @@ def network_throughput(
     return len(track) / best
 
 
-def child(database: Path, images: Path, weights: str, output: Path, threads: int | None) -> None:
+def child(
+    database: Path, images: Path, weights: str, output: Path, threads: int | None, fusion: int = 1
+) -> None:
     """One refinement in this process; prints the report and the peak RSS as JSON."""
     model = load_weights(weights)
     baseline = peak_rss_mb()
-    report = refine_database(database, images, output, options(threads), model)
+    report = refine_database(database, images, output, options(threads, fusion), model)
     print(json.dumps({"report": asdict(report), "peak_rss_mb": peak_rss_mb(), "baseline_rss_mb": baseline}))
 
 
@@ -132,12 +136,12 @@ def peak_rss_mb() -> float:
     raise RuntimeError("no VmHWM in /proc/self/status")
 
 
-def options(threads: int | None) -> RefineOptions:
-    return RefineOptions(quiet=True, inference=InferenceOptions(threads=threads))
+def options(threads: int | None, fusion: int = 1) -> RefineOptions:
+    return RefineOptions(quiet=True, fusion=fusion, inference=InferenceOptions(threads=threads))
 
 
 def run_child(
-    database: Path, images: Path, weights: str, threads: int | None, env: dict | None = None
+    database: Path, images: Path, weights: str, threads: int | None, env: dict | None = None, fusion: int = 1
 ) -> dict:
     output = database.with_name(database.stem + "_refined.db")
     output.unlink(missing_ok=True)
@@ -151,6 +155,7 @@ def run_child(
             weights,
             str(output),
             str(threads or 0),
+            str(fusion),
         ],
         capture_output=True,
         text=True,
@@ -224,6 +229,7 @@ def main(
     json_path: Path | None,
     sections: set[int] = frozenset({1, 2, 4}),
     update_docs: bool = False,
+    fusions: tuple[int, ...] = (1,),
 ) -> dict:
     work.mkdir(parents=True, exist_ok=True)
     model = load_weights(weights)
@@ -238,9 +244,9 @@ def main(
     }
     names = make_images(work / "images", 400)
     if 1 in sections:
-        track_length_sweep(results, model, work, names, lengths, threads, network)
+        track_length_sweep(results, model, work, names, lengths, threads, network, fusions)
     if 2 in sections:
-        job_size_sweep(results, model, weights, work, names, sizes, threads, network)
+        job_size_sweep(results, model, weights, work, names, sizes, threads, network, fusions)
     if 4 in sections:
         print(
             f"\n4. thread settings, {sizes[0]} track keypoints, tracks of {MEMORY_TRACK_LENGTH}, "
@@ -277,37 +283,48 @@ def track_length_sweep(
     lengths: list[int],
     threads: int | None,
     network: InferenceOptions,
+    fusions: tuple[int, ...] = (1,),
 ) -> None:
-    """Section 1: time per refined keypoint for each track length at a fixed number of track keypoints."""
+    """Section 1: time per refined keypoint for each track length at a fixed number of track keypoints, for
+    each ``--fusion`` K (as a ratio to the first K, on the same database)."""
     print(
         f"1. track-length sweep, {SCALING_KEYPOINTS} track keypoints per run (best of {SCALING_REPEATS}), "
         f"{max(lengths)} images"
     )
     print(
-        f"{'length':>6} {'refined':>8} {'total s':>8} {'us/kp':>7} {'us/track kp':>11} {'infer us/kp':>11} "
-        f"{'net kp/s':>9}"
+        f"{'length':>6} {'fusion':>6} {'refined':>8} {'total s':>8} {'us/kp':>7} {'us/track kp':>11} "
+        f"{'infer us/kp':>11} {'net kp/s':>9} {'x first K':>9}"
     )
     for length in lengths:
         db = work / f"scaling_{length}.db"
         make_database(db, names[: max(lengths)], SCALING_KEYPOINTS // max(lengths), length)
         output = work / f"scaling_{length}_refined.db"
-        reports = []
-        for _ in range(SCALING_REPEATS):
-            output.unlink(missing_ok=True)
-            reports.append(asdict(refine_database(db, work / "images", output, options(threads), model)))
-        report = min(reports, key=lambda r: sum(r["seconds"].values()))
-        row = {
-            "track_length": length,
-            **per_keypoint(report),
-            "network_kp_per_s": network_throughput(model, length, network),
-        }
-        results["scaling"].append(row)
-        print(
-            f"{length:>6} {row['refined']:>8} {row['total_s']:>8.2f} {row['us_per_kp']:>7.1f} "
-            f"{row['us_per_track_kp']:>11.1f} {row['inference_us_per_kp']:>11.1f} {row['network_kp_per_s']:>9.0f}"
-        )
+        throughput = network_throughput(model, length, network)
+        first = None
+        for fusion in fusions:
+            reports = []
+            for _ in range(SCALING_REPEATS):
+                output.unlink(missing_ok=True)
+                reports.append(
+                    asdict(refine_database(db, work / "images", output, options(threads, fusion), model))
+                )
+            report = min(reports, key=lambda r: sum(r["seconds"].values()))
+            row = {
+                "track_length": length,
+                "fusion": fusion,
+                **per_keypoint(report),
+                "network_kp_per_s": throughput,
+            }
+            first = first or row["us_per_track_kp"]
+            row["ratio_to_first_fusion"] = row["us_per_track_kp"] / first
+            results["scaling"].append(row)
+            print(
+                f"{length:>6} {fusion:>6} {row['refined']:>8} {row['total_s']:>8.2f} {row['us_per_kp']:>7.1f} "
+                f"{row['us_per_track_kp']:>11.1f} {row['inference_us_per_kp']:>11.1f} "
+                f"{row['network_kp_per_s']:>9.0f} {row['ratio_to_first_fusion']:>9.2f}"
+            )
     for key in ("us_per_kp", "us_per_track_kp"):
-        values = [r[key] for r in results["scaling"]]
+        values = [r[key] for r in results["scaling"] if r["fusion"] == fusions[0]]
         results[f"spread_{key}"] = max(values) / min(values) - 1
         print(f"   spread of {key}: {100 * results[f'spread_{key}']:.0f}% (flat within 25% = linear)")
     print(
@@ -324,41 +341,59 @@ def job_size_sweep(
     sizes: list[int],
     threads: int | None,
     network: InferenceOptions,
+    fusions: tuple[int, ...] = (1,),
 ) -> None:
-    """Sections 2 and 3: peak memory and throughput from a small to a large job."""
+    """Sections 2 and 3: peak memory and throughput from a small to a large job, for each ``--fusion`` K."""
     print(
         f"\n2./3. job size sweep, tracks of {MEMORY_TRACK_LENGTH}, 400 images of {WIDTH}x{HEIGHT} "
         "(each run in a subprocess)"
     )
     print(
-        f"{'track kps':>9} {'refined':>8} {'total s':>8} {'peak RSS MB':>11} {'kp/s w/o decode':>15} {'net kp/s':>9}"
+        f"{'track kps':>9} {'fusion':>6} {'refined':>8} {'total s':>8} {'peak RSS MB':>11} "
+        f"{'kp/s w/o decode':>15} {'net kp/s':>9}"
     )
+    throughput = network_throughput(model, MEMORY_TRACK_LENGTH, network)
     for size in sizes:
         db = work / f"memory_{size}.db"
         make_database(db, names, size // len(names), MEMORY_TRACK_LENGTH)
-        run = run_child(db, work / "images", weights, threads)
-        row = {
-            **per_keypoint(run["report"]),
-            "peak_rss_mb": run["peak_rss_mb"],
-            "baseline_rss_mb": run["baseline_rss_mb"],
-            "seconds": run["report"]["seconds"],
-            "network_kp_per_s": network_throughput(model, MEMORY_TRACK_LENGTH, network),
-        }
-        results["memory"].append(row)
-        print(
-            f"{row['track_keypoints']:>9} {row['refined']:>8} {row['total_s']:>8.1f} {row['peak_rss_mb']:>11.0f} "
-            f"{row['kp_per_s_without_decoding']:>15.0f} {row['network_kp_per_s']:>9.0f}"
-        )
+        for fusion in fusions:
+            run = run_child(db, work / "images", weights, threads, fusion=fusion)
+            row = {
+                "fusion": fusion,
+                **per_keypoint(run["report"]),
+                "peak_rss_mb": run["peak_rss_mb"],
+                "baseline_rss_mb": run["baseline_rss_mb"],
+                "seconds": run["report"]["seconds"],
+                "network_kp_per_s": throughput,
+            }
+            results["memory"].append(row)
+            print(
+                f"{row['track_keypoints']:>9} {fusion:>6} {row['refined']:>8} {row['total_s']:>8.1f} "
+                f"{row['peak_rss_mb']:>11.0f} {row['kp_per_s_without_decoding']:>15.0f} "
+                f"{row['network_kp_per_s']:>9.0f}"
+            )
         for leftover in (db, Path(f"{db}-wal"), Path(f"{db}-shm"), db.with_name(db.stem + "_refined.db")):
             leftover.unlink(missing_ok=True)
-    if len(results["memory"]) > 1:
-        results["rss_rise_mb"] = results["memory"][-1]["peak_rss_mb"] - results["memory"][0]["peak_rss_mb"]
-        print(f"   peak RSS rise: {results['rss_rise_mb']:.0f} MB (target < 1024)")
+    for fusion in fusions:
+        rows = [r for r in results["memory"] if r["fusion"] == fusion]
+        if len(rows) > 1:
+            rise = rows[-1]["peak_rss_mb"] - rows[0]["peak_rss_mb"]
+            results.setdefault("rss_rise_mb_by_fusion", {})[str(fusion)] = rise
+            if fusion == fusions[0]:
+                results["rss_rise_mb"] = rise
+            print(f"   peak RSS rise, fusion {fusion}: {rise:.0f} MB (target < 1024)")
 
 
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "--child":
-        child(Path(sys.argv[2]), Path(sys.argv[3]), sys.argv[4], Path(sys.argv[5]), int(sys.argv[6]) or None)
+        child(
+            Path(sys.argv[2]),
+            Path(sys.argv[3]),
+            sys.argv[4],
+            Path(sys.argv[5]),
+            int(sys.argv[6]) or None,
+            int(sys.argv[7]),
+        )
         sys.exit(0)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -370,6 +405,11 @@ if __name__ == "__main__":
     parser.add_argument("--sizes", default="100000,2000000", help="track keypoints of the job-size sweep")
     parser.add_argument("--lengths", default=",".join(map(str, LENGTHS)), help="track lengths of the sweep")
     parser.add_argument("--threads", type=int, help="torch CPU threads (unset: torch's default)")
+    parser.add_argument(
+        "--fusion",
+        default="1",
+        help="comma-separated refine --fusion K of sections 1 and 2, the first the baseline of the ratios",
+    )
     parser.add_argument(
         "--sections",
         default="1,2,4",
@@ -393,4 +433,5 @@ if __name__ == "__main__":
         args.json,
         {int(s) for s in args.sections.split(",")},
         args.update_docs,
+        tuple(int(k) for k in args.fusion.split(",")),
     )

@@ -32,7 +32,7 @@ import numpy as np
 from xrefine_sfm import XRefineError, logger
 from xrefine_sfm.eth3d.dataset import Scene, find_scenes
 from xrefine_sfm.eth3d.report import tolerance_label, write_reports
-from xrefine_sfm.eth3d.runner import RunConfig, run_scene
+from xrefine_sfm.eth3d.runner import RunConfig, check_method, run_scene
 from xrefine_sfm.synthetic import generate_scene
 
 OFFICIAL_SECOND = "xrefine_small_general_adjust_only_second_keypoint.pth"
@@ -165,12 +165,17 @@ def main(
     verification: str = "known-pose",
     quiet: bool = False,
     passes: int = 1,
+    fusion: int = 1,
 ) -> dict:
-    """Raw, then every named set of weights, per scene on that scene's one matches database."""
+    """Raw, then every named set of weights, per scene on that scene's one matches database; with
+    ``fusion`` K > 1 each set of weights also as ``refine --fusion K`` (rows ``NAME_fusionK``), paired with
+    the same weights' single-reference rows."""
     output = Path(output)
     output.mkdir(parents=True, exist_ok=True)
     if passes < 1:
         raise XRefineError(f"--passes {passes}: need at least 1")
+    if fusion != 1:
+        check_method(f"xrefine-fusion{fusion}")  # refused before any scene runs
     config = RunConfig(
         features=(features,),
         verification=verification,
@@ -181,13 +186,21 @@ def main(
     for scene in scenes:
         results.append(run_scene(scene, output, features, "none", config))
         for name, spec in weights.items():
-            results.append(
-                run_scene(scene, output, features, "xrefine", replace(config, weights=spec), label=name)
-            )
+            weighted = replace(config, weights=spec)
+            results.append(run_scene(scene, output, features, "xrefine", weighted, label=name))
+            if fusion > 1:
+                method = f"xrefine-fusion{fusion}"
+                results.append(
+                    run_scene(scene, output, features, method, weighted, label=f"{name}_fusion{fusion}")
+                )
     (output / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     rows, table = write_reports(results, output)
     paired = paired_differences(results, baseline, features) if baseline else []
-    paired_table = paired_markdown(paired) if baseline else ""
+    if fusion > 1:  # fused minus single-reference, weights by weights
+        for name in weights:
+            own = [r for r in results if r["method"] in (name, f"{name}_fusion{fusion}")]
+            paired += paired_differences(own, name, features)
+    paired_table = paired_markdown(paired) if paired else ""
     (output / "paired.md").write_text(paired_table)
     summary = {
         "scenes": [s.name for s in scenes],
@@ -196,6 +209,7 @@ def main(
         "features": features,
         "verification": verification,
         "passes": passes,
+        "fusion": fusion,
         "means": rows,
         "paired": paired,
     }
@@ -258,6 +272,13 @@ if __name__ == "__main__":
         "passes or weights under the same name is refused, not reused",
     )
     parser.add_argument(
+        "--fusion",
+        type=int,
+        default=1,
+        help="K > 1: every set of weights also with refine --fusion K (rows NAME_fusionK), paired with "
+        "its single-reference rows",
+    )
+    parser.add_argument(
         "--output", type=Path, default=Path("outputs/bench_weights_eth3d"), help="output folder"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bars, only warnings")
@@ -284,6 +305,7 @@ if __name__ == "__main__":
             args.verification,
             args.quiet,
             args.passes,
+            args.fusion,
         )
     except XRefineError as err:
         raise SystemExit(f"error: {err}") from None
