@@ -196,8 +196,8 @@ def main(
     (output / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     rows, table = write_reports(results, output)
     paired = paired_differences(results, baseline, features) if baseline else []
-    if fusion > 1:  # fused minus single-reference, weights by weights
-        for name in weights:
+    if fusion > 1:  # fused minus single-reference, weights by weights (the baseline's own pair is above)
+        for name in (n for n in weights if n != baseline):
             own = [r for r in results if r["method"] in (name, f"{name}_fusion{fusion}")]
             paired += paired_differences(own, name, features)
     paired_table = paired_markdown(paired) if paired else ""

@@ -102,11 +102,11 @@ class RefineOptions:
         1,
         check=between(1, 4, "use 1 to 4"),
         help="anchors per track: 1 refines every member towards the one reference (--reference); K > 1 "
-        "aligns every keypoint of a track to each of its K best-connected keypoints by the network (K "
-        "network runs per keypoint, instead of the swapped check's 2) and places all of them, references "
-        "included, by a robust (Huber) least-squares solve per track, so one poor reference no longer "
-        "spoils its track. Replaces --symmetric and --min-similarity; needs --reference-mode resample; "
-        "measured in docs/refinement.md",
+        "aligns every keypoint of a track to each of its K best-connected keypoints by the network and "
+        "places all of them, references included, by a robust (Huber) least-squares solve per track, so "
+        "one poor reference no longer spoils its track; the swapped check (--symmetric, --min-similarity) "
+        "then judges the solved track from its reference: K + 1 network runs per keypoint against the "
+        "default's 2. Needs --reference-mode resample; measured in docs/refinement.md",
     )
     symmetric: bool = option(
         True,
