@@ -104,11 +104,11 @@ class RefineOptions:
         1,
         check=between(1, 4, "use 1 to 4"),
         help="anchors per track: 1 refines every member towards the one reference (--reference); K > 1 "
-        "aligns every keypoint of a track to each of its K best-connected keypoints by the network (K "
-        "network runs per keypoint, instead of the swapped check's 2) and places all of them, references "
-        "included, by a robust (Huber) least-squares solve per track, so one poor reference no longer "
-        "spoils its track. Replaces --symmetric and --min-similarity; needs --reference-mode resample; "
-        "measured in docs/refinement.md",
+        "aligns every keypoint of a track to each of its K best-connected keypoints by the network and "
+        "places all of them, references included, by a robust (Huber) least-squares solve per track, so "
+        "one poor reference no longer spoils its track; the swapped check (--symmetric, --min-similarity) "
+        "then judges the solved track from its reference: K + 1 network runs per keypoint against the "
+        "default's 2. Needs --reference-mode resample; measured in docs/refinement.md",
     )
     symmetric: bool = option(
         True,
@@ -204,10 +204,7 @@ class RefineOptions:
     @property
     def swapped_run(self) -> bool:
         """Whether the network runs a second time with the roles swapped (``passes.swapped_pass``): for the
-        symmetric estimate or the similarity gate. Not with ``fusion`` > 1, whose solve replaces it. Only in the ``resample`` mode, where the reference patch
-        is cut at the reference itself; the other modes keep the published model's placement as it is."""
-        return (
-            self.fusion == 1
-            and self.reference_mode == "resample"
-            and (self.symmetric or self.min_similarity > -1)
-        )
+        symmetric estimate or the similarity gate (with ``fusion`` > 1 on the solved track, from its
+        reference: ``fusion.check_in_reference_frame``). Only in the ``resample`` mode, where the reference
+        patch is cut at the reference itself; the other modes keep the published model's placement as it is."""
+        return self.reference_mode == "resample" and (self.symmetric or self.min_similarity > -1)
