@@ -84,14 +84,7 @@ def build_stars(tracks: Tracks, fusion: int) -> Stars:
     anchor_node = np.flatnonzero(rank < fusion)  # sorted by node, so by track, then place them by rank
     anchor_table = np.full((tracks.num_tracks, fusion), -1, np.int64)
     anchor_table[tracks.track[anchor_node], rank[anchor_node]] = anchor_node
-    star = Tracks(
-        image_id=tracks.image_id[node_of],
-        keypoint=np.zeros(len(node_of), np.int64),
-        track=np.repeat(np.arange(len(star_track), dtype=np.int64), star_len),
-        offsets=offsets,
-        degree=tracks.degree[node_of],
-        is_reference=is_reference,
-    )
+    star = tracks.regrouped(node_of, star_len, is_reference)
     return Stars(star, node_of, anchor_table[star_track, star_rank][star.track])
 
 

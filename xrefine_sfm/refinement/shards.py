@@ -109,17 +109,7 @@ def shard_work(run: RunContext, plan: ShardPlan, index: int) -> ShardWork:
     tracks = run.tracks
     shard = plan.tracks[index]
     nodes = _shard_nodes(tracks, shard)
-    lengths = tracks.lengths[shard]
-    offsets = np.zeros(len(shard) + 1, np.int64)
-    np.cumsum(lengths, out=offsets[1:])
-    local = Tracks(
-        image_id=tracks.image_id[nodes],
-        keypoint=np.empty(len(nodes), np.int64),
-        track=np.repeat(np.arange(len(shard), dtype=np.int64), lengths),
-        offsets=offsets,
-        degree=tracks.degree[nodes],
-        is_reference=tracks.is_reference[nodes],
-    )
+    local = tracks.regrouped(nodes, tracks.lengths[shard], tracks.is_reference[nodes])
     keypoints = {}
     for image_id, rows in _nodes_by_image(local):
         original = tracks.keypoint[nodes[rows]]

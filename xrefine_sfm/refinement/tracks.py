@@ -59,6 +59,21 @@ class Tracks:
     def __len__(self) -> int:
         return len(self.image_id)
 
+    def regrouped(self, nodes: np.ndarray, lengths: np.ndarray, is_reference: np.ndarray) -> Tracks:
+        """New tracks made of ``nodes`` of these (consecutive runs of ``lengths``, one per new track), for the
+        passes' views of a part of a run (a shard, a star around one anchor). Keypoint indices are left 0:
+        each caller numbers them in its own keypoint table."""
+        offsets = np.zeros(len(lengths) + 1, np.int64)
+        np.cumsum(lengths, out=offsets[1:])
+        return Tracks(
+            image_id=self.image_id[nodes],
+            keypoint=np.zeros(len(nodes), np.int64),
+            track=np.repeat(np.arange(len(lengths), dtype=np.int64), lengths),
+            offsets=offsets,
+            degree=self.degree[nodes],
+            is_reference=is_reference,
+        )
+
     def length_histogram(self) -> dict[int, int]:
         """Track length -> number of tracks."""
         values, counts = np.unique(self.lengths, return_counts=True)
