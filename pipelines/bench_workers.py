@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import os
 import sys
 import threading
@@ -81,6 +80,8 @@ def refine_side(database: Path, images: Path, output: Path, workers: int | None,
     """One refinement: seconds of the refinement proper, the load average, the workers' CPU share."""
     import distributed
 
+    from xrefine_sfm.refinement.dask_runner import start_local_cluster
+
     output.unlink(missing_ok=True)
     if workers is None:
         before = time.process_time()
@@ -92,9 +93,7 @@ def refine_side(database: Path, images: Path, output: Path, workers: int | None,
         return _row(report, seconds, load, cpu_share=used / wall, start=None)
     started = time.perf_counter()
     with (
-        distributed.LocalCluster(
-            n_workers=workers, threads_per_worker=1, dashboard_address=":0", silence_logs=logging.ERROR
-        ) as cluster,
+        start_local_cluster(workers) as cluster,
         distributed.Client(cluster) as client,
     ):
         start = time.perf_counter() - started

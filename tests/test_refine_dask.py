@@ -287,3 +287,22 @@ def test_an_image_a_worker_cannot_decode_is_one_line_and_nothing_written(scene, 
     ], err
     assert run.database.read_bytes() == before
     assert sorted(p.name for p in run.database.parent.iterdir()) == [run.database.name]
+
+
+@pytest.mark.slow  # starts a local cluster
+def test_local_workers_keep_glibcs_own_trim_threshold(monkeypatch):
+    """Dask's nanny gives workers MALLOC_TRIM_THRESHOLD_=65536 (its default config), which pins glibc's mmap
+    threshold too and made one worker take 31.5 s where one process took 17.6 (bench_workers.py). The
+    local cluster that --dask-workers starts must not pass it on, and must leave the config as it was.
+    (A nanny of Dask's defaults also sets it in its own process, which the workers of later clusters
+    inherit, as they would a value the user set: this test starts from an environment without it.)"""
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
+    from xrefine_sfm.refinement.cluster_options import ClusterOptions
+    from xrefine_sfm.refinement.dask_runner import LOCAL_TRIM_KEY, DaskRefiner
+
+    with DaskRefiner.connect(ClusterOptions(dask_workers=1)) as refiner:
+        seen = refiner.client.run(lambda: os.environ.get("MALLOC_TRIM_THRESHOLD_"))
+    assert list(seen.values()) == [None]
+    import dask
+
+    assert dask.config.get(LOCAL_TRIM_KEY) == 65536  # the caller's config is untouched

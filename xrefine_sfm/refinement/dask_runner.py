@@ -31,6 +31,7 @@ from tqdm import tqdm
 from .. import XRefineError, logger
 
 try:
+    import dask
     import distributed
 except ModuleNotFoundError as err:  # the optional extra
     raise XRefineError(
@@ -82,6 +83,26 @@ def refine_shard(
     return ShardResult(work.index, refinement.moved, refinement.new_xy, confidence, refinement.kept, stats)
 
 
+# Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536, which also stops glibc from raising its
+# mmap threshold: every large numpy/torch temporary of a shard is then mapped and unmapped anew. Unset for
+# the local clusters started here, one worker refines 132,713 track keypoints in 18.7 s instead of 31.5 s
+# (pipelines/bench_workers.py, docs/cluster.md); workers started elsewhere: see docs/cluster.md.
+LOCAL_TRIM_KEY = "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_"
+
+
+def start_local_cluster(workers: int) -> distributed.LocalCluster:
+    """A cluster of ``workers`` single-threaded worker processes on this machine, as ``--dask-workers``
+    starts it (without Dask's trim threshold; the benchmarks start theirs here too)."""
+    with dask.config.set({LOCAL_TRIM_KEY: None}):  # read by each worker's nanny as it starts, here
+        return distributed.LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=":0",  # any free port: 8787 may be taken
+            silence_logs=logging.CRITICAL,  # a shard's error reaches the client as one line
+        )
+
+
 class DaskRefiner:
     """A connected Dask client (and the local cluster it started, if any) that refines runs shard by shard."""
 
@@ -94,14 +115,7 @@ class DaskRefiner:
         """The cluster of ``options``: a local one of ``dask_workers`` processes, started here and closed on
         exit, or the scheduler at ``dask_scheduler`` (one line and exit 2 when it cannot be reached)."""
         if options.dask_workers is not None:
-            cluster = distributed.LocalCluster(
-                n_workers=options.dask_workers,
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=":0",  # any free port: 8787 may be taken
-                silence_logs=logging.CRITICAL,  # a shard's error reaches the client as one line
-            )
-            with cluster, distributed.Client(cluster) as client:
+            with start_local_cluster(options.dask_workers) as cluster, distributed.Client(cluster) as client:
                 yield cls(
                     client,
                     options,
