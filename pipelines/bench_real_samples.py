@@ -4,6 +4,7 @@ The trainer's validation rows (``training.validation.summarise``), scored agains
 photo sets instead of a render's truth: ``pixel`` (both keypoints on the pixel grid, member its own
 detection, target the label of the reference's pixel centre), ``sift`` / ``resampled`` (sub-pixel
 detections; the reference patch cut at trunc(kp) or resampled at the sub-pixel reference, as ``refine`` runs),
+``across`` (the resampled row's error across the epipolar line only: what a track's depth error cannot move),
 ``gauss`` (label + the caches' Gaussian noise). Median and p90 px, before and after refinement, per photo
 set and split. The labels carry their own error (``bench_track_labels.py``: median ~0.08 px on renders), so
 these rows tell which network follows real photos' tracks better, not the absolute accuracy. This is what a
@@ -27,7 +28,7 @@ from xrefine_sfm.training.cache import build_cache, recorded_config
 from xrefine_sfm.training.samples import SampleSet
 from xrefine_sfm.training.validation import summarise
 
-ROWS = ("pixel", "sift", "resampled", "gauss")
+ROWS = ("pixel", "sift", "resampled", "across", "gauss")
 
 
 def parse_weights(specs: list[str]) -> dict[str, str]:

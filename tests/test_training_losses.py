@@ -23,6 +23,15 @@ def test_endpoint_loss_hand_values():
     assert charbonnier(torch.tensor(0.01), eps=0.25).item() == pytest.approx(0.01**2 / 0.5, rel=1e-2)
 
 
+def test_endpoint_loss_with_normals_counts_the_component_along_them():
+    pred = torch.tensor([[3.0, 4.0], [3.0, 4.0]])
+    target = torch.zeros(2, 2)
+    normals = torch.tensor([[0.6, -0.8], [0.0, 0.0]])  # first row: |3 * 0.6 - 4 * 0.8| = 1.4; second: all 5
+    assert endpoint_loss(pred, target, eps=0.25, normals=normals).item() == pytest.approx(
+        (math.sqrt(1.96 + 0.0625) + math.sqrt(25.0625) - 0.5) / 2, rel=1e-6
+    )
+
+
 def sideways_translation():
     """Cameras side by side: R = I, t = (1, 0, 0), so E = [t]x and epipolar lines are image rows."""
     E = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])

@@ -143,9 +143,10 @@ def test_train_uses_the_photo_cache_for_training_and_its_held_out_set_for_valida
     args = ["train", "--run-dir", str(tmp_path / "run"), "--cache-dir", str(tmp_path / "synthetic"),
             "--train-scenes", "0", "--val-scenes", "0", "--photo-pairs", "1", "--extra-cache", str(cache),
             "--val-cache", str(held_out), "--steps", "2", "--batch-size", "32", "--checkpoint-every", "2",
-            "--val-samples", "1000", "--quiet"]  # fmt: skip
+            "--val-samples", "1000", "--real-loss", "epipolar", "--quiet"]  # fmt: skip
     assert cli_main(args) == 0
     meta = json.loads((tmp_path / "run" / "best.json").read_text())["provenance"]
+    assert meta["config"]["real_loss"] == "epipolar"
     extra = meta["data"]["extra_caches"][0]
     assert extra["train_samples"] == report["sets"]["room"]["samples"]["samples"]
     assert meta["data"]["val_cache"] == str(held_out) and meta["data"]["val_samples"] == 1000

@@ -21,7 +21,7 @@ from ..sfm.features import DETECTORS
 from ..training.cache import CacheConfig, build_cache, load_split, recorded_config
 from ..training.pairs import MEMBER_RULES, MemberRule, SampleCounts
 from ..training.samples import mix
-from ..training.trainer import FAR_DETECTION_PX, LOSSES, REFERENCE_TARGETS, TrainConfig, train
+from ..training.trainer import FAR_DETECTION_PX, LOSSES, REAL_LOSSES, REFERENCE_TARGETS, TrainConfig, train
 
 DEFAULT_CACHE = Path("/tmp/xrefine_train_cache")
 DEFAULTS = TrainConfig()
@@ -54,6 +54,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=DEFAULTS.loss,
         help="epe: robust end-point distance to the exact correspondence; sampson: the paper's "
         "truncated epipolar loss (uses posed scenes only)",
+    )
+    parser.add_argument(
+        "--real-loss",
+        choices=REAL_LOSSES,
+        default=DEFAULTS.real_loss,
+        help="second head, epe loss: the loss of the samples from real photos (--extra-cache of "
+        "train-samples): epe, the whole distance to the depth-based label; epipolar, only its part across "
+        "the epipolar line, which the track's depth error cannot move (a pose-only signal that keeps the "
+        "lens distortion); the other samples keep epe",
     )
     parser.add_argument(
         "--loss-eps",
@@ -311,6 +320,7 @@ def run(args: argparse.Namespace) -> int:
         variant=args.variant,
         loss=args.loss,
         loss_eps=args.loss_eps,
+        real_loss=args.real_loss,
         reference_target=args.reference_target,
         steps=args.steps,
         batch_size=args.batch_size,

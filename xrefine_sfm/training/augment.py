@@ -15,6 +15,8 @@ FLIP_X = np.array([[-1.0, 0.0], [0.0, 1.0]])
 FLIP_Y = np.array([[1.0, 0.0], [0.0, -1.0]])
 SWAP = np.array([[0.0, 1.0], [1.0, 0.0]])
 PATCH_KEYS = {"patch1", "patch2", "patch1_exact"}
+# vectors in patch coordinates (the epipolar normals of ``batches.add_epipolar_normals`` turn with the deltas)
+VECTOR_KEYS = {"gt1", "gt2", "gt2_exact", "offset1", "offset2", "epipolar_normal"}
 GAIN_RANGE = (0.8, 1.25)
 BIAS_RANGE = (-0.08, 0.08)
 
@@ -54,7 +56,7 @@ def random_dihedral(batch: dict[str, torch.Tensor], rng: np.random.Generator) ->
         A = torch.from_numpy(dihedral_matrix(t)).float()
         for key in PATCH_KEYS & batch.keys():
             out[key][idx] = dihedral_patches(batch[key][idx], t)
-        for key in ("gt1", "gt2", "gt2_exact", "offset1", "offset2"):
+        for key in VECTOR_KEYS & batch.keys():
             out[key][idx] = batch[key][idx] @ A.T
         out["jacobian"][idx] = A @ batch["jacobian"][idx] @ A.T  # A^-1 = A^T for these
     return out

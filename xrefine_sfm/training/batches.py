@@ -6,7 +6,8 @@ import numpy as np
 import torch
 
 from .augment import photometric_jitter, random_dihedral
-from .samples import SampleSet
+from .losses import epipolar_normals
+from .samples import KINDS, SampleSet
 
 PATCH_FIELDS = ("patch1", "patch2", "patch1_exact")
 VECTOR_FIELDS = ("base1", "base2", "offset1", "offset2", "gt1", "gt2", "gt2_exact", "jacobian")
@@ -42,6 +43,27 @@ def resample_references(
     return batch
 
 
+def add_epipolar_normals(
+    batch: dict[str, torch.Tensor], samples: SampleSet, index: np.ndarray, kinds: tuple[str, ...]
+) -> dict[str, torch.Tensor]:
+    """``epipolar_normal`` [B, 2]: for the posed samples of ``kinds``, the unit normal of the epipolar line of
+    the sub-pixel reference in image 2 (the end-point loss then counts only the error across it); zeros for
+    the others, whose whole error counts."""
+    chosen = (
+        torch.from_numpy(np.isin(samples.kind[index], [KINDS.index(k) for k in kinds])) & batch["has_pose"]
+    )
+    normals = torch.zeros_like(batch["gt2"])
+    if chosen.any():
+        normals[chosen] = epipolar_normals(
+            (batch["base1"] + batch["offset1"])[chosen],
+            batch["essential"][chosen],
+            batch["intrinsics1"][chosen],
+            batch["intrinsics2"][chosen],
+        )
+    batch["epipolar_normal"] = normals
+    return batch
+
+
 def training_batch(
     samples: SampleSet,
     index: np.ndarray,
@@ -49,8 +71,11 @@ def training_batch(
     dihedral: bool,
     jitter: bool,
     resampled: float = 0.0,
+    epipolar_kinds: tuple[str, ...] = (),
 ) -> dict[str, torch.Tensor]:
     batch = gather(samples, index)
+    if epipolar_kinds:  # before the dihedral transforms, which turn the normals with the deltas
+        batch = add_epipolar_normals(batch, samples, index, epipolar_kinds)
     if resampled > 0:  # no random draw otherwise: runs without it stay as they were
         batch = resample_references(batch, rng, resampled)
     if dihedral:

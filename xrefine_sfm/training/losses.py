@@ -5,6 +5,11 @@
 - ``sampson_loss``: the paper's truncated epipolar objective for data that has only poses: the Sampson
   distance of the refined match in normalised camera coordinates, divided by the squared threshold
   (threshold / mean focal length) and capped at 1 (MSAC-like). It cannot see motion along the epipolar line.
+- ``endpoint_loss`` with ``normals``: only the error's component across the epipolar line counts
+  (``epipolar_normals``), measured from the label. For labels whose error lies along that line (real photos
+  labelled by a track's bundle-adjusted depth), it is the pose-only signal of the Sampson loss, and taken
+  relative to the label it keeps the lens distortion that a pinhole Sampson distance would teach (the
+  labels of the aerial sets lie 1.6-2.7 px median off their pinhole epipolar lines).
 """
 
 from __future__ import annotations
@@ -20,9 +25,20 @@ def charbonnier(distance: torch.Tensor, eps: float = CHARBONNIER_EPS) -> torch.T
     return torch.sqrt(distance * distance + eps * eps) - eps
 
 
-def endpoint_loss(pred: torch.Tensor, target: torch.Tensor, eps: float = CHARBONNIER_EPS) -> torch.Tensor:
-    """Mean Charbonnier end-point error of [N, 2] predictions against [N, 2] targets."""
-    return charbonnier(torch.linalg.vector_norm(pred - target, dim=-1), eps).mean()
+def endpoint_loss(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    eps: float = CHARBONNIER_EPS,
+    normals: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Mean Charbonnier end-point error of [N, 2] predictions against [N, 2] targets; where a row of
+    ``normals`` [N, 2] holds a unit vector, only the error's component along it counts (rows of zeros: all)."""
+    error = pred - target
+    distance = torch.linalg.vector_norm(error, dim=-1)
+    if normals is not None:
+        across = normals.abs().sum(-1) > 0
+        distance = torch.where(across, (error * normals).sum(-1).abs(), distance)
+    return charbonnier(distance, eps).mean()
 
 
 def normalise(points: torch.Tensor, intrinsics: torch.Tensor) -> torch.Tensor:
@@ -58,3 +74,14 @@ def sampson_loss(
     tau2 = (threshold / mean_focal) ** 2
     per_match = torch.where(d < tau2, d / tau2, torch.ones_like(d))
     return per_match.mean().float()
+
+
+def epipolar_normals(
+    points1: torch.Tensor, essential: torch.Tensor, intrinsics1: torch.Tensor, intrinsics2: torch.Tensor
+) -> torch.Tensor:
+    """Unit normals [N, 2], in image-2 pixels, of the epipolar lines of image-1 pixel points [N, 2] (pinhole;
+    lens distortion turns a line's direction by far less than it moves the line)."""
+    line = torch.einsum("nij,nj->ni", essential.double(), normalise(points1.double(), intrinsics1.double()))
+    # a x + b y + c = 0 in normalised coordinates, x = (u - cx) / fx: the pixel normal is (a / fx, b / fy)
+    normal = line[:, :2] / intrinsics2[:, :2].double()
+    return (normal / torch.linalg.vector_norm(normal, dim=-1, keepdim=True).clamp_min(1e-300)).float()

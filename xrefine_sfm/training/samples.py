@@ -35,6 +35,7 @@ KINDS = (
     "real-detected",
 )
 DETECTED_KINDS = ("scene-detected", "photo-detected", "real-detected")  # members that are real detections
+REAL_KINDS = ("real-sift", "real-detected")  # labelled by a reconstruction's depth (``tracks``), not exact
 PER_SAMPLE = (
     "patch1",
     "patch2",

@@ -27,10 +27,13 @@ from .checkpoint import CHECKPOINT_NAME, TrainState, generator_from_state, load_
 from .curves import plot, write_csv
 from .init import initialise
 from .losses import CHARBONNIER_EPS, endpoint_loss, sampson_loss
-from .samples import DETECTED_KINDS, KINDS, SampleSet
+from .samples import DETECTED_KINDS, KINDS, REAL_KINDS, SampleSet
 from .validation import summarise
 
 LOSSES = ("epe", "sampson")
+# The loss of the samples from real photos: "epipolar" counts only the error across the epipolar line, the
+# part of a depth-based label that the track's depth error cannot move.
+REAL_LOSSES = ("epe", "epipolar")
 REFERENCE_TARGETS = ("centre", "exact")
 # Settings a resumed run may change; everything else must match the checkpoint.
 RESUMABLE_CHANGES = ("steps", "checkpoint_every", "bf16")
@@ -45,6 +48,8 @@ class TrainConfig:
     # Charbonnier eps of the end-point loss (px): quadratic below, linear above. Small = median-seeking and
     # robust; larger weights the 0.5-2 px errors more (1.0 and 3.0 did not improve the two-view tail).
     loss_eps: float = CHARBONNIER_EPS
+    # With the epe loss: the loss of the real-photo samples (REAL_KINDS); the others keep the whole end point.
+    real_loss: str = "epe"
     # Second-only head: "centre" = the member goes to the correspondence of the reference's pixel centre,
     # "exact" = to the correspondence of the sub-pixel reference (which the network cannot see).
     reference_target: str = "centre"
@@ -72,6 +77,10 @@ class TrainConfig:
     def validate(self) -> None:
         if self.loss not in LOSSES:
             raise XRefineError(f"--loss {self.loss}: choose from {', '.join(LOSSES)}")
+        if self.real_loss not in REAL_LOSSES:
+            raise XRefineError(f"--real-loss {self.real_loss}: choose from {', '.join(REAL_LOSSES)}")
+        if self.real_loss == "epipolar" and (self.head != "second" or self.loss != "epe"):
+            raise XRefineError("--real-loss epipolar: only for the second-only head with the epe loss")
         if self.reference_target not in REFERENCE_TARGETS:
             raise XRefineError(
                 f"--reference-target {self.reference_target}: choose from {', '.join(REFERENCE_TARGETS)}"
@@ -125,7 +134,7 @@ def objective(model: XRefineNet, batch: dict[str, torch.Tensor], config: TrainCo
         x2 = batch["base2"] + d2
         return sampson_loss(x1, x2, batch["essential"], batch["intrinsics1"], batch["intrinsics2"])
     if config.head == "second":
-        return endpoint_loss(d2, gt2, config.loss_eps)
+        return endpoint_loss(d2, gt2, config.loss_eps, batch.get("epipolar_normal"))
     return 0.5 * (endpoint_loss(d1, gt1, config.loss_eps) + endpoint_loss(d2, gt2, config.loss_eps))
 
 
@@ -135,11 +144,32 @@ def training_indices(samples: SampleSet, config: TrainConfig) -> np.ndarray:
     index = np.flatnonzero(samples.pair >= 0) if config.loss == "sampson" else np.arange(len(samples))
     if len(index) == 0:
         raise XRefineError("no training samples usable with this loss (the Sampson loss needs posed scenes)")
+    real = np.isin(samples.kind, [KINDS.index(k) for k in REAL_KINDS]) & (samples.pair >= 0)
+    if config.real_loss == "epipolar" and not real.any():
+        raise XRefineError(
+            "--real-loss epipolar: no posed samples from real photos to use it on "
+            "(give a cache of xrefine-sfm train-samples with --extra-cache)"
+        )
     if config.far_detections_weight > 1:
         detected = np.isin(samples.kind[index], [KINDS.index(k) for k in DETECTED_KINDS])
         far = index[detected & (np.linalg.norm(samples.gt2[index], axis=1) >= FAR_DETECTION_PX)]
         index = np.concatenate([index] + [far] * (config.far_detections_weight - 1))
     return index
+
+
+def draw_batch(
+    samples: SampleSet, index: np.ndarray, rng: np.random.Generator, config: TrainConfig
+) -> dict[str, torch.Tensor]:
+    """The training batch of the samples at ``index``, prepared and augmented as ``config`` asks."""
+    return training_batch(
+        samples,
+        index,
+        rng,
+        dihedral=config.augment and config.loss != "sampson",  # E lives in image coordinates: no transforms
+        jitter=config.augment,
+        resampled=config.resampled_references,
+        epipolar_kinds=REAL_KINDS if config.real_loss == "epipolar" else (),
+    )
 
 
 def start_from(model: XRefineNet, weights: str) -> None:
@@ -210,7 +240,6 @@ def train(
         state = TrainState()
     rng = generator_from_state(state.rng_state, config.seed)
     index = training_indices(train_set, config)
-    dihedral = config.augment and config.loss != "sampson"  # E lives in image coordinates: no transforms
 
     def checkpoint(train_loss: float) -> None:
         metrics = summarise(model, val_set)
@@ -258,14 +287,7 @@ def train(
     while state.step < config.steps:
         for group in optimizer.param_groups:
             group["lr"] = lr_at(state.step, config)
-        batch = training_batch(
-            train_set,
-            index[rng.integers(0, len(index), config.batch_size)],
-            rng,
-            dihedral=dihedral,
-            jitter=config.augment,
-            resampled=config.resampled_references,
-        )
+        batch = draw_batch(train_set, index[rng.integers(0, len(index), config.batch_size)], rng, config)
         if target.type != "cpu":
             batch = {k: v.to(target, non_blocking=True) for k, v in batch.items()}
         loss = objective(model, batch, config)

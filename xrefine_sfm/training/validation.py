@@ -9,6 +9,8 @@ Rows (validation uses held-out scenes; photo-warp samples count the same way whe
   unless the cache was built with another ``--member-noise``, so compare such rows within one cache).
 - ``resampled`` (second-only head): the sift row's detections with the reference patch cut by bilinear
   sampling at the sub-pixel reference, as ``refine``'s default reference mode runs; truth as in ``sift``.
+- ``across`` (second-only head, real photos with poses): the resampled row's error across the epipolar line
+  only, the part of a depth-based label that its track's depth error cannot move.
 Second-only head: distance of the member to its truth. Two-view head: *match* error, how far the refined
 pair is from corresponding, |(x2 - g2) - J (x1 - g1)|, which needs no choice of where the pair should meet.
 """
@@ -20,7 +22,8 @@ import torch
 
 from ..network.model import XRefineNet
 from .batches import gather
-from .samples import DETECTED_KINDS, KINDS, SampleSet
+from .losses import epipolar_normals
+from .samples import DETECTED_KINDS, KINDS, REAL_KINDS, SampleSet
 
 ROWS = {
     "pixel": DETECTED_KINDS,
@@ -80,6 +83,25 @@ def errors(samples: SampleSet, head: str, d1: np.ndarray, d2: np.ndarray, row: s
     }
 
 
+def across_row(samples: SampleSet, delta: np.ndarray) -> dict[str, float]:
+    """``across``: the resampled row's error across the epipolar line, for the posed real-photo samples, whose
+    labels a track's depth error moves along that line only; empty where there are none."""
+    posed = np.flatnonzero(np.isin(samples.kind, [KINDS.index(k) for k in REAL_KINDS]) & (samples.pair >= 0))
+    if not len(posed):
+        return {}
+    sub = samples.subset(posed)
+    batch = gather(sub, np.arange(len(sub)))
+    normals = epipolar_normals(
+        batch["base1"] + batch["offset1"], batch["essential"], batch["intrinsics1"], batch["intrinsics2"]
+    ).numpy()
+    out = {}
+    for stage, start in (("before", sub.offset2), ("after", delta[posed])):
+        err = np.abs(((start - sub.gt2_exact) * normals).sum(1))
+        out[f"across_{stage}_median"] = float(np.median(err))
+        out[f"across_{stage}_p90"] = float(np.percentile(err, 90))
+    return out
+
+
 def summarise(model: XRefineNet, samples: SampleSet) -> dict[str, float]:
     """Flat dict ``<row>_<stage>_<median|p90>`` (px) plus ``score`` (lower is better, for model selection)."""
     d1, d2 = predict(model, samples)
@@ -95,9 +117,11 @@ def summarise(model: XRefineNet, samples: SampleSet) -> dict[str, float]:
     detected = np.flatnonzero(np.isin(samples.kind, [KINDS.index(k) for k in ROWS["sift"]]))
     if model.head == "second" and len(detected):
         sub = samples.subset(detected)
-        err = np.linalg.norm(predict(model, sub, first="patch1_exact")[1] - sub.gt2_exact, axis=1)
+        delta = predict(model, sub, first="patch1_exact")[1]
+        err = np.linalg.norm(delta - sub.gt2_exact, axis=1)
         out["resampled_after_median"] = float(np.median(err))
         out["resampled_after_p90"] = float(np.percentile(err, 90))
+        out.update(across_row(sub, delta))
     key = "pixel" if "pixel_after_median" in out else "gauss"
     out["score"] = 0.5 * (out[f"{key}_after_median"] + out[f"{key}_after_p90"])
     return out
