@@ -503,3 +503,17 @@ def test_far_detections_weight_repeats_only_far_detected_members(tiny_set):
     assert (training_indices(samples, TrainConfig()) == np.arange(len(samples))).all()
     with pytest.raises(XRefineError, match="--far-detections-weight 0"):
         TrainConfig(far_detections_weight=0).validate()
+    # real-photo detections get their own weight; without one they take the synthetic weight
+    samples.kind[:2] = KINDS.index("real-detected")
+    samples.kind[5:7] = KINDS.index("real-detected")
+    counts = np.bincount(
+        training_indices(samples, TrainConfig(far_detections_weight=5, real_far_detections_weight=2)),
+        minlength=len(samples),
+    )
+    assert (counts[:2] == 2).all() and (counts[2:5] == 5).all() and (counts[5:] == 1).all()
+    same = np.bincount(
+        training_indices(samples, TrainConfig(far_detections_weight=4)), minlength=len(samples)
+    )
+    assert (same[:5] == 4).all() and (same[5:] == 1).all()
+    with pytest.raises(XRefineError, match="--real-far-detections-weight 0"):
+        TrainConfig(real_far_detections_weight=0).validate()

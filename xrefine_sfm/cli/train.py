@@ -96,6 +96,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "as often (they are rare in the cache but common in XFeat-like matches)",
     )
     parser.add_argument(
+        "--real-far-detections-weight",
+        type=int,
+        default=DEFAULTS.real_far_detections_weight,
+        metavar="W",
+        help="the same for the samples from real photos (--extra-cache of train-samples), whose far "
+        "members are the least sure labels (default: --far-detections-weight)",
+    )
+    parser.add_argument(
         "--steps", type=int, default=DEFAULTS.steps, help="total optimisation steps of the run"
     )
     parser.add_argument("--batch-size", type=int, default=DEFAULTS.batch_size, help="patch pairs per step")
@@ -331,6 +339,7 @@ def run(args: argparse.Namespace) -> int:
         augment=not args.no_augment,
         resampled_references=args.resampled_references,
         far_detections_weight=args.far_detections_weight,
+        real_far_detections_weight=args.real_far_detections_weight,
         bf16=args.bf16,
         seed=args.seed,
         init_weights=args.init_weights,

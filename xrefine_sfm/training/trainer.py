@@ -66,6 +66,10 @@ class TrainConfig:
     # Detected members that start >= FAR_DETECTION_PX from their truth are drawn this many times as often: they
     # are ~4 % of the detections in the cache, yet XFeat-like matches have many of them (see docs/experiments.md).
     far_detections_weight: int = 1
+    # The same for the real-photo samples (REAL_KINDS); None = far_detections_weight. Their far members are the
+    # least sure labels (a detection 2 px from its label is as likely a depth error), while the synthetic ones
+    # keep the reach to far matches that a real share would otherwise dilute.
+    real_far_detections_weight: int | None = None
     # Encoder and attention in bfloat16 autocast (~1.8x faster on CPUs with AMX/AVX-512-BF16); the score map and
     # soft-argmax stay float32, since bfloat16 would quantise the deltas to ~0.04 px. Validation is float32.
     bf16: bool = False
@@ -91,6 +95,10 @@ class TrainConfig:
             raise XRefineError("--resampled-references: only for the second-only head with the epe loss")
         if self.far_detections_weight < 1:
             raise XRefineError(f"--far-detections-weight {self.far_detections_weight}: must be at least 1")
+        if self.real_far_detections_weight is not None and self.real_far_detections_weight < 1:
+            raise XRefineError(
+                f"--real-far-detections-weight {self.real_far_detections_weight}: must be at least 1"
+            )
         if not self.loss_eps > 0:
             raise XRefineError(f"--loss-eps {self.loss_eps}: must be positive")
         if self.steps < 1 or self.batch_size < 1 or self.checkpoint_every < 1:
@@ -144,16 +152,24 @@ def training_indices(samples: SampleSet, config: TrainConfig) -> np.ndarray:
     index = np.flatnonzero(samples.pair >= 0) if config.loss == "sampson" else np.arange(len(samples))
     if len(index) == 0:
         raise XRefineError("no training samples usable with this loss (the Sampson loss needs posed scenes)")
-    real = np.isin(samples.kind, [KINDS.index(k) for k in REAL_KINDS]) & (samples.pair >= 0)
-    if config.real_loss == "epipolar" and not real.any():
+    real = np.isin(samples.kind, [KINDS.index(k) for k in REAL_KINDS])
+    if config.real_loss == "epipolar" and not (real & (samples.pair >= 0)).any():
         raise XRefineError(
             "--real-loss epipolar: no posed samples from real photos to use it on "
             "(give a cache of xrefine-sfm train-samples with --extra-cache)"
         )
-    if config.far_detections_weight > 1:
+    real_weight = config.far_detections_weight
+    if config.real_far_detections_weight is not None:
+        real_weight = config.real_far_detections_weight
+    if config.far_detections_weight > 1 or real_weight > 1:
         detected = np.isin(samples.kind[index], [KINDS.index(k) for k in DETECTED_KINDS])
-        far = index[detected & (np.linalg.norm(samples.gt2[index], axis=1) >= FAR_DETECTION_PX)]
-        index = np.concatenate([index] + [far] * (config.far_detections_weight - 1))
+        far = detected & (np.linalg.norm(samples.gt2[index], axis=1) >= FAR_DETECTION_PX)
+        far_real = far & real[index]
+        index = np.concatenate(
+            [index]
+            + [index[far & ~far_real]] * (config.far_detections_weight - 1)
+            + [index[far_real]] * (real_weight - 1)
+        )
     return index
 
 
