@@ -5,7 +5,9 @@ photo sets instead of a render's truth: ``pixel`` (both keypoints on the pixel g
 detection, target the label of the reference's pixel centre), ``sift`` / ``resampled`` (sub-pixel
 detections; the reference patch cut at trunc(kp) or resampled at the sub-pixel reference, as ``refine`` runs),
 ``across`` (the resampled row's error across the epipolar line only: what a track's depth error cannot move),
-``gauss`` (label + the caches' Gaussian noise). Median and p90 px, before and after refinement, per photo
+``gauss`` (label + the caches' Gaussian noise). A second table splits the across row by the in-plane rotation
+between the two views (the rotation of the samples' Jacobian): the network sees both patches upright, and
+that is where it adds its tail on these photos. Median and p90 px, before and after refinement, per photo
 set and split. The labels carry their own error (``bench_track_labels.py``: median ~0.08 px on renders), so
 these rows tell which network follows real photos' tracks better, not the absolute accuracy. This is what a
 snapshot of a fine-tune on real samples is chosen on (the cache's validation sets, never the validation
@@ -25,10 +27,32 @@ import torch
 
 from xrefine_sfm.network.weights import load_weights
 from xrefine_sfm.training.cache import build_cache, recorded_config
-from xrefine_sfm.training.samples import SampleSet
-from xrefine_sfm.training.validation import summarise
+from xrefine_sfm.training.samples import KINDS, SampleSet
+from xrefine_sfm.training.validation import across_row, predict, summarise
 
 ROWS = ("pixel", "sift", "resampled", "across", "gauss")
+ROTATION_BUCKETS = ((0, 15), (15, 30), (30, 180))  # degrees, the last one closed
+
+
+def in_plane_rotation_deg(jacobian: np.ndarray) -> np.ndarray:
+    """|angle| in [0, 180] deg of the rotation in [N, 2, 2] Jacobians (that of their closest similarity)."""
+    return np.degrees(
+        np.abs(np.arctan2(jacobian[:, 1, 0] - jacobian[:, 0, 1], jacobian[:, 0, 0] + jacobian[:, 1, 1]))
+    )
+
+
+def rotation_rows(model, samples: SampleSet) -> dict[str, dict[str, float]]:
+    """The across row of the detected members per bucket of the views' in-plane rotation, with its share."""
+    detected = samples.subset(np.flatnonzero(samples.kind == KINDS.index("real-detected")))
+    delta = predict(model, detected, first="patch1_exact")[1]
+    rotation = in_plane_rotation_deg(detected.jacobian.astype(np.float64))
+    out = {}
+    for low, high in ROTATION_BUCKETS:
+        chosen = np.flatnonzero((rotation >= low) & ((rotation < high) | (high == 180)))
+        row = across_row(detected.subset(chosen), delta[chosen]) if len(chosen) else {}
+        if row:
+            out[f"{low}-{high}"] = {"share": len(chosen) / len(detected), **row}
+    return out
 
 
 def parse_weights(specs: list[str]) -> dict[str, str]:
@@ -54,6 +78,22 @@ def markdown(result: dict) -> str:
                 + " | ".join(row_text(scores, r) for r in ROWS)
                 + " |"
             )
+    lines += [
+        "",
+        "| set | weights | "
+        + " | ".join(f"across p90 px, {low}-{high} deg (share)" for low, high in ROTATION_BUCKETS)
+        + " |",
+        "|---|---|" + "---|" * len(ROTATION_BUCKETS),
+    ]
+    for name, entry in result["sets"].items():
+        for weights, buckets in entry["by_rotation"].items():
+            cells = [
+                f"{b['across_before_p90']:.3f} -> {b['across_after_p90']:.3f} ({100 * b['share']:.0f} %)"
+                if (b := buckets.get(f"{low}-{high}"))
+                else "-"
+                for low, high in ROTATION_BUCKETS
+            ]
+            lines.append(f"| {name} | {weights} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -94,6 +134,7 @@ def main(argv: list[str] | None = None) -> dict:
                 "split": split,
                 "samples": len(samples),
                 "scores": {weights: summarise(model, samples) for weights, model in models.items()},
+                "by_rotation": {weights: rotation_rows(model, samples) for weights, model in models.items()},
             }
     import doc_tables  # pipelines/, this script's folder, is on sys.path
 
