@@ -25,6 +25,7 @@ from conftest import build_planar_scene
 from test_refine_errors import refine_error
 
 from xrefine_sfm.cli import main
+from xrefine_sfm.refinement import shards
 from xrefine_sfm.refinement.engine import refine_database
 from xrefine_sfm.refinement.shards import plan_shards
 from xrefine_sfm.refinement.tracks import Tracks
@@ -201,6 +202,39 @@ def test_the_plan_depends_only_on_the_tracks():
     second = plan_shards(sequence_tracks(120, seed=1)[0], 1000)
     assert len(first) == len(second) > 3
     assert all(np.array_equal(a, b) for a, b in zip(first.tracks, second.tracks))
+
+
+def test_the_plan_is_the_same_whatever_the_chunks_of_nodes(monkeypatch):
+    """The planner goes through the nodes in chunks of whole tracks (bounded memory at 10^5 images): chunks
+    of a few nodes give the shards and decodes of one chunk."""
+    tracks, _ = sequence_tracks(120, seed=2)
+    whole = plan_shards(tracks, 1000)
+    monkeypatch.setattr(shards, "_NODE_CHUNK", 7)  # smaller than some tracks: chunks end at track ends
+    chunked = plan_shards(tracks, 1000)
+    assert len(chunked) == len(whole) > 3 and chunked.decodes == whole.decodes
+    assert all(np.array_equal(a, b) for a, b in zip(whole.tracks, chunked.tracks))
+
+
+def test_a_dry_run_with_a_cluster_option_plans_the_shards_and_starts_no_cluster(
+    scene, tmp_path, capsys, monkeypatch
+):
+    """`refine --dry-run --dask-workers 2`: the shards the run would refine (7 of the scene, as the cluster
+    runs above cut it), in the report and the summary; no cluster (distributed cannot even be imported) and
+    nothing written."""
+    monkeypatch.setitem(sys.modules, "distributed", None)
+    monkeypatch.delitem(sys.modules, "xrefine_sfm.refinement.dask_runner", raising=False)
+    database = tmp_path / "db.db"
+    shutil.copy(scene.database, database)
+    before = database.read_bytes()
+    args = ["refine", "--database", str(database), "--image-path", str(scene.image_dir), "--dry-run"]
+    args += ["--dask-workers", "2", "--shard-size", str(SHARD_SIZE), "--report", str(tmp_path / "r.json")]
+    assert main(args) == 0
+    cluster = json.loads((tmp_path / "r.json").read_text())["cluster"]
+    assert cluster["shards"] == 7 and cluster["shard_size"] == SHARD_SIZE
+    assert 1 < cluster["decodes_per_image"] <= 7
+    assert "a cluster would refine 7 shards of about 400 track keypoints" in capsys.readouterr().out
+    assert database.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["db.db", "r.json"]
 
 
 def free_port() -> int:

@@ -17,7 +17,6 @@ the workers refine them, the client merges their results for the engine to write
 from __future__ import annotations
 
 import logging
-import time
 import uuid
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -44,7 +43,7 @@ from .cluster_options import ClusterOptions
 from .refine_options import RefineOptions
 from .report import RefinementReport
 from .run_context import RunContext
-from .shards import MergedShards, ShardResult, ShardStats, ShardWork, plan_shards, shard_stats, shard_work
+from .shards import MergedShards, ShardResult, ShardStats, ShardWork, planned, shard_stats, shard_work
 
 # engine._refine_passes: a shard's run and a label -> its Refinement (moved, new_xy, confidence, kept)
 RefinePasses = Callable[[RunContext, str], Any]
@@ -137,9 +136,7 @@ class DaskRefiner:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Every shard of ``run`` refined on the cluster by ``refine_passes`` (``engine._refine_passes``) and
         merged, under one progress bar over shards: (moved, new_xy, confidence, kept) of ``Refinement``."""
-        start = time.perf_counter()
-        plan = plan_shards(run.tracks, self.options.shard_size)
-        planning = time.perf_counter() - start
+        plan, planning = planned(run.tracks, self.options.shard_size)
         logger.info(
             "%d shards of about %d track keypoints; each image decoded by %.2f shards on average",
             len(plan),
@@ -193,10 +190,10 @@ class DaskRefiner:
             if self.client.status == "running":
                 self.client.unregister_worker_plugin(plugin)
         refined = merged.finish(run.report)
-        self._record(run.report, plan, planning, list(merged.stats.values()))
+        self._record(run.report, planning, list(merged.stats.values()))
         return refined
 
-    def _record(self, report: RefinementReport, plan, planning: float, results: list[ShardStats]) -> None:
+    def _record(self, report: RefinementReport, planning: dict, results: list[ShardStats]) -> None:
         """Where the run ran, in the report; the workers' device and precision replace the client's."""
         devices = sorted({r.device for r in results})
         precisions = sorted({r.precision for r in results})
@@ -213,10 +210,7 @@ class DaskRefiner:
             per_worker[r.worker] = per_worker.get(r.worker, 0) + 1
         report.cluster = {
             "where": self.where,
-            "shards": len(plan),
-            "shard_size": self.options.shard_size,
-            "decodes_per_image": round(plan.decodes_per_image, 3),
-            "planning_seconds": round(planning, 3),
+            **planning,
             "worker_seconds": {
                 phase: round(sum(r.seconds.get(phase, 0.0) for r in results), 3)
                 for phase in ("decode_patches", "inference")

@@ -62,6 +62,7 @@ from .refine_options import DEFAULT_WEIGHTS, RefineOptions
 from .refine_options import REFERENCE_MODES as REFERENCE_MODES
 from .report import RefinementReport
 from .run_context import RunContext
+from .shards import planned
 from .tracks import MODEL_STRATEGIES, Tracks
 
 
@@ -124,6 +125,11 @@ def refine_database(
         )
         if options.dry_run:
             report.keypoints_unchanged = report.keypoints_total
+            if options.cluster.enabled:  # the shards a cluster would refine; none is started
+                report.cluster = {
+                    "where": "no cluster (a dry run)",
+                    **planned(tracks, options.cluster.shard_size)[1],
+                }
             return report
         run = RunContext(tracks, contents, images, image_path, scales, model, options, report)
         label = label or database.name
@@ -338,23 +344,20 @@ def _build_tracks(
         left_out = _log_outside(contents, images, observations.image_id[out], observations.keypoint[out])
         tracks, node_observations = observations.subset(~out).tracks(skipped, options.min_track_length)
         described = f"the 3D points of {options.tracks_from}"
-    # Detection scales and references before the working scales: the two [N] float64 arrays and the
-    # [N, 2] one never all at once (10^5 images: 1.5 x 10^8 nodes).
-    detection_scales = _detection_scales(
-        tracks, contents, _working_scales(tracks, images, options.max_edge, 1)
-    )
+    # Detection scales and references before the working scales: the [N] float64 arrays and the [N, 2]
+    # one never all at once (10^5 images: 1.5 x 10^8 nodes), the working scales looked up by image.
+    image_scales = _image_scales(tracks, images, options.max_edge)
+    detection_scales = _detection_scales(tracks, contents, image_scales=image_scales)
     if options.reference == "scale" and np.isnan(detection_scales).any():
         logger.warning("some keypoints have no scale (2 columns): references are chosen by degree")
     cost = (
-        node_observations.reference_cost(
-            options.reference, _working_scales(tracks, images, options.max_edge, 1)
-        )
+        node_observations.reference_cost(options.reference, image_scales.mean(axis=1)[tracks.image_id])
         if options.reference in MODEL_STRATEGIES
         else None
     )
     tracks.select_references(options.reference, detection_scales, cost)
     del detection_scales, cost
-    scales = _working_scales(tracks, images, options.max_edge)
+    scales = image_scales[tracks.image_id]
     logger.info("%d tracks with %d keypoints from %s", tracks.num_tracks, len(tracks), described)
     if tracks.num_tracks == 0 and observations is not None:
         logger.warning(
@@ -457,12 +460,9 @@ def _patch_steps(run: RunContext) -> np.ndarray:
     return step
 
 
-def _working_scales(
-    tracks: Tracks, images: dict[int, ImageInfo], max_edge: int, columns: int = 2
-) -> np.ndarray:
-    """[N, 2] per-node (w_work / w, h_work / h) of the node's image; ``columns`` 1: [N] their mean.
-
-    Looked up by image id in a table (no [N] int64 search result on the way)."""
+def _image_scales(tracks: Tracks, images: dict[int, ImageInfo], max_edge: int) -> np.ndarray:
+    """[max image id + 1, 2] (w_work / w, h_work / h) of each image with nodes (0 for the others): a node's
+    working scale is its image's row."""
 
     def scale(im: ImageInfo) -> tuple[float, float]:
         w, h = working_size(im.width, im.height, max_edge)
@@ -471,18 +471,25 @@ def _working_scales(
     ids = np.unique(tracks.image_id)
     table = np.zeros((int(ids.max(initial=0)) + 1, 2))
     table[ids] = np.array([scale(images[i]) for i in ids.tolist()], np.float64).reshape(len(ids), 2)
-    return table[tracks.image_id] if columns == 2 else table.mean(axis=1)[tracks.image_id]
+    return table
 
 
-def _detection_scales(tracks: Tracks, contents: DatabaseContents, scales: np.ndarray) -> np.ndarray:
+def _detection_scales(
+    tracks: Tracks,
+    contents: DatabaseContents,
+    scales: np.ndarray | None = None,
+    image_scales: np.ndarray | None = None,
+) -> np.ndarray:
     """[N] each node's detection scale at the working resolution; NaN where the keypoints have 2 columns.
-    ``scales``: the nodes' working scales, [N, 2] or their mean [N].
+    The working scales are the nodes' ``scales`` [N, 2], or their images' rows of ``image_scales``
+    (``_image_scales``: then no [N] array of them is made).
 
     4 columns are (x, y, scale, orientation); 6 are (x, y, a11, a12, a21, a22), scale as COLMAP computes it.
     Nodes are grouped by image through one argsort and the images' node counts: the temporary arrays are 8
     bytes per node, not 35 (10^5 images: 1.5 x 10^8 nodes).
     """
     out = np.full(len(tracks), np.nan)
+    mean = image_scales.mean(axis=1) if image_scales is not None else None
     order = np.argsort(tracks.image_id, kind="stable")
     counts = np.bincount(tracks.image_id)
     ends = np.cumsum(counts)
@@ -490,11 +497,12 @@ def _detection_scales(tracks: Tracks, contents: DatabaseContents, scales: np.nda
         nodes = order[ends[image_id] - counts[image_id] : ends[image_id]]
         kps = contents.keypoints[image_id][tracks.keypoint[nodes]].astype(np.float64)
         if kps.shape[1] == 4:
-            out[nodes] = kps[:, 2]
+            detected = kps[:, 2]
         elif kps.shape[1] == 6:
-            out[nodes] = 0.5 * (np.hypot(kps[:, 2], kps[:, 4]) + np.hypot(kps[:, 3], kps[:, 5]))
-    del order
-    out *= scales.mean(axis=1) if scales.ndim == 2 else scales
+            detected = 0.5 * (np.hypot(kps[:, 2], kps[:, 4]) + np.hypot(kps[:, 3], kps[:, 5]))
+        else:
+            continue
+        out[nodes] = detected * (mean[image_id] if mean is not None else scales[nodes].mean(axis=1))
     return out
 
 

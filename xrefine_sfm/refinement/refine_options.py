@@ -165,7 +165,10 @@ class RefineOptions:
         "verified", cli="refine", choices=MATCH_SOURCES, help="which correspondences form tracks"
     )
     dry_run: bool = option(
-        False, cli="refine", help="build the tracks and print their statistics; refine and write nothing"
+        False,
+        cli="refine",
+        help="build the tracks and print their statistics (with a cluster option also the shards a cluster "
+        "run would refine, without starting one); refine and write nothing",
     )
     backup: bool = option(
         True,

@@ -130,6 +130,13 @@ class RefinementReport:
             )
         if self.dry_run:
             lines.append("dry run: nothing refined or written")
+            if self.cluster:
+                c = self.cluster
+                lines.append(
+                    f"a cluster would refine {c['shards']} shards of about {c['shard_size']} track keypoints, "
+                    f"each image decoded by {c['decodes_per_image']:.2f} of them on average (planned in "
+                    f"{c['planning_seconds']:.1f}s)"
+                )
         else:
             passes = self.options["passes"]
             passes = f" in {passes} passes" if passes > 1 else ""

@@ -16,6 +16,8 @@ sequence, 1.6 decodes per image with shards of 8 images' keypoints, against 3.8 
 
 from __future__ import annotations
 
+import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,7 +30,7 @@ from .report import RefinementReport
 from .run_context import RunContext
 from .tracks import Tracks
 
-_PAIR_CHUNK = 1 << 24  # reference-member pairs counted at a time: bounds the planner's memory
+_NODE_CHUNK = 1 << 22  # nodes planned at a time: bounds the planner's temporary arrays (about 170 MB)
 
 
 @dataclass(frozen=True)
@@ -47,32 +49,73 @@ class ShardPlan:
         return len(self.tracks)
 
 
+def planned(tracks: Tracks, shard_size: int) -> tuple[ShardPlan, dict]:
+    """``plan_shards`` and what the report's ``cluster`` section says of it: shards, their size, decodes
+    per image, seconds it took."""
+    started = time.perf_counter()
+    plan = plan_shards(tracks, shard_size)
+    return plan, {
+        "shards": len(plan),
+        "shard_size": shard_size,
+        "decodes_per_image": round(plan.decodes_per_image, 3),
+        "planning_seconds": round(time.perf_counter() - started, 3),
+    }
+
+
 def plan_shards(tracks: Tracks, shard_size: int) -> ShardPlan:
     """Shards of ``shard_size`` track keypoints up to the last track's end (whole tracks), with image
-    locality (see the module's docstring)."""
+    locality (see the module's docstring). Its arrays are 4 bytes per node (the nodes' dense image index)
+    and a few per track; the rest goes in chunks of nodes (10^5 images: 1.5 x 10^8 nodes)."""
     if tracks.num_tracks == 0:
         return ShardPlan([], 0, 0)
-    image_ids, node_image = np.unique(tracks.image_id, return_inverse=True)
-    rank = np.empty(len(image_ids), np.int64)
-    rank[_image_order(tracks, node_image, len(image_ids))] = np.arange(len(image_ids))
-    centre = np.bincount(tracks.track, rank[node_image].astype(np.float64)) / tracks.lengths  # [T]
-    order = np.argsort(centre, kind="stable")  # ties: track id
+    present = np.bincount(tracks.image_id) > 0
+    dense = np.cumsum(present, dtype=np.int32) - 1  # image id -> its place among the images with nodes
+    node_image = dense[tracks.image_id]
+    num_images = int(present.sum())
+    del present, dense
+    rank = np.empty(num_images, np.int64)
+    rank[_image_order(tracks, node_image, num_images)] = np.arange(num_images)
+    order = np.argsort(_mean_rank(tracks, rank, node_image), kind="stable")  # ties: track id
     ends = np.cumsum(tracks.lengths[order])
     marks = np.arange(1, ends[-1] // shard_size + 2) * shard_size  # a shard ends with the track over each
     cuts = np.unique(np.minimum(np.searchsorted(ends, marks) + 1, len(order)))
+    del ends
     shards = [np.sort(order[a:b]) for a, b in zip([0, *cuts[:-1]], cuts)]
     decodes = sum(len(np.unique(node_image[_shard_nodes(tracks, s)])) for s in shards)
-    return ShardPlan(shards, decodes, len(image_ids))
+    return ShardPlan(shards, decodes, num_images)
+
+
+def _node_chunks(tracks: Tracks) -> Iterator[tuple[int, int, int, int]]:
+    """(first track, track end, first node, node end) of runs of whole tracks of about ``_NODE_CHUNK``
+    nodes."""
+    bounds = np.searchsorted(tracks.offsets, np.arange(0, len(tracks), _NODE_CHUNK)[1:])
+    starts = [0, *bounds.tolist()]
+    ends = [*bounds.tolist(), tracks.num_tracks]
+    for a, b in zip(starts, ends):
+        if b > a:
+            yield a, b, int(tracks.offsets[a]), int(tracks.offsets[b])
+
+
+def _mean_rank(tracks: Tracks, rank: np.ndarray, node_image: np.ndarray) -> np.ndarray:
+    """[T] the mean rank of each track's images: sums of integers, exact in float64 whatever the chunks."""
+    sums = np.empty(tracks.num_tracks)
+    for a, b, first, end in _node_chunks(tracks):
+        weights = rank[node_image[first:end]].astype(np.float64)
+        sums[a:b] = np.add.reduceat(weights, tracks.offsets[a:b] - first)
+    return sums / tracks.lengths
 
 
 def _image_order(tracks: Tracks, node_image: np.ndarray, num_images: int) -> np.ndarray:
     """Images (dense indices) in reverse Cuthill-McKee order of the graph linking each track's reference
     image to its members' images; deterministic for given tracks."""
-    reference_image = node_image[tracks.reference_of_node()]
+    reference_image = node_image[np.flatnonzero(tracks.is_reference)]  # [T]
+    if len(reference_image) != tracks.num_tracks:
+        raise ValueError("references are not selected (call select_references first)")
     keys = []
-    for start in range(0, len(node_image), _PAIR_CHUNK):
-        a, b = reference_image[start : start + _PAIR_CHUNK], node_image[start : start + _PAIR_CHUNK]
-        low, high = np.minimum(a, b), np.maximum(a, b)
+    for a, b, first, end in _node_chunks(tracks):
+        ref = np.repeat(reference_image[a:b], tracks.lengths[a:b]).astype(np.int64)
+        node = node_image[first:end]
+        low, high = np.minimum(ref, node), np.maximum(ref, node)
         keys.append(np.unique((low * num_images + high)[low != high]))
     pairs = np.unique(np.concatenate(keys))
     low, high = pairs // num_images, pairs % num_images
