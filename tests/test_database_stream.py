@@ -46,9 +46,10 @@ def _assert_same(old: Tracks, new: Tracks, scale: np.ndarray | None = None) -> N
 
 @pytest.fixture(scope="module")
 def generated(load_pipeline, tmp_path_factory) -> Path:
-    """60 images, tracks of 2-10 views, 1 % wrong matches (conflicting tracks), 6-column keypoints."""
+    """84 images, tracks of 2-10 views, 1 % wrong matches (conflicting tracks), 6-column keypoints; written
+    in 3 blocks of 28 images (the generator's pairs across blocks and around its ring of images)."""
     path = tmp_path_factory.mktemp("scale") / "generated.db"
-    stats = load_pipeline("bench_scale").generate_database(path, 60, seed=3)
+    stats = load_pipeline("bench_scale").generate_database(path, 84, seed=3, block=28)
     assert stats["verified_matches"] > 100_000
     return path
 
