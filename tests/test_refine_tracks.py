@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
+import pycolmap
 import pytest
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from xrefine_sfm.refinement import tracks as tracks_module
+from xrefine_sfm.refinement.engine import refine_database
 from xrefine_sfm.refinement.tracks import Tracks, edges_from_pairs
 
 
@@ -200,7 +204,6 @@ def test_self_matches_are_ignored_and_labels_build_tracks():
 
 def test_a_million_edges_in_seconds():
     """Tracks of 8 over 200 images, each keypoint matched to the next two of its track (~1.6M edges)."""
-    import time
 
     rng = np.random.default_rng(0)
     num_tracks, length, num_images = 125_000, 8, 200
@@ -229,6 +232,46 @@ def test_decoding_overlaps_the_network_only_with_cores_to_spare(monkeypatch):
     monkeypatch.setattr("os.cpu_count", lambda: 2 + DECODE_WORKERS)
     assert decoding_overlaps_inference(InferenceOptions(threads=2))
     assert not decoding_overlaps_inference(InferenceOptions(threads=3))
+
+
+def test_one_thread_decodes_one_image_at_a_time(grid_db, tmp_path, monkeypatch):
+    """`--threads 1` keeps a run to one core (a Dask worker of one thread used 1.23 cores with two decoding
+    threads); with 2 threads two images decode at once. Decoding threads change no pixel: the keypoints
+    differ only by torch's rounding with 1 or 2 threads."""
+    import threading
+
+    from xrefine_sfm.refinement import passes
+
+    lock, running, most = threading.Lock(), [0], [0]
+    decode_and_cut = passes.decode_and_cut
+
+    def counted(*args):
+        with lock:
+            running[0] += 1
+            most[0] = max(most[0], running[0])
+        try:
+            time.sleep(0.02)  # so that images queued together would overlap
+            return decode_and_cut(*args)
+        finally:
+            with lock:
+                running[0] -= 1
+
+    monkeypatch.setattr(passes, "decode_and_cut", counted)
+    outputs = {}
+    for threads in (1, 2):
+        most[0] = 0
+        outputs[threads] = tmp_path / f"refined_{threads}.db"
+        refine_database(grid_db.database, grid_db.image_dir, outputs[threads], threads=threads, quiet=True)
+        assert most[0] == threads
+    assert _same_keypoints(outputs[1], outputs[2])
+
+
+def _same_keypoints(a, b) -> bool:
+    with pycolmap.Database.open(a) as da, pycolmap.Database.open(b) as db:
+        return all(
+            np.allclose(da.read_keypoints(im.image_id), db.read_keypoints(im.image_id), rtol=0, atol=1e-4)
+            for im in da.read_all_images()
+        )
 
 
 def test_inference_chunks_stay_bounded_when_all_tracks_complete_at_the_last_image():
@@ -267,7 +310,6 @@ def test_inference_chunks_stay_bounded_when_all_tracks_complete_at_the_last_imag
 def test_images_decode_in_order_with_a_bounded_queue(monkeypatch):
     """The engine's decoding step keeps at most DECODE_WORKERS + 1 images pending (their pixels in memory),
     and hands them back in ``by_image`` order whatever order the threads finish in."""
-    import time
     from concurrent.futures import ThreadPoolExecutor
     from types import SimpleNamespace
 

@@ -63,6 +63,8 @@ def refine_shard(
 ) -> ShardResult:
     """On a worker: refine one shard with the worker's network, as one process would refine it alone."""
     worker = distributed.get_worker()
+    if options.inference.threads is None:  # the worker's threads are its cores: torch's and decoding's
+        options = replace(options, inference=replace(options.inference, threads=worker.state.nthreads))
     device = options.inference.resolve_device()
     report = RefinementReport(
         database="",

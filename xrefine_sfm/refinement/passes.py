@@ -192,8 +192,8 @@ def decode_and_cut(
 
 
 class ImageDecoder:
-    """Images decoding ahead of the network, ``DECODE_WORKERS`` in flight and one more queued, in
-    ``layout.by_image`` order."""
+    """Images decoding ahead of the network, ``in_flight`` (the pool's threads) at a time and one more
+    queued, in ``layout.by_image`` order."""
 
     def __init__(
         self,
@@ -203,16 +203,18 @@ class ImageDecoder:
         image_path: Path,
         max_edge: int,
         store: PatchStore,
+        in_flight: int = DECODE_WORKERS,
     ):
         self.pool, self.layout, self.images = pool, layout, images
         self.image_path, self.max_edge, self.store = image_path, max_edge, store
+        self.in_flight = in_flight
         self.pending: deque = deque()
         self.submitted = 0
         self.fill()
 
     def fill(self) -> None:
-        """Queue images until ``DECODE_WORKERS + 1`` are pending (or none are left)."""
-        while len(self.pending) < DECODE_WORKERS + 1 and self.submitted < len(self.layout.by_image):
+        """Queue images until ``in_flight + 1`` are pending (or none are left)."""
+        while len(self.pending) < self.in_flight + 1 and self.submitted < len(self.layout.by_image):
             image_id, nodes = self.layout.by_image[self.submitted]
             self.pending.append(
                 self.pool.submit(
@@ -365,8 +367,9 @@ def refine_pass(
     overlap = decoding_overlaps_inference(options.inference)
     last = len(layout.by_image) - 1
     done = 0
-    with PatchStore(len(tracks)) as store, ThreadPoolExecutor(DECODE_WORKERS) as pool:
-        decoder = ImageDecoder(pool, layout, run.images, run.image_path, options.max_edge, store)
+    workers = decode_threads(options.inference)
+    with PatchStore(len(tracks)) as store, ThreadPoolExecutor(workers) as pool:
+        decoder = ImageDecoder(pool, layout, run.images, run.image_path, options.max_edge, store, workers)
         try:
             for rank in range(last + 1):
                 if progress is not None:
@@ -485,6 +488,14 @@ def backward_tracks(
         back.keypoint[nodes] = np.arange(len(nodes))
         keypoints[image] = xy[nodes]
     return back, replace(contents, keypoints=keypoints)
+
+
+def decode_threads(inference: InferenceOptions) -> int:
+    """Images decoded at a time: ``DECODE_WORKERS``, or ``threads`` where fewer are set, so that `--threads
+    1` (a Dask worker of one thread, a process beside other jobs) keeps to one core. Decoding does not
+    overlap the network on such cores, but two decoding threads made a worker with `--threads 1` use 1.23
+    cores: 1 + its share of time spent decoding (pipelines/bench_workers.py, docs/cluster.md)."""
+    return min(DECODE_WORKERS, inference.threads or DECODE_WORKERS)
 
 
 def decoding_overlaps_inference(inference: InferenceOptions) -> bool:
