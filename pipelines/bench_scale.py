@@ -285,14 +285,19 @@ def _keypoint_blob(rng: np.random.Generator, count: int) -> bytes:
     return kps.tobytes()
 
 
+LINKS_PER_FILE = 60_000  # hard links of one file: ext4 allows 65,000
+
+
 def make_images(folder: Path, num_images: int) -> None:
-    """Empty files named as the database's images, hard links of one (a dry run opens none)."""
+    """Empty files named as the database's images, hard links of one per ``LINKS_PER_FILE`` (a dry run
+    opens none)."""
     folder.mkdir(parents=True, exist_ok=True)
-    source = folder / image_name(0)
-    source.touch()
-    for i in range(1, num_images):
+    for i in range(num_images):
         target = folder / image_name(i)
-        if not target.exists():
+        source = folder / image_name(i - i % LINKS_PER_FILE)
+        if target == source:
+            source.touch()
+        elif not target.exists():
             os.link(source, target)
 
 
