@@ -324,19 +324,23 @@ def test_an_image_a_worker_cannot_decode_is_one_line_and_nothing_written(scene, 
 
 
 @pytest.mark.slow  # starts a local cluster
-def test_local_workers_keep_glibcs_own_trim_threshold(monkeypatch):
+def test_local_workers_keep_glibcs_own_trim_threshold_and_run_no_profiler(monkeypatch):
     """Dask's nanny gives workers MALLOC_TRIM_THRESHOLD_=65536 (its default config), which pins glibc's mmap
     threshold too and made one worker take 31.5 s where one process took 17.6 (bench_workers.py). The
     local cluster that --dask-workers starts must not pass it on, and must leave the config as it was.
     (A nanny of Dask's defaults also sets it in its own process, which the workers of later clusters
     inherit, as they would a value the user set: this test starts from an environment without it.)"""
     monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
+    import dask
+
     from xrefine_sfm.refinement.cluster_options import ClusterOptions
-    from xrefine_sfm.refinement.dask_runner import LOCAL_TRIM_KEY, DaskRefiner
+    from xrefine_sfm.refinement.dask_runner import LOCAL_PROFILE_KEY, LOCAL_TRIM_KEY, DaskRefiner
 
     with DaskRefiner.connect(ClusterOptions(dask_workers=1)) as refiner:
         seen = refiner.client.run(lambda: os.environ.get("MALLOC_TRIM_THRESHOLD_"))
+        profiling = refiner.client.run(lambda: dask.config.get(LOCAL_PROFILE_KEY))
     assert list(seen.values()) == [None]
-    import dask
-
+    # Dask's profiler (every thread's stack every 10 ms) took about a fifth of a one-thread worker's CPU.
+    assert list(profiling.values()) == [False]
     assert dask.config.get(LOCAL_TRIM_KEY) == 65536  # the caller's config is untouched
+    assert dask.config.get(LOCAL_PROFILE_KEY) is True

@@ -89,12 +89,17 @@ def refine_shard(
 # the local clusters started here, one worker refines 132,713 track keypoints in 18.7 s instead of 31.5 s
 # (pipelines/bench_workers.py, docs/cluster.md); workers started elsewhere: see docs/cluster.md.
 LOCAL_TRIM_KEY = "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_"
+# Dask's statistical profiler samples every thread's stack every 10 ms on the worker's event loop: a worker
+# of one thread spent about a fifth of its CPU on it and on the stalls it caused (21.6 -> 16.5 CPU s for
+# the same 12 shards; docs/cluster.md). The local clusters started here run without it.
+LOCAL_PROFILE_KEY = "distributed.worker.profile.enabled"
 
 
 def start_local_cluster(workers: int) -> distributed.LocalCluster:
     """A cluster of ``workers`` single-threaded worker processes on this machine, as ``--dask-workers``
-    starts it (without Dask's trim threshold; the benchmarks start theirs here too)."""
-    with dask.config.set({LOCAL_TRIM_KEY: None}):  # read by each worker's nanny as it starts, here
+    starts it (without Dask's trim threshold and profiler; the benchmarks start theirs here too)."""
+    # Read by each worker's nanny as it starts, here (the nanny hands its config to the worker).
+    with dask.config.set({LOCAL_TRIM_KEY: None, LOCAL_PROFILE_KEY: False}):
         return distributed.LocalCluster(
             n_workers=workers,
             threads_per_worker=1,
