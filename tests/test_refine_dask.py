@@ -25,6 +25,7 @@ from conftest import build_planar_scene
 from test_refine_errors import refine_error
 
 from xrefine_sfm.cli import main
+from xrefine_sfm.refinement import shards
 from xrefine_sfm.refinement.engine import refine_database
 from xrefine_sfm.refinement.shards import plan_shards
 from xrefine_sfm.refinement.tracks import Tracks
@@ -203,6 +204,39 @@ def test_the_plan_depends_only_on_the_tracks():
     assert all(np.array_equal(a, b) for a, b in zip(first.tracks, second.tracks))
 
 
+def test_the_plan_is_the_same_whatever_the_chunks_of_nodes(monkeypatch):
+    """The planner goes through the nodes in chunks of whole tracks (bounded memory at 10^5 images): chunks
+    of a few nodes give the shards and decodes of one chunk."""
+    tracks, _ = sequence_tracks(120, seed=2)
+    whole = plan_shards(tracks, 1000)
+    monkeypatch.setattr(shards, "_NODE_CHUNK", 7)  # smaller than some tracks: chunks end at track ends
+    chunked = plan_shards(tracks, 1000)
+    assert len(chunked) == len(whole) > 3 and chunked.decodes == whole.decodes
+    assert all(np.array_equal(a, b) for a, b in zip(whole.tracks, chunked.tracks))
+
+
+def test_a_dry_run_with_a_cluster_option_plans_the_shards_and_starts_no_cluster(
+    scene, tmp_path, capsys, monkeypatch
+):
+    """`refine --dry-run --dask-workers 2`: the shards the run would refine (7 of the scene, as the cluster
+    runs above cut it), in the report and the summary; no cluster (distributed cannot even be imported) and
+    nothing written."""
+    monkeypatch.setitem(sys.modules, "distributed", None)
+    monkeypatch.delitem(sys.modules, "xrefine_sfm.refinement.dask_runner", raising=False)
+    database = tmp_path / "db.db"
+    shutil.copy(scene.database, database)
+    before = database.read_bytes()
+    args = ["refine", "--database", str(database), "--image-path", str(scene.image_dir), "--dry-run"]
+    args += ["--dask-workers", "2", "--shard-size", str(SHARD_SIZE), "--report", str(tmp_path / "r.json")]
+    assert main(args) == 0
+    cluster = json.loads((tmp_path / "r.json").read_text())["cluster"]
+    assert cluster["shards"] == 7 and cluster["shard_size"] == SHARD_SIZE
+    assert 1 < cluster["decodes_per_image"] <= 7
+    assert "a cluster would refine 7 shards of about 400 track keypoints" in capsys.readouterr().out
+    assert database.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["db.db", "r.json"]
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -290,19 +324,23 @@ def test_an_image_a_worker_cannot_decode_is_one_line_and_nothing_written(scene, 
 
 
 @pytest.mark.slow  # starts a local cluster
-def test_local_workers_keep_glibcs_own_trim_threshold(monkeypatch):
+def test_local_workers_keep_glibcs_own_trim_threshold_and_run_no_profiler(monkeypatch):
     """Dask's nanny gives workers MALLOC_TRIM_THRESHOLD_=65536 (its default config), which pins glibc's mmap
     threshold too and made one worker take 31.5 s where one process took 17.6 (bench_workers.py). The
     local cluster that --dask-workers starts must not pass it on, and must leave the config as it was.
     (A nanny of Dask's defaults also sets it in its own process, which the workers of later clusters
     inherit, as they would a value the user set: this test starts from an environment without it.)"""
     monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
+    import dask
+
     from xrefine_sfm.refinement.cluster_options import ClusterOptions
-    from xrefine_sfm.refinement.dask_runner import LOCAL_TRIM_KEY, DaskRefiner
+    from xrefine_sfm.refinement.dask_runner import LOCAL_PROFILE_KEY, LOCAL_TRIM_KEY, DaskRefiner
 
     with DaskRefiner.connect(ClusterOptions(dask_workers=1)) as refiner:
         seen = refiner.client.run(lambda: os.environ.get("MALLOC_TRIM_THRESHOLD_"))
+        profiling = refiner.client.run(lambda: dask.config.get(LOCAL_PROFILE_KEY))
     assert list(seen.values()) == [None]
-    import dask
-
+    # Dask's profiler (every thread's stack every 10 ms) took about a fifth of a one-thread worker's CPU.
+    assert list(profiling.values()) == [False]
     assert dask.config.get(LOCAL_TRIM_KEY) == 65536  # the caller's config is untouched
+    assert dask.config.get(LOCAL_PROFILE_KEY) is True

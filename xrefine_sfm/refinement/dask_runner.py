@@ -17,7 +17,6 @@ the workers refine them, the client merges their results for the engine to write
 from __future__ import annotations
 
 import logging
-import time
 import uuid
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -44,7 +43,7 @@ from .cluster_options import ClusterOptions
 from .refine_options import RefineOptions
 from .report import RefinementReport
 from .run_context import RunContext
-from .shards import MergedShards, ShardResult, ShardStats, ShardWork, plan_shards, shard_stats, shard_work
+from .shards import MergedShards, ShardResult, ShardStats, ShardWork, planned, shard_stats, shard_work
 
 # engine._refine_passes: a shard's run and a label -> its Refinement (moved, new_xy, confidence, kept)
 RefinePasses = Callable[[RunContext, str], Any]
@@ -64,6 +63,8 @@ def refine_shard(
 ) -> ShardResult:
     """On a worker: refine one shard with the worker's network, as one process would refine it alone."""
     worker = distributed.get_worker()
+    if options.inference.threads is None:  # the worker's threads are its cores: torch's and decoding's
+        options = replace(options, inference=replace(options.inference, threads=worker.state.nthreads))
     device = options.inference.resolve_device()
     report = RefinementReport(
         database="",
@@ -88,12 +89,17 @@ def refine_shard(
 # the local clusters started here, one worker refines 132,713 track keypoints in 18.7 s instead of 31.5 s
 # (pipelines/bench_workers.py, docs/cluster.md); workers started elsewhere: see docs/cluster.md.
 LOCAL_TRIM_KEY = "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_"
+# Dask's statistical profiler samples every thread's stack every 10 ms on the worker's event loop: a worker
+# of one thread spent about a fifth of its CPU on it and on the stalls it caused (21.6 -> 16.5 CPU s for
+# the same 12 shards; docs/cluster.md). The local clusters started here run without it.
+LOCAL_PROFILE_KEY = "distributed.worker.profile.enabled"
 
 
 def start_local_cluster(workers: int) -> distributed.LocalCluster:
     """A cluster of ``workers`` single-threaded worker processes on this machine, as ``--dask-workers``
-    starts it (without Dask's trim threshold; the benchmarks start theirs here too)."""
-    with dask.config.set({LOCAL_TRIM_KEY: None}):  # read by each worker's nanny as it starts, here
+    starts it (without Dask's trim threshold and profiler; the benchmarks start theirs here too)."""
+    # Read by each worker's nanny as it starts, here (the nanny hands its config to the worker).
+    with dask.config.set({LOCAL_TRIM_KEY: None, LOCAL_PROFILE_KEY: False}):
         return distributed.LocalCluster(
             n_workers=workers,
             threads_per_worker=1,
@@ -137,9 +143,7 @@ class DaskRefiner:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Every shard of ``run`` refined on the cluster by ``refine_passes`` (``engine._refine_passes``) and
         merged, under one progress bar over shards: (moved, new_xy, confidence, kept) of ``Refinement``."""
-        start = time.perf_counter()
-        plan = plan_shards(run.tracks, self.options.shard_size)
-        planning = time.perf_counter() - start
+        plan, planning = planned(run.tracks, self.options.shard_size)
         logger.info(
             "%d shards of about %d track keypoints; each image decoded by %.2f shards on average",
             len(plan),
@@ -193,10 +197,10 @@ class DaskRefiner:
             if self.client.status == "running":
                 self.client.unregister_worker_plugin(plugin)
         refined = merged.finish(run.report)
-        self._record(run.report, plan, planning, list(merged.stats.values()))
+        self._record(run.report, planning, list(merged.stats.values()))
         return refined
 
-    def _record(self, report: RefinementReport, plan, planning: float, results: list[ShardStats]) -> None:
+    def _record(self, report: RefinementReport, planning: dict, results: list[ShardStats]) -> None:
         """Where the run ran, in the report; the workers' device and precision replace the client's."""
         devices = sorted({r.device for r in results})
         precisions = sorted({r.precision for r in results})
@@ -213,10 +217,7 @@ class DaskRefiner:
             per_worker[r.worker] = per_worker.get(r.worker, 0) + 1
         report.cluster = {
             "where": self.where,
-            "shards": len(plan),
-            "shard_size": self.options.shard_size,
-            "decodes_per_image": round(plan.decodes_per_image, 3),
-            "planning_seconds": round(planning, 3),
+            **planning,
             "worker_seconds": {
                 phase: round(sum(r.seconds.get(phase, 0.0) for r in results), 3)
                 for phase in ("decode_patches", "inference")
