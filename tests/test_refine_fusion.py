@@ -185,3 +185,24 @@ def test_fusion_keeps_a_keypoint_on_a_flat_patch_where_it_was_by_the_similarity_
             assert report.swapped_checked > 0 and report.keypoints_dissimilar >= len(points)
     assert not moved["checked"].any()
     assert moved["unchecked"].all()
+
+
+def test_the_swapped_runs_back_offsets_are_solved_with_the_track(
+    poisoned_scene, grid_scene, default_model, read_db, tmp_path
+):
+    """The swapped check measures each member's edge to its reference once more, from the solved position
+    (near zero offset). Solved with the track as one more edge, it brings every keypoint, references
+    included, closer to the truth than the symmetric half-step on the members alone (the fused pass
+    before): measured (shipped weights, --fusion 2) median / p90 0.221 / 0.443 px -> 0.207 / 0.412, the
+    references' p90 0.499 -> 0.443."""
+    database, truth, _ = poisoned_scene
+    out = tmp_path / "fused.db"
+    report = refine_database(
+        database, grid_scene.image_dir, out, RefineOptions(fusion=2, quiet=True), default_model
+    )
+    refined = read_db(out).keypoints
+    errors = np.stack([np.linalg.norm(refined[i][:, :2] - truth[i], axis=1) for i in sorted(truth)])
+    assert np.median(errors) < 0.214 and np.percentile(errors, 90) < 0.425
+    assert np.percentile(errors[0], 90) < 0.47  # the references: the back offsets move them too
+    tracks = errors.shape[1]  # one of five keypoints per point: K (T - 1) star edges, then the back edges
+    assert report.swapped_checked > 0 and report.fused_edges == 2 * 4 * tracks + report.swapped_checked

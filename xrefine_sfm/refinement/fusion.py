@@ -14,12 +14,14 @@ in) and a weak Huber prior ``PRIOR_WEIGHT * |c_n|^2`` on every keypoint, which f
 softly at the robust mean of its detections instead of at one view. The local maps between views are taken
 as the identity (views at similar scale at the working resolution, what the network assumes too).
 
-Then, as for one reference, the swapped check (``check_in_reference_frame``: ``--symmetric``,
-``--min-similarity``), on the solved geometry seen from the track's reference where it started: each member
-at x_i + c_i - c_r, so that ``passes.swapped_pass`` runs unchanged against the reference patch the star pass
-cut, and the checked member then moves with the track's frame by c_r. That is one more network run per
-member (K + 1 in all); the similarity gate is what kept occlusion edges and flat patches from moving on
-real photos.
+Then, as for one reference, the swapped check (``--symmetric``, ``--min-similarity``), on the solved geometry
+seen from the track's reference where it started (``swap_in_reference_frame``): each member at
+x_i + c_i - c_r, against the reference patch the star pass cut, through ``passes.run_swapped``. That is one
+more network run per member (K + 1 in all). Its two results go back into the track: the swapped run's move
+of the reference, b_i, is one more observation on the edge (r, i), c_i - c_r = (c_i - c_r)_solved - b_i,
+and the track is solved again with it (``--symmetric``; one reference's symmetric step, p - b / 2, is the
+same average for a track of two); the similarity gate, which kept occlusion edges and flat patches from
+moving on real photos, keeps a dissimilar member where it was detected.
 """
 
 from __future__ import annotations
@@ -33,12 +35,13 @@ from tqdm import tqdm
 from .gates import gate_members
 from .passes import (
     PassResult,
+    SwappedRun,
     _node_xy,
     _nodes_by_image,
     _per_node,
     inside_image,
     refine_pass,
-    swapped_pass,
+    run_swapped,
     ungated,
 )
 from .run_context import RunContext
@@ -191,9 +194,9 @@ def fused_pass(
     progress: tqdm | None = None,
 ) -> PassResult:
     """Every node of ``run``'s tracks placed by the fused solve (references included), judged by the
-    confidence and shift gates and, with ``options.swapped_run``, by the swapped check
-    (``check_in_reference_frame``); ``patch_steps`` gives the stars' patch spacing (``engine._patch_steps``:
-    members far from their anchor's detection scale are cut at the anchor's scale)."""
+    confidence and shift gates and, with ``options.swapped_run``, by the swapped check, whose back offsets
+    (``--symmetric``) are solved with the track; ``patch_steps`` gives the stars' patch spacing
+    (``engine._patch_steps``: members far from their anchor's detection scale are cut at the anchor's scale)."""
     tracks, options, report = run.tracks, run.options, run.report
     stars = build_stars(tracks, fusion)
     stars_run = star_run(run, stars)
@@ -213,55 +216,79 @@ def fused_pass(
     confidence[has_edge] = (
         np.bincount(member, star_result.confidence[edges], minlength=len(tracks))[has_edge] / counts[has_edge]
     )
-    placed = start + solution.correction
-    accept = has_edge & gate_members(placed, start, np.nan_to_num(confidence, nan=1.0), options)
+    gate_confidence = np.nan_to_num(confidence, nan=1.0)
     size = _per_node(tracks, run.images, lambda im: (im.width, im.height))
+    similarity = None
+    if options.swapped_run:
+        solved = start + solution.correction
+        primary = stars.anchor_of == tracks.reference_of_node()[stars.node_of]  # the reference's stars
+        primary_step = np.ones(len(tracks))
+        primary_step[stars.node_of[primary]] = step[primary]
+        checked = has_edge & ~tracks.is_reference & (primary_step == 1)  # gates never undone
+        checked &= gate_members(solved, start, gate_confidence, options) & inside_image(solved / scales, size)
+        first_star = np.cumsum(np.minimum(tracks.lengths, fusion)) - np.minimum(tracks.lengths, fusion)
+        reference_patches = star_result.reference_patches[first_star]
+        swapped = swap_in_reference_frame(run, solution.correction, checked, reference_patches, progress)
+        similarity = np.ones(len(tracks))
+        similarity[swapped.members] = swapped.similarity
+        report.swapped_checked = len(swapped.members)
+        report.keypoints_dissimilar = int((swapped.similarity < options.min_similarity).sum())
+        if options.symmetric:
+            anchor, member, offset = with_back_edges(tracks, anchor, member, offset, solution, swapped)
+            report.symmetric_shift_px_median = (
+                float(np.median(np.hypot(*swapped.back.T))) / 2 if len(swapped.members) else None
+            )
+            with report.timed("fusion_solve"):
+                solution = solve_tracks(tracks.track, anchor, member, offset)
+    placed = start + solution.correction
+    accept = has_edge & gate_members(placed, start, gate_confidence, options, similarity)
     result = PassResult.empty(len(tracks))
     result.new_xy[:] = placed / scales
     result.accepted[:] = accept & inside_image(result.new_xy, size)
     result.gated[:] = has_edge & ~accept & ~tracks.is_reference
     result.confidence[:] = confidence
-    report.fused_edges = len(edges)
+    report.fused_edges = len(anchor)
     report.fused_edges_downweighted = int((solution.weight < 1).sum())
-    report.fused_residual_px_median = float(np.median(solution.residual)) if len(edges) else None
-    if options.swapped_run:
-        primary = stars.anchor_of == tracks.reference_of_node()[stars.node_of]  # the reference's stars
-        primary_step = np.ones(len(tracks))
-        primary_step[stars.node_of[primary]] = step[primary]
-        checked = result.accepted & ~tracks.is_reference & (primary_step == 1)  # gates never undone
-        first_star = np.cumsum(np.minimum(tracks.lengths, fusion)) - np.minimum(tracks.lengths, fusion)
-        reference_patches = star_result.reference_patches[first_star]
-        check_in_reference_frame(run, result, solution.correction, checked, reference_patches, progress)
+    report.fused_residual_px_median = float(np.median(solution.residual)) if len(anchor) else None
     return result
 
 
-def check_in_reference_frame(
+def swap_in_reference_frame(
     run: RunContext,
-    result: PassResult,
     correction: np.ndarray,
     checked: np.ndarray,
     reference_patches: np.ndarray,
     progress: tqdm | None = None,
-) -> None:
-    """The swapped check of the ``checked`` [N] bool members of a fused ``result``, in place.
+) -> SwappedRun:
+    """The swapped run of the ``checked`` [N] bool members of a solved track.
 
-    ``passes.swapped_pass`` needs a reference that stays where it is, whose patch (``reference_patches``
+    ``passes.run_swapped`` needs a reference that stays where it is, whose patch (``reference_patches``
     [T], cut at the reference's start by the star pass) the member's is compared with. So each member is
     checked at x_i + c_i - c_r (``correction`` [N, 2], working px): the solved geometry of the track seen
-    from its reference's start; the checked position then moves by the reference's c_r, with the rest of
-    the track. Members the check keeps in place stay where they were detected.
+    from its reference's start.
     """
     tracks, scales = run.tracks, run.scales
     shift = correction[tracks.reference_of_node()]  # the frame's move, the reference's own correction
     forward = PassResult.empty(len(tracks))
-    forward.new_xy[:] = result.new_xy - shift / scales
+    forward.new_xy[:] = _node_xy(tracks, run.contents, np.arange(len(tracks))) + (correction - shift) / scales
     forward.accepted[:] = checked
-    forward.confidence[:] = result.confidence
     forward.reference_patches = reference_patches
-    swapped = swapped_pass(run, forward, progress)
-    nodes = np.flatnonzero(checked)
-    placed = swapped.new_xy[nodes] + shift[nodes] / scales[nodes]
-    size = _per_node(tracks, run.images, lambda im: (im.width, im.height))[nodes]
-    result.new_xy[nodes] = placed
-    result.accepted[nodes] = swapped.accepted[nodes] & inside_image(placed, size)
-    result.gated[nodes] = swapped.gated[nodes]
+    return run_swapped(run, forward, progress)
+
+
+def with_back_edges(
+    tracks: Tracks,
+    anchor: np.ndarray,
+    member: np.ndarray,
+    offset: np.ndarray,
+    solution: TrackSolution,
+    swapped: SwappedRun,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The edges (``anchor``, ``member``, ``offset``) with one more per swapped member i: with i where the
+    solve put it relative to its reference r, the swapped run moved r by b_i, so c_i - c_r = d_i - b_i,
+    where d_i = c_i - c_r solved. Measured on the rendered scenes (pipelines/bench_fusion.py, SIFT as
+    detected): all-pairs p90 1-2 % lower than the symmetric half-step on the solved members alone."""
+    nodes = swapped.members
+    references = tracks.reference_of_node()[nodes]
+    back_offset = solution.correction[nodes] - solution.correction[references] - swapped.back
+    return np.r_[anchor, references], np.r_[member, nodes], np.r_[offset, back_offset]

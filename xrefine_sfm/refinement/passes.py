@@ -394,24 +394,24 @@ def refine_pass(
     return result
 
 
-def swapped_pass(run: RunContext, forward: PassResult, progress: tqdm | None = None) -> PassResult:
-    """The members of an ungated ``forward`` pass checked by running the network with the roles swapped.
+@dataclass
+class SwappedRun:
+    """What the network gives with the roles swapped (``run_swapped``), for the ``members`` [M] it ran on."""
 
-    The swapped run (``backward_tracks``, one more ``refine_pass``) takes the refined member's patch, cut
-    bilinearly at its refined position p, as the reference and the reference's pixel-centred patch as the
-    member. It gives two things:
-    - ``symmetric``: if the refined member is off by e, the swapped run moves the reference by about +e, so
-      p - back / 2 splits the difference between the two directions (measured on the real stereo pair and
-      rendered planes: pipelines/bench_gates.py); without it the member stays at p;
-    - the member's patch at p, whose similarity to the forward run's reference patch ``min_similarity``
-      judges (``gates.patch_similarity``).
-    The gates then judge the final estimate (working pixels) and every member pushed out of its image stays
-    where it was.
-    """
-    tracks, contents, scales, options, report = run.tracks, run.contents, run.scales, run.options, run.report
+    members: np.ndarray  # [M] nodes
+    back: np.ndarray  # [M, 2] where each member's reference would move, its working px
+    similarity: np.ndarray  # [M] the member's patch at its refined position against the reference's
+
+
+def run_swapped(run: RunContext, forward: PassResult, progress: tqdm | None = None) -> SwappedRun:
+    """The swapped run of the accepted members of ``forward`` (``backward_tracks``, one more
+    ``refine_pass``): the refined member's patch, cut bilinearly at its refined position p, as the reference
+    and the reference's pixel-centred patch as the member. If the refined member is off by e, the
+    reference moves by about +e (``back``)."""
+    tracks, contents, scales, options = run.tracks, run.contents, run.scales, run.options
     members = np.flatnonzero(forward.accepted & ~tracks.is_reference)
     refs = tracks.reference_of_node()[members]
-    start, ref_xy = _node_xy(tracks, contents, members), _node_xy(tracks, contents, refs)
+    ref_xy = _node_xy(tracks, contents, refs)
     back_tracks, back_contents = backward_tracks(tracks, contents, members, refs, forward.new_xy[members])
     back_scales = np.stack([scales[members], scales[refs]], axis=1).reshape(-1, 2)
     swapped = replace(run, tracks=back_tracks, contents=back_contents, scales=back_scales)
@@ -419,7 +419,23 @@ def swapped_pass(run: RunContext, forward: PassResult, progress: tqdm | None = N
     similarity = patch_similarity(
         forward.reference_patches[tracks.track[members]], backward.reference_patches[: len(members)]
     )
-    back = (backward.new_xy[1::2] - ref_xy) * scales[refs]  # where the reference would move (working px)
+    return SwappedRun(members, (backward.new_xy[1::2] - ref_xy) * scales[refs], similarity)
+
+
+def swapped_pass(run: RunContext, forward: PassResult, progress: tqdm | None = None) -> PassResult:
+    """The members of an ungated ``forward`` pass checked by running the network with the roles swapped
+    (``run_swapped``), which gives two things:
+    - ``symmetric``: p - back / 2 splits the difference between the two directions (measured on the real
+      stereo pair and rendered planes: pipelines/bench_gates.py); without it the member stays at p;
+    - the member's patch at p, whose similarity to the forward run's reference patch ``min_similarity``
+      judges (``gates.patch_similarity``).
+    The gates then judge the final estimate (working pixels) and every member pushed out of its image stays
+    where it was.
+    """
+    tracks, contents, scales, options, report = run.tracks, run.contents, run.scales, run.options, run.report
+    swapped = run_swapped(run, forward, progress)
+    members, back, similarity = swapped.members, swapped.back, swapped.similarity
+    start = _node_xy(tracks, contents, members)
     member_scale = scales[members]
     placed = forward.new_xy[members] * member_scale
     if options.symmetric:

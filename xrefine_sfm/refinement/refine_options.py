@@ -205,6 +205,6 @@ class RefineOptions:
     def swapped_run(self) -> bool:
         """Whether the network runs a second time with the roles swapped (``passes.swapped_pass``): for the
         symmetric estimate or the similarity gate (with ``fusion`` > 1 on the solved track, from its
-        reference: ``fusion.check_in_reference_frame``). Only in the ``resample`` mode, where the reference
+        reference: ``fusion.swap_in_reference_frame``). Only in the ``resample`` mode, where the reference
         patch is cut at the reference itself; the other modes keep the published model's placement as it is."""
         return self.reference_mode == "resample" and (self.symmetric or self.min_similarity > -1)
