@@ -106,9 +106,10 @@ class RefineOptions:
         help="anchors per track: 1 refines every member towards the one reference (--reference); K > 1 "
         "aligns every keypoint of a track to each of its K best-connected keypoints by the network and "
         "places all of them, references included, by a robust (Huber) least-squares solve per track, so "
-        "one poor reference no longer spoils its track; the swapped check (--symmetric, --min-similarity) "
-        "then judges the solved track from its reference: K + 1 network runs per keypoint against the "
-        "default's 2. Needs --reference-mode resample; measured in docs/refinement.md",
+        "one poor reference no longer spoils its track; the swapped check (--min-similarity) then judges "
+        "the solved track from its reference, and with --symmetric its offsets are solved with the "
+        "track: K + 1 network runs per keypoint against the default's 2. Needs --reference-mode "
+        "resample; measured in docs/refinement.md",
     )
     symmetric: bool = option(
         True,
