@@ -138,10 +138,12 @@ class PlanarScene:
 
 
 def _view_homography(
-    rng: np.random.Generator, width: int, height: int, texture_size: int, zoom: float
+    rng: np.random.Generator, width: int, height: int, texture_size: int, zoom: float, angle: float | None
 ) -> np.ndarray:
-    """Texture (COLMAP px) -> view (COLMAP px): rotation, zoom, mild perspective, a shift of a few pixels."""
-    angle = rng.uniform(-0.2, 0.2)
+    """Texture (COLMAP px) -> view (COLMAP px): rotation (``angle`` radians, else a random one within 0.2),
+    zoom, mild perspective, a shift of a few pixels."""
+    drawn = rng.uniform(-0.2, 0.2)  # drawn either way: the other draws stay as they were
+    angle = drawn if angle is None else angle
     c, s = np.cos(angle) * zoom, np.sin(angle) * zoom
     centre = np.array([[1, 0, -texture_size / 2], [0, 1, -texture_size / 2], [0, 0, 1]])
     perspective = np.array([[1, 0, 0], [0, 1, 0], [*rng.uniform(-3e-4, 3e-4, 2), 1]])
@@ -192,6 +194,7 @@ def build_planar_scene(
     noise: float = 1.0,
     zooms: tuple[float, ...] | None = None,
     seed: int = 0,
+    angles: tuple[float, ...] | None = None,
 ) -> PlanarScene:
     """A COLMAP database + PNG images of a textured plane.
 
@@ -200,6 +203,7 @@ def build_planar_scene(
     ``sift``: OpenCV SIFT keypoints (6 columns) and descriptors, matched by the true homography (<= 1.5 px,
     mutual nearest), then moved by ``noise`` px Gaussian noise (SIFT on these clean renders is within ~0.15 px,
     far better than on real photos). Verified matches drop ~10% at random, raw matches add ~5% wrong ones.
+    ``zooms`` and ``angles`` (radians, in the image plane) fix each view's zoom and rotation.
     """
     from scipy.spatial import cKDTree
     from skimage.data import immunohistochemistry
@@ -213,7 +217,8 @@ def build_planar_scene(
     image_dir.mkdir(parents=True, exist_ok=True)
     ids = list(range(1, num_views + 1))
     homographies = {
-        i: _view_homography(rng, width, height, texture.shape[0], zooms[k]) for k, i in enumerate(ids)
+        i: _view_homography(rng, width, height, texture.shape[0], zooms[k], angles and angles[k])
+        for k, i in enumerate(ids)
     }
     names = {i: f"view_{i:02d}.png" for i in ids}
     views = {i: render_view(texture, homographies[i], width, height) for i in ids}

@@ -50,6 +50,7 @@ from .options import (
     with_changes,
 )
 from .passes import (
+    PatchGrids,
     _node_xy,
     keep_forward,
     refine_pass,
@@ -228,28 +229,28 @@ def _refine_passes(run: RunContext, label: str) -> Refinement:
     """``options.passes`` passes, under one progress bar labelled ``label`` (each network run a step); a
     later pass re-cuts the member patches at the refined positions. With
     ``swapped_run`` each pass runs ungated and ``swapped_pass`` gates its own estimate. Members whose
-    detection scale differs too much from their reference's are refined on patches cut at the reference's
-    scale (``_patch_steps``) and keep their forward placement. With ``fusion`` > 1 each pass is a
+    detection scale or orientation differs too much from their reference's are refined on patches resampled
+    to the reference's scale and orientation (``_patch_grids``) and keep their forward placement. With ``fusion`` > 1 each pass is a
     ``fused_pass`` instead: every keypoint placed by a solve over several alignments per keypoint, then
     swapped-checked as above."""
     tracks, options = run.tracks, run.options
     current = run  # a later pass starts from the keypoints the pass before refined
     kept = np.ones(len(tracks), bool)  # by the gates in every pass, so still where the database had them
     forward = ungated(options) if options.swapped_run else options
-    patch_step = _patch_steps(run)
-    rescaled = np.flatnonzero(patch_step != 1)
-    run.report.keypoints_rescaled = len(rescaled)
+    grids = _patch_grids(run)
+    resampled = np.flatnonzero(grids.resampled)
+    grids.count(run.report)
     runs = options.passes * (2 if options.swapped_run else 1)
     with tqdm(total=runs, desc=f"refining {label}", unit="run", disable=options.quiet) as progress:
         for _ in range(options.passes):
             if options.fusion > 1:  # runs its own swapped check, in each reference's frame
-                result = fused_pass(current, _patch_steps, options.fusion, progress)
+                result = fused_pass(current, _patch_grids, options.fusion, progress)
             else:
-                result = refine_pass(replace(current, options=forward), patch_step, progress)
+                result = refine_pass(replace(current, options=forward), grids, progress)
                 if options.swapped_run:
-                    others = replace(result, accepted=result.accepted & (patch_step == 1))
+                    others = replace(result, accepted=result.accepted & ~grids.resampled)
                     checked = swapped_pass(current, others, progress)
-                    result = keep_forward(current, checked, result, rescaled)
+                    result = keep_forward(current, checked, result, resampled)
             moved, new_xy = result.moved, result.new_xy[result.moved]
             kept &= result.gated
             if options.passes > 1:  # one pass is its own result
@@ -437,24 +438,33 @@ def _check_images(
     return {i for i in matched if names[i] in missing}
 
 
-def _patch_steps(run: RunContext) -> np.ndarray:
-    """[N] each node's patch sample spacing (``passes.PassLayout.patch_step``): the ratio of a member's
-    detection scale to its reference's where it exceeds ``max_scale_change`` (either way), else 1.
+def _patch_grids(run: RunContext) -> PatchGrids:
+    """Each node's patch grid (``passes.PatchGrids``). Its step is the ratio of a member's detection scale to
+    its reference's where that exceeds ``max_scale_change`` (either way), else 1; its angle the difference
+    of their detection orientations where that exceeds ``max_rotation_change`` degrees, else 0.
 
     Measured on the Sacre Coeur photos (SIFT, held-out reprojection): members beyond sqrt(2) of their
     reference's scale ended 0.04 px worse in median on plain patches than left alone, and improved the mean
-    from 0.935 to 0.895 px on patches at the reference's scale. Only in the ``resample`` mode, whose
-    placement is exact for a patch centred on the member.
+    from 0.935 to 0.895 px on patches at the reference's scale. The network only saw both patches upright:
+    on the training photos its p90 doubled on members turned >= 30 deg (docs/refinement.md). Only in the
+    ``resample`` mode, whose placement is exact for a patch centred on the member.
     """
     tracks, options = run.tracks, run.options
-    step = np.ones(len(tracks))
-    if not options.max_scale_change or options.reference_mode != "resample":
-        return step
-    detection = _detection_scales(tracks, run.contents, run.scales)
-    reference = detection[tracks.reference_of_node()]
-    far = ~scale_change_ok(detection, reference, options.max_scale_change) & ~tracks.is_reference
-    step[far] = detection[far] / reference[far]
-    return step
+    grids = PatchGrids.plain(len(tracks))
+    if options.reference_mode != "resample":
+        return grids
+    member = ~tracks.is_reference
+    reference = tracks.reference_of_node()
+    if options.max_scale_change:
+        detection = _detection_scales(tracks, run.contents, run.scales)
+        far = ~scale_change_ok(detection, detection[reference], options.max_scale_change) & member
+        grids.step[far] = detection[far] / detection[reference][far]
+    if options.max_rotation_change:
+        orientation = _detection_orientations(tracks, run.contents)
+        turn = np.angle(np.exp(1j * (orientation - orientation[reference])))  # wrapped to (-pi, pi]
+        far = (np.abs(turn) > np.deg2rad(options.max_rotation_change)) & member  # NaN (2 columns): False
+        grids.angle[far] = turn[far]
+    return grids
 
 
 def _working_scales(
@@ -479,6 +489,38 @@ def _detection_scales(tracks: Tracks, contents: DatabaseContents, scales: np.nda
     ``scales``: the nodes' working scales, [N, 2] or their mean [N].
 
     4 columns are (x, y, scale, orientation); 6 are (x, y, a11, a12, a21, a22), scale as COLMAP computes it.
+    """
+    out = _per_detection(tracks, contents, _scale_of_shape)
+    out *= scales.mean(axis=1) if scales.ndim == 2 else scales
+    return out
+
+
+def _detection_orientations(tracks: Tracks, contents: DatabaseContents) -> np.ndarray:
+    """[N] each node's detection orientation in radians (x toward y); NaN where the keypoints have 2
+    columns. As COLMAP computes it: the 4th column, or atan2(a21, a11) of the 6-column affine shape. The
+    working resolution keeps the aspect ratio, so it keeps the orientation too."""
+    return _per_detection(tracks, contents, _orientation_of_shape)
+
+
+def _scale_of_shape(kps: np.ndarray) -> np.ndarray | None:
+    if kps.shape[1] == 4:
+        return kps[:, 2]
+    if kps.shape[1] == 6:
+        return 0.5 * (np.hypot(kps[:, 2], kps[:, 4]) + np.hypot(kps[:, 3], kps[:, 5]))
+    return None
+
+
+def _orientation_of_shape(kps: np.ndarray) -> np.ndarray | None:
+    if kps.shape[1] == 4:
+        return kps[:, 3]
+    if kps.shape[1] == 6:
+        return np.arctan2(kps[:, 4], kps[:, 2])
+    return None
+
+
+def _per_detection(tracks: Tracks, contents: DatabaseContents, of_shape) -> np.ndarray:
+    """[N] ``of_shape(keypoint rows [K, columns] float64)`` (None: NaN) of each node's keypoint.
+
     Nodes are grouped by image through one argsort and the images' node counts: the temporary arrays are 8
     bytes per node, not 35 (10^5 images: 1.5 x 10^8 nodes).
     """
@@ -488,13 +530,9 @@ def _detection_scales(tracks: Tracks, contents: DatabaseContents, scales: np.nda
     ends = np.cumsum(counts)
     for image_id in np.flatnonzero(counts).tolist():
         nodes = order[ends[image_id] - counts[image_id] : ends[image_id]]
-        kps = contents.keypoints[image_id][tracks.keypoint[nodes]].astype(np.float64)
-        if kps.shape[1] == 4:
-            out[nodes] = kps[:, 2]
-        elif kps.shape[1] == 6:
-            out[nodes] = 0.5 * (np.hypot(kps[:, 2], kps[:, 4]) + np.hypot(kps[:, 3], kps[:, 5]))
-    del order
-    out *= scales.mean(axis=1) if scales.ndim == 2 else scales
+        value = of_shape(contents.keypoints[image_id][tracks.keypoint[nodes]].astype(np.float64))
+        if value is not None:
+            out[nodes] = value
     return out
 
 

@@ -33,6 +33,7 @@ from tqdm import tqdm
 from .gates import gate_members
 from .passes import (
     PassResult,
+    PatchGrids,
     _node_xy,
     _nodes_by_image,
     _per_node,
@@ -186,20 +187,20 @@ def _length_groups(track: np.ndarray, anchor: np.ndarray, member: np.ndarray) ->
 
 def fused_pass(
     run: RunContext,
-    patch_steps: Callable[[RunContext], np.ndarray],
+    patch_grids: Callable[[RunContext], PatchGrids],
     fusion: int,
     progress: tqdm | None = None,
 ) -> PassResult:
     """Every node of ``run``'s tracks placed by the fused solve (references included), judged by the
     confidence and shift gates and, with ``options.swapped_run``, by the swapped check
-    (``check_in_reference_frame``); ``patch_steps`` gives the stars' patch spacing (``engine._patch_steps``:
-    members far from their anchor's detection scale are cut at the anchor's scale)."""
+    (``check_in_reference_frame``); ``patch_grids`` gives the stars' patch grids (``engine._patch_grids``:
+    members far from their anchor's detection scale or orientation are cut at the anchor's)."""
     tracks, options, report = run.tracks, run.options, run.report
     stars = build_stars(tracks, fusion)
     stars_run = star_run(run, stars)
-    step = patch_steps(stars_run)
-    report.keypoints_rescaled = int((step != 1).sum())
-    star_result = refine_pass(stars_run, step, progress)
+    grids = patch_grids(stars_run)
+    grids.count(report)
+    star_result = refine_pass(stars_run, grids, progress)
     edges = np.flatnonzero(star_result.accepted & ~stars.tracks.is_reference)
     anchor, member = stars.anchor_of[edges], stars.node_of[edges]
     scales = run.scales
@@ -226,9 +227,9 @@ def fused_pass(
     report.fused_residual_px_median = float(np.median(solution.residual)) if len(edges) else None
     if options.swapped_run:
         primary = stars.anchor_of == tracks.reference_of_node()[stars.node_of]  # the reference's stars
-        primary_step = np.ones(len(tracks))
-        primary_step[stars.node_of[primary]] = step[primary]
-        checked = result.accepted & ~tracks.is_reference & (primary_step == 1)  # gates never undone
+        primary_resampled = np.zeros(len(tracks), bool)
+        primary_resampled[stars.node_of[primary]] = grids.resampled[primary]
+        checked = result.accepted & ~tracks.is_reference & ~primary_resampled  # gates never undone
         first_star = np.cumsum(np.minimum(tracks.lengths, fusion)) - np.minimum(tracks.lengths, fusion)
         reference_patches = star_result.reference_patches[first_star]
         check_in_reference_frame(run, result, solution.correction, checked, reference_patches, progress)

@@ -26,15 +26,44 @@ from ..colmap.database import DatabaseContents, ImageInfo
 from ..network.images import load_image, working_size
 from ..network.inference import InferenceOptions, refine_tracks
 from ..network.model import RGB_TO_GRAY, XRefineNet
-from ..network.patches import extract_patches, extract_patches_bilinear, patch_base
+from ..network.patches import extract_patches, extract_patches_bilinear, patch_base, patch_to_image
 from .gates import gate_members, patch_similarity
 from .patch_store import PatchStore
 from .refine_options import RefineOptions
+from .report import RefinementReport
 from .run_context import RunContext
 from .tracks import Tracks
 
 DECODE_WORKERS = 2  # images decoded ahead of the network (OpenCV releases the GIL while decoding)
 CHUNK_BATCHES = 8  # tracks go to the network in chunks of at least this many batches (whole tracks)
+
+
+@dataclass(frozen=True)
+class PatchGrids:
+    """Each node's patch sampling grid: ``step`` [N] its sample spacing in working pixels and ``angle`` [N]
+    its turn in radians (``patches.patch_to_image``). Plain patches have 1 and 0; a member detected at
+    another scale or orientation than its reference gets the ratio of the two scales and the difference of
+    the two orientations (``engine._patch_grids``): its patch shows it as the reference's scale and upright."""
+
+    step: np.ndarray
+    angle: np.ndarray
+
+    @classmethod
+    def plain(cls, num: int) -> PatchGrids:
+        return cls(np.ones(num), np.zeros(num))
+
+    @property
+    def resampled(self) -> np.ndarray:
+        """[N] bool: the nodes whose patch is resampled (cut bilinearly, centred exactly on the node)."""
+        return (self.step != 1) | (self.angle != 0)
+
+    def of(self, nodes: np.ndarray) -> PatchGrids:
+        return PatchGrids(self.step[nodes], self.angle[nodes])
+
+    def count(self, report: RefinementReport) -> None:
+        """The report's counts of members refined at their reference's scale and turned to its orientation."""
+        report.keypoints_rescaled = int((self.step != 1).sum())
+        report.keypoints_rotated = int((self.angle != 0).sum())
 
 
 def place_members(
@@ -43,7 +72,7 @@ def place_members(
     delta: np.ndarray,
     confidence: np.ndarray,
     options: RefineOptions,
-    step: np.ndarray | None = None,
+    grids: PatchGrids | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """New member positions [M, 2] (working pixels) and which members to move [M] bool.
 
@@ -52,13 +81,14 @@ def place_members(
     mode: the reference's pixel centre (``official``, ``offset``, ``snap``) or the reference itself
     (``resample``, whose reference patch was cut at the sub-pixel position). Members whose confidence is
     below ``min_confidence`` or that would move farther than ``max_shift`` keep their position
-    (``gates.gate_members``). A member whose patch was cut at its reference's scale (``step`` [M] != 1, see
-    ``PassLayout.patch_step``) was centred exactly on it, and each patch pixel is ``step`` image pixels.
+    (``gates.gate_members``). A member whose patch was resampled (``grids`` [M], see ``PatchGrids``) was
+    centred exactly on it, and its delta is in the patch's pixels: scaled and turned back into the image's.
     """
     placed = patch_base(member_xy) + delta
-    if step is not None:
-        scaled = step != 1
-        placed[scaled] = member_xy[scaled] + step[scaled, None] * delta[scaled]
+    if grids is not None:
+        resampled = grids.resampled
+        grid = grids.of(resampled)
+        placed[resampled] = member_xy[resampled] + patch_to_image(delta[resampled], grid.step, grid.angle)
     if options.reference_mode == "offset":
         placed += reference_xy - patch_base(reference_xy)
     return placed, gate_members(placed, member_xy, confidence, options)
@@ -133,12 +163,10 @@ class PassLayout:
     ready_after: np.ndarray
     track_ends: np.ndarray
     resample: bool  # reference patches are cut at their sub-pixel positions, outside the store
-    # [N] sample spacing of each node's patch in working pixels: 1, or for a member detected at another scale
-    # than its reference, the ratio of the two (its patch is cut at the reference's scale)
-    patch_step: np.ndarray
+    patch_grids: PatchGrids  # plain, or for members detected unlike their reference, resampled
 
     @classmethod
-    def build(cls, run: RunContext, patch_step: np.ndarray | None = None) -> PassLayout:
+    def build(cls, run: RunContext, patch_grids: PatchGrids | None = None) -> PassLayout:
         tracks = run.tracks
         by_image = _nodes_by_image(tracks)
         return cls(
@@ -150,7 +178,7 @@ class PassLayout:
             tracks.reference_of_node(),
             *_processing_order(tracks, by_image),
             run.options.reference_mode == "resample",
-            np.ones(len(tracks)) if patch_step is None else patch_step,
+            PatchGrids.plain(len(tracks)) if patch_grids is None else patch_grids,
         )
 
 
@@ -169,10 +197,11 @@ def cut_patches(
     is_ref = layout.tracks.is_reference[nodes]
     stored = nodes[~is_ref] if layout.resample else nodes
     store.write(layout.slot[stored], extract_patches(pixels, layout.xy_work[stored]))
-    scaled = stored[layout.patch_step[stored] != 1]
-    if len(scaled):
-        patches = extract_patches_bilinear(pixels, layout.xy_work[scaled], layout.patch_step[scaled])
-        store.write(layout.slot[scaled], np.round(patches * 255))  # the store's uint8, like the others
+    resampled = stored[layout.patch_grids.resampled[stored]]
+    if len(resampled):
+        grid = layout.patch_grids.of(resampled)
+        patches = extract_patches_bilinear(pixels, layout.xy_work[resampled], grid.step, grid.angle)
+        store.write(layout.slot[resampled], np.round(patches * 255))  # the store's uint8, like the others
     if not layout.resample:
         return None
     refs = nodes[is_ref]
@@ -281,7 +310,7 @@ def place_chunk(
     refs, members = nodes[is_ref], nodes[~is_ref]
     xy = layout.xy_work
     placed, accept = place_members(
-        xy[layout.reference[members]], xy[members], delta, confidence, options, layout.patch_step[members]
+        xy[layout.reference[members]], xy[members], delta, confidence, options, layout.patch_grids.of(members)
     )
     placed /= layout.scales[members]
     inside = inside_image(placed, layout.image_size[members])
@@ -351,14 +380,14 @@ def _infer_slots(
 
 
 def refine_pass(
-    run: RunContext, patch_step: np.ndarray | None = None, progress: tqdm | None = None
+    run: RunContext, patch_grids: PatchGrids | None = None, progress: tqdm | None = None
 ) -> PassResult:
     """Decode images in threads, cut patches into a store, and run the network on every track whose images
-    are all decoded, chunk by chunk; only one chunk of patches is ever read from the store. ``patch_step``:
+    are all decoded, chunk by chunk; only one chunk of patches is ever read from the store. ``patch_grids``:
     see ``PassLayout``; ``progress``: the run's one bar (``engine``), which counts this network run and
     shows its image."""
     tracks, model, options, report = run.tracks, run.model, run.options, run.report
-    layout = PassLayout.build(run, patch_step)
+    layout = PassLayout.build(run, patch_grids)
     result = PassResult.empty(len(tracks))
     resampled = np.zeros((tracks.num_tracks if layout.resample else 0, 1, 11, 11), np.float16)
     chunk = CHUNK_BATCHES * options.inference.resolved_batch_size(options.inference.resolve_device(), model)
@@ -442,8 +471,8 @@ def swapped_pass(run: RunContext, forward: PassResult, progress: tqdm | None = N
 
 def keep_forward(run: RunContext, checked: PassResult, forward: PassResult, nodes: np.ndarray) -> PassResult:
     """``checked`` with the members ``nodes`` placed where the ungated ``forward`` pass put them, judged by
-    the confidence and shift gates: the members refined at their reference's scale, which the swapped run
-    (cut at the image's own scale) cannot judge."""
+    the confidence and shift gates: the members refined on resampled patches (``PatchGrids``), which the
+    swapped run (cut at the image's own scale and orientation) cannot judge."""
     nodes = nodes[forward.accepted[nodes]]
     scales = run.scales[nodes]
     start = _node_xy(run.tracks, run.contents, nodes) * scales

@@ -37,8 +37,9 @@ DEFAULT_REFERENCE_MODE = "resample"
 # The default gates (gates.py; chosen and measured in docs/refinement.md).
 DEFAULT_MIN_SIMILARITY = 0.5
 DEFAULT_MAX_SCALE_CHANGE = round(2**0.5, 3)
+DEFAULT_MAX_ROTATION_CHANGE = 0.0  # off: measured in docs/refinement.md
 # The network's move as it is, without those checks (what refine did before them): half the time.
-UNCHECKED = {"symmetric": False, "min_similarity": -1.0, "max_scale_change": 0.0}
+UNCHECKED = {"symmetric": False, "min_similarity": -1.0, "max_scale_change": 0.0, "max_rotation_change": 0.0}
 
 
 def _scale_change_problem(value: float) -> str | None:
@@ -135,6 +136,14 @@ class RefineOptions:
         "a patch resampled to the reference's scale (keypoints with a scale: COLMAP SIFT's 4 or 6 columns; "
         "others are not rescaled); 0 turns it off. On plain patches such members were made worse on real "
         "photos (docs/refinement.md)",
+    )
+    max_rotation_change: float = option(
+        DEFAULT_MAX_ROTATION_CHANGE,
+        check=between(0, 180),
+        help="refine a member whose detection orientation differs from its reference's by more than this "
+        "many degrees on a patch turned by that difference, so that it appears as upright as the reference "
+        "(keypoints with an orientation: COLMAP SIFT's 4 or 6 columns; others are not turned); 0 (the "
+        "default) turns it off. The network only saw upright pairs (docs/refinement.md)",
     )
     min_track_length: int = option(
         2,

@@ -51,6 +51,9 @@ class RefinementReport:
     references_moved: int = 0  # references snapped to their pixel centre (--reference-mode snap)
     keypoints_outside: int = 0  # matched keypoints outside their image (no patch to cut): left unrefined
     keypoints_rescaled: int = 0  # members refined on patches at their reference's scale (--max-scale-change)
+    keypoints_rotated: int = (
+        0  # members refined on patches turned to their reference's (--max-rotation-change)
+    )
     swapped_checked: int = 0  # members the swapped run checked (last pass)
     keypoints_dissimilar: int = 0  # of those, kept: patch similarity below --min-similarity
     symmetric_shift_px_median: float | None = None  # --symmetric: median move back (working px, last pass)
@@ -139,6 +142,8 @@ class RefinementReport:
                 f"place by the gates; {self.references_moved} references moved)"
             )
             checks = [f"{self.keypoints_rescaled} refined at their reference's scale"]
+            if self.keypoints_rotated:
+                checks.append(f"{self.keypoints_rotated} turned to their reference's orientation")
             if self.swapped_checked:
                 checks.append(
                     f"{self.keypoints_dissimilar} of {self.swapped_checked} checked by the swapped run "

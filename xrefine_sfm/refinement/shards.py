@@ -148,6 +148,7 @@ class ShardResult:
 # of the shards' medians (the exact one would need every value back on the client).
 SUMMED = (
     "keypoints_rescaled",
+    "keypoints_rotated",
     "swapped_checked",
     "keypoints_dissimilar",
     "fused_edges",
