@@ -53,6 +53,26 @@ def test_a_turned_patch_shows_the_turned_image_upright(angle, zoom):
     assert np.abs(upright - original).mean() > 0.3 * spread
 
 
+@pytest.mark.filterwarnings("ignore:pycolmap.Sift is deprecated:DeprecationWarning")  # its 4 plain columns
+def test_pycolmap_sift_orientations_turn_with_the_image():
+    """The convention ``engine._detection_orientations`` assumes, on COLMAP's own SIFT (4 columns): an image
+    turned by 40 deg (x toward y) turns the orientation of the same keypoints by +40 deg."""
+    import pycolmap
+    from scipy.spatial import cKDTree
+    from skimage.data import immunohistochemistry
+
+    gray = cv2.cvtColor(cv2.resize(immunohistochemistry(), (384, 384)), cv2.COLOR_RGB2GRAY)
+    turned, to_turned = _turned(gray, np.array([192.0, 192.0]), TURN)
+    sift = pycolmap.Sift()
+    (first, _), (second, _) = sift.extract(gray), sift.extract(turned)
+    assert first.shape[1] == 4
+    distance, nearest = cKDTree(second[:, :2]).query(first[:, :2] @ to_turned[:, :2].T + to_turned[:, 2])
+    same = distance < 0.5
+    turn = np.angle(np.exp(1j * (second[nearest[same], 3] - first[same, 3])))
+    assert same.sum() > 500
+    assert abs(np.degrees(np.median(turn)) - 40) < 1  # measured 39.99 (512 px image)
+
+
 @pytest.fixture(scope="module")
 def turned_scene(make_planar_scene):
     """SIFT (6 columns) in 4 views, two of them turned 40 deg against the others: about two thirds of the
@@ -90,6 +110,7 @@ def test_members_turned_against_their_reference_are_refined_upright(
     without = member_errors(turned_scene, tracks, read_db(plain_out).keypoints)
     assert len(members) / 2 < far.sum() < len(members) - 100
     assert turned.keypoints_rotated == far.sum() and plain.keypoints_rotated == 0
+    assert f"{far.sum()} turned to their reference's orientation" in turned.summary()
     assert np.median(after[far]) < min(np.median(before[far]), np.median(without[far])) - 0.3
     assert abs(np.median(after[~far]) - np.median(without[~far])) < 1e-3  # the others as before
 
