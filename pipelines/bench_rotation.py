@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import json
 import sys
 import tempfile
 import time
@@ -31,6 +30,8 @@ from xrefine_sfm.refinement.engine import RefineOptions, refine_database
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))  # the scene builder and the scoring of the tests
+sys.path.insert(0, str(ROOT / "pipelines"))  # this script's folder, also when a test loads it from its path
+import doc_tables  # noqa: E402
 from conftest import build_planar_scene  # noqa: E402
 from test_refine_accuracy import member_errors, reference_tracks  # noqa: E402
 
@@ -136,11 +137,7 @@ def main(argv: list[str] | None = None) -> dict:
         "scenes": scenes,
         "wall_s": time.perf_counter() - started,
     }
-    args.output.mkdir(parents=True, exist_ok=True)
-    (args.output / "bench_rotation.json").write_text(json.dumps(result, indent=2) + "\n")
-    text = markdown(result)
-    (args.output / "bench_rotation.md").write_text(text)
-    print(text)
+    doc_tables.write_results(args.output / "bench_rotation.json", result, markdown(result))
     return result
 
 
