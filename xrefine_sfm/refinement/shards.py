@@ -125,15 +125,9 @@ def _image_order(tracks: Tracks, node_image: np.ndarray, num_images: int) -> np.
     return np.asarray(reverse_cuthill_mckee(graph, symmetric_mode=True), np.int64)
 
 
-def _lengths(tracks: Tracks, shard: np.ndarray) -> np.ndarray:
-    """The lengths of the tracks ``shard``, without ``tracks.lengths`` of all tracks: once per shard that
-    made planning 10^5 images take 213 s (1,476 shards x 3.9 x 10^7 tracks)."""
-    return tracks.offsets[shard + 1] - tracks.offsets[shard]
-
-
 def _shard_nodes(tracks: Tracks, shard: np.ndarray) -> np.ndarray:
     """The nodes of the tracks ``shard`` (ascending), in track order."""
-    lengths = _lengths(tracks, shard)
+    lengths = tracks.lengths_of(shard)
     first = np.repeat(tracks.offsets[shard] - (np.cumsum(lengths) - lengths), lengths)
     return first + np.arange(int(lengths.sum()))
 
@@ -158,7 +152,7 @@ def shard_work(run: RunContext, plan: ShardPlan, index: int) -> ShardWork:
     tracks = run.tracks
     shard = plan.tracks[index]
     nodes = _shard_nodes(tracks, shard)
-    local = tracks.regrouped(nodes, _lengths(tracks, shard), tracks.is_reference[nodes])
+    local = tracks.regrouped(nodes, tracks.lengths_of(shard), tracks.is_reference[nodes])
     keypoints = {}
     for image_id, rows in _nodes_by_image(local):
         original = tracks.keypoint[nodes[rows]]

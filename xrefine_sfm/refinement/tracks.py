@@ -56,6 +56,11 @@ class Tracks:
     def lengths(self) -> np.ndarray:
         return np.diff(self.offsets)
 
+    def lengths_of(self, tracks: np.ndarray) -> np.ndarray:
+        """The lengths of the ``tracks`` only: ``lengths`` makes an array of all of them (310 MB at 10^5
+        images), which once per shard made planning 10^5 images take 213 s."""
+        return self.offsets[tracks + 1] - self.offsets[tracks]
+
     def __len__(self) -> int:
         return len(self.image_id)
 
