@@ -27,6 +27,7 @@ from test_refine_errors import refine_error
 from xrefine_sfm.cli import main
 from xrefine_sfm.refinement import shards
 from xrefine_sfm.refinement.engine import refine_database
+from xrefine_sfm.refinement.report import RefinementReport
 from xrefine_sfm.refinement.shards import plan_shards
 from xrefine_sfm.refinement.tracks import Tracks
 
@@ -213,6 +214,36 @@ def test_the_plan_is_the_same_whatever_the_chunks_of_nodes(monkeypatch):
     chunked = plan_shards(tracks, 1000)
     assert len(chunked) == len(whole) > 3 and chunked.decodes == whole.decodes
     assert all(np.array_equal(a, b) for a, b in zip(whole.tracks, chunked.tracks))
+
+
+def test_the_merged_results_take_14_bytes_per_track_keypoint_and_keep_the_written_bytes():
+    """The client holds every shard's result until the write: at 10^5 images, 147.5 M track keypoints.
+    Positions come back and stay in float32, the type the database stores, so the write rounds nothing
+    more (it did float64 -> float32 itself): 14 bytes per track keypoint instead of 22 (3.3 -> 2.1 GB)."""
+    tracks, _ = sequence_tracks(120, seed=4)
+    plan = plan_shards(tracks, 1000)
+    rng = np.random.default_rng(5)
+    exact = rng.uniform(0, 8000, (len(tracks), 2))  # float64 full-resolution positions, as passes give
+    merged = shards.MergedShards(tracks)
+    placed = []
+    for index in rng.permutation(len(plan)):  # in any order: each node belongs to one shard
+        nodes = shards._shard_nodes(tracks, plan.tracks[index])
+        moved = np.flatnonzero(rng.random(len(nodes)) < 0.4)
+        placed.append(nodes[moved])
+        stats = shards.ShardStats(dict.fromkeys(shards.SUMMED, 0), {}, {}, "cpu", "fp32")
+        xy = exact[nodes[moved]].astype(np.float32)  # what refine_shard returns
+        confidence = np.zeros(len(nodes), np.float32)
+        merged.add(
+            nodes, shards.ShardResult(int(index), moved, xy, confidence, np.ones(len(nodes), bool), stats)
+        )
+    held = (merged.moves, merged.new_xy, merged.confidence, merged.kept)
+    assert sum(a.nbytes for a in held) == 14 * len(tracks)
+    moved, new_xy, _, _ = merged.finish(
+        RefinementReport("", None, "", {}, weights=None, device="cpu", precision="fp32")
+    )
+    assert np.array_equal(moved, np.sort(np.concatenate(placed)))
+    # The bytes the write stores (engine._keypoints_change: astype(float32)) are those of the exact positions.
+    assert new_xy.astype(np.float32).tobytes() == exact[moved].astype(np.float32).tobytes()
 
 
 def test_a_dry_run_with_a_cluster_option_plans_the_shards_and_starts_no_cluster(

@@ -81,7 +81,8 @@ def refine_shard(
     confidence = np.full(len(work.tracks), np.nan, np.float32)
     confidence[~work.tracks.is_reference] = refinement.confidence
     stats = replace(shard_stats(report), worker=worker.address)
-    return ShardResult(work.index, refinement.moved, refinement.new_xy, confidence, refinement.kept, stats)
+    new_xy = refinement.new_xy.astype(np.float32)  # as the database stores them: half the bytes back
+    return ShardResult(work.index, refinement.moved, new_xy, confidence, refinement.kept, stats)
 
 
 # Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536, which also stops glibc from raising its

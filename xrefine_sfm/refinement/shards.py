@@ -181,7 +181,7 @@ class ShardResult:
 
     index: int
     moved: np.ndarray  # [K] shard nodes that move
-    new_xy: np.ndarray  # [K, 2] full resolution
+    new_xy: np.ndarray  # [K, 2] float32 full resolution: what the database stores (``refine_shard`` rounds)
     confidence: np.ndarray  # [n] of the last pass, NaN for references
     kept: np.ndarray  # [n] bool: kept in place by the gates in every pass
     stats: ShardStats
@@ -216,14 +216,16 @@ def shard_stats(report: RefinementReport) -> ShardStats:
 
 
 class MergedShards:
-    """The shards' results in the run's node numbers, placed as they arrive: 22 bytes per track keypoint
+    """The shards' results in the run's node numbers, placed as they arrive: 14 bytes per track keypoint
     however many shards there are (a shard's arrays are let go once placed), and the same whatever order
-    they arrive in, since each node belongs to one shard."""
+    they arrive in, since each node belongs to one shard. New positions are held in float32, the
+    database's keypoint type: the write rounds to it anyway (``engine._keypoints_change``), so the bytes
+    written are those of float64 positions, at 8 bytes per keypoint less (1.2 GB at 10^5 images)."""
 
     def __init__(self, tracks: Tracks):
         self.tracks = tracks
         self.moves = np.zeros(len(tracks), bool)
-        self.new_xy = np.zeros((len(tracks), 2))
+        self.new_xy = np.zeros((len(tracks), 2), np.float32)
         self.confidence = np.full(len(tracks), np.nan, np.float32)
         self.kept = np.ones(len(tracks), bool)
         self.stats: dict[int, ShardStats] = {}
