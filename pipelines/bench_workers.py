@@ -15,7 +15,11 @@ decoding and inference seconds of one process. Throughput is track keypoints per
 The machine may be shared: the 1-minute load average is sampled every second during each run, and each
 worker's CPU seconds are read before and after, so that a ratio below 2 can be told apart from cores that
 were busy with other work (``cpu_share``: the workers' CPU seconds per wall second of the run; for one
-process, its own over the whole run) and throughput per CPU second compared.
+process, its own over the whole run) and throughput per CPU second compared. With ``--repeats`` above 1
+the sides alternate, and each repeat's 2-to-1 ratio is kept beside the fastest runs' ratio: on a machine
+whose speed varies from run to run, the fastest of a few runs can pair a lucky run with an unlucky one.
+The workers' CPU seconds per keypoint, 1 worker against 2 (``cpu_1_to_2_workers``), say whether the two
+sides did the same work: about 1 when they did.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import sys
 import threading
 import time
@@ -90,7 +95,7 @@ def refine_side(database: Path, images: Path, output: Path, workers: int | None,
         seconds = report.seconds["decode_patches"] + report.seconds["inference"]
         used = time.process_time() - before  # the whole run's: reading and writing too
         wall = sum(report.seconds.values())
-        return _row(report, seconds, load, cpu_share=used / wall, start=None)
+        return _row(report, seconds, load, used, cpu_share=used / wall, start=None)
     started = time.perf_counter()
     with (
         start_local_cluster(workers) as cluster,
@@ -98,6 +103,7 @@ def refine_side(database: Path, images: Path, output: Path, workers: int | None,
     ):
         start = time.perf_counter() - started
         before = client.run(_cpu_seconds)
+        client_before = time.process_time()  # this process: the client and the local cluster's scheduler
         with LoadSampler() as load:
             report = refine_database(
                 database,
@@ -108,15 +114,22 @@ def refine_side(database: Path, images: Path, output: Path, workers: int | None,
                 dask_scheduler=cluster.scheduler_address,
                 shard_size=shard_size,
             )
+        client_used = time.process_time() - client_before  # the whole run's: reading and writing too
         after = client.run(_cpu_seconds)
     seconds = report.seconds["cluster"]
     used = sum(after[w] - before[w] for w in before)
-    return _row(report, seconds, load, cpu_share=used / seconds, start=start)
+    return {
+        **_row(report, seconds, load, used, cpu_share=used / seconds, start=start),
+        "client_cpu_seconds": client_used,
+    }
 
 
-def _row(report, seconds: float, load: LoadSampler, cpu_share: float, start: float | None) -> dict:
+def _row(
+    report, seconds: float, load: LoadSampler, cpu_seconds: float, cpu_share: float, start: float | None
+) -> dict:
     return {
         "seconds": seconds,
+        "cpu_seconds": cpu_seconds,
         "keypoints_per_second": report.keypoints_in_tracks / seconds,
         "keypoints_per_cpu_second": report.keypoints_in_tracks / seconds / cpu_share,
         "load_average_mean": float(np.mean(load.samples)),
@@ -163,6 +176,10 @@ def main(num_images: int, shard_size: int, repeats: int, work: Path, json_path: 
     rows = {side: min(measured, key=lambda m: m["seconds"]) for side, measured in runs.items()}
     for side, measured in runs.items():
         rows[side]["all_seconds"] = [m["seconds"] for m in measured]
+        rows[side]["all_cpu_seconds"] = [m["cpu_seconds"] for m in measured]
+    # The same repeat's 1 and 2 workers ran back to back, on the same shards.
+    per_repeat = [one["seconds"] / two["seconds"] for one, two in zip(runs["1 worker"], runs["2 workers"])]
+    cpu = [one["cpu_seconds"] / two["cpu_seconds"] for one, two in zip(runs["1 worker"], runs["2 workers"])]
     result = {
         "cpu": cpu_name(),
         "command": " ".join(sys.argv),
@@ -172,6 +189,10 @@ def main(num_images: int, shard_size: int, repeats: int, work: Path, json_path: 
         "sides": rows,
         "ratio_2_to_1_workers": rows["2 workers"]["keypoints_per_second"]
         / rows["1 worker"]["keypoints_per_second"],
+        "ratio_2_to_1_workers_per_repeat": per_repeat,
+        "ratio_2_to_1_workers_median": statistics.median(per_repeat),
+        "cpu_1_to_2_workers_per_repeat": cpu,
+        "cpu_1_to_2_workers_median": statistics.median(cpu),
         "ratio_1_worker_to_one_process": rows["1 worker"]["keypoints_per_second"]
         / rows["one process"]["keypoints_per_second"],
         **compare(outputs),
@@ -186,7 +207,8 @@ def print_table(result: dict) -> None:
     kps = result["sides"]["one process"]["keypoints_in_tracks"]
     print(f"{kps} track keypoints, shards of {result['shard_size']}, {result['cpu']}")
     print(
-        f"{'side':<12} {'s':>7} {'kp/s':>7} {'load mean':>9} {'load max':>8} {'CPU share':>9} {'max diff px':>11}"
+        f"{'side':<12} {'s':>7} {'kp/s':>7} {'load mean':>9} {'load max':>8} {'CPU share':>9} {'kp/CPU s':>9} "
+        f"{'max diff px':>11}"
     )
     for side, row in result["sides"].items():
         diff = result["max_diff_px"].get(side)
@@ -195,8 +217,19 @@ def print_table(result: dict) -> None:
             f"{row['load_average_mean']:>9.2f} {row['load_average_max']:>8.2f} {row['cpu_share']:>9.2f} {row['keypoints_per_cpu_second']:>9.0f} "
             f"{'' if diff is None else f'{diff:.2e}':>11}"
         )
+    for side, row in result["sides"].items():
+        runs = ", ".join(
+            f"{s:.1f} s ({c:.1f} CPU s)" for s, c in zip(row["all_seconds"], row["all_cpu_seconds"])
+        )
+        print(f"{side}: every run {runs}")
     print(
-        f"2 workers / 1 worker: {result['ratio_2_to_1_workers']:.2f}x; 1 worker / one process: "
+        "2 workers / 1 worker in each repeat: "
+        + ", ".join(f"{r:.2f}x" for r in result["ratio_2_to_1_workers_per_repeat"])
+        + f" (median {result['ratio_2_to_1_workers_median']:.2f}x); the workers' CPU seconds, 1 worker / 2: "
+        + ", ".join(f"{r:.2f}" for r in result["cpu_1_to_2_workers_per_repeat"])
+    )
+    print(
+        f"2 workers / 1 worker (fastest runs): {result['ratio_2_to_1_workers']:.2f}x; 1 worker / one process: "
         f"{result['ratio_1_worker_to_one_process']:.2f}x; 1 and 2 workers identical: {result['workers_identical']}"
     )
 
