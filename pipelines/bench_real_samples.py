@@ -27,18 +27,11 @@ import torch
 
 from xrefine_sfm.network.weights import load_weights
 from xrefine_sfm.training.cache import build_cache, recorded_config
-from xrefine_sfm.training.samples import KINDS, SampleSet
+from xrefine_sfm.training.samples import KINDS, SampleSet, in_plane_rotation_deg
 from xrefine_sfm.training.validation import across_row, predict, summarise
 
 ROWS = ("pixel", "sift", "resampled", "across", "gauss")
 ROTATION_BUCKETS = ((0, 15), (15, 30), (30, 180))  # degrees, the last one closed
-
-
-def in_plane_rotation_deg(jacobian: np.ndarray) -> np.ndarray:
-    """|angle| in [0, 180] deg of the rotation in [N, 2, 2] Jacobians (that of their closest similarity)."""
-    return np.degrees(
-        np.abs(np.arctan2(jacobian[:, 1, 0] - jacobian[:, 0, 1], jacobian[:, 0, 0] + jacobian[:, 1, 1]))
-    )
 
 
 def rotation_rows(model, samples: SampleSet) -> dict[str, dict[str, float]]:

@@ -20,7 +20,7 @@ from ..network.model import HEADS, VARIANTS
 from ..sfm.features import DETECTORS
 from ..training.cache import CacheConfig, build_cache, load_split, recorded_config
 from ..training.pairs import MEMBER_RULES, MemberRule, SampleCounts
-from ..training.samples import mix
+from ..training.samples import KINDS, REAL_KINDS, SampleSet, mix, without_turned_real
 from ..training.trainer import FAR_DETECTION_PX, LOSSES, REAL_LOSSES, REFERENCE_TARGETS, TrainConfig, train
 
 DEFAULT_CACHE = Path("/tmp/xrefine_train_cache")
@@ -268,6 +268,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "default: every sample of every cache",
     )
     parser.add_argument(
+        "--real-max-rotation",
+        type=float,
+        default=None,
+        metavar="DEG",
+        help="train only on the --extra-cache samples from real photos (train-samples) whose two views "
+        "are turned at most DEG degrees against each other in the image plane (from each sample's local "
+        "map), before --extra-share draws them: the network sees both patches upright, so turned real "
+        "pairs teach rotation rather than real texture; synthetic samples and validation keep every "
+        "sample; default: every real sample",
+    )
+    parser.add_argument(
         "--val-cache",
         type=Path,
         default=None,
@@ -277,6 +288,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--build-only", action="store_true", help="build the cache(s) and stop")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def upright_real(extra_sets: list[SampleSet], max_rotation_deg: float) -> list[SampleSet]:
+    """The extra caches' training samples less the real ones turned more than ``max_rotation_deg``."""
+    real_kinds = [KINDS.index(k) for k in REAL_KINDS]
+    real_before = sum(int(np.isin(s.kind, real_kinds).sum()) for s in extra_sets)
+    if real_before == 0:
+        raise XRefineError(
+            "--real-max-rotation: the --extra-cache samples hold none from real photos "
+            "(give a cache of xrefine-sfm train-samples)"
+        )
+    kept = [without_turned_real(s, max_rotation_deg) for s in extra_sets]
+    real_after = sum(int(np.isin(s.kind, real_kinds).sum()) for s in kept)
+    if real_after == 0:
+        raise XRefineError(
+            f"--real-max-rotation {max_rotation_deg:g}: none of the {real_before} real samples has views "
+            "turned that little"
+        )
+    logger.info(
+        f"--real-max-rotation {max_rotation_deg:g}: {real_after} of {real_before} real samples kept "
+        f"({100 * real_after / real_before:.0f} %)"
+    )
+    return kept
 
 
 def run(args: argparse.Namespace) -> int:
@@ -294,6 +328,8 @@ def run(args: argparse.Namespace) -> int:
     )
     if args.extra_share is not None and not 0.0 <= args.extra_share < 1.0:
         raise XRefineError(f"--extra-share {args.extra_share}: give a share in [0, 1)")
+    if args.real_max_rotation is not None and not 0.0 <= args.real_max_rotation <= 180.0:
+        raise XRefineError(f"--real-max-rotation {args.real_max_rotation}: give degrees in [0, 180]")
     folders = [Path(folder).resolve() for folder in (args.cache_dir, *args.extra_cache)]
     if len(set(folders)) != len(folders):
         raise XRefineError("--extra-cache: a cache is given twice (or is the --cache-dir itself)")
@@ -309,6 +345,8 @@ def run(args: argparse.Namespace) -> int:
     if args.build_only:
         return 0
     extra_sets = [load_split(extra, "train") for extra in extra_shards]
+    if args.real_max_rotation is not None:
+        extra_sets = upright_real(extra_sets, args.real_max_rotation)
     base_set = load_split(shards, "train")
     train_set = mix(base_set, extra_sets, args.extra_share, seed=args.seed)
     extra_used = len(train_set) - len(base_set)
@@ -353,6 +391,7 @@ def run(args: argparse.Namespace) -> int:
             "val_samples": len(val_set),
             "val_cache": None if args.val_cache is None else str(args.val_cache),
             "extra_share": args.extra_share,
+            "real_max_rotation": args.real_max_rotation,
             "extra_samples_used": extra_used,
             "extra_caches": [
                 {"dir": str(extra), "cache": config.todict(), "train_samples": len(samples)}

@@ -139,6 +139,23 @@ def empty() -> SampleSet:
     )
 
 
+def in_plane_rotation_deg(jacobian: np.ndarray) -> np.ndarray:
+    """|angle| in [0, 180] deg of the rotation in [N, 2, 2] Jacobians (that of their closest similarity): how
+    far the member's view is turned against the reference's in the image plane."""
+    return np.degrees(
+        np.abs(np.arctan2(jacobian[:, 1, 0] - jacobian[:, 0, 1], jacobian[:, 0, 0] + jacobian[:, 1, 1]))
+    )
+
+
+def without_turned_real(samples: SampleSet, max_rotation_deg: float) -> SampleSet:
+    """``samples`` less the real-photo ones (``REAL_KINDS``) whose views are turned more than
+    ``max_rotation_deg`` against each other in the image plane. The network sees both patches upright, so a
+    turned real pair teaches rotation rather than real texture; the synthetic samples are all kept."""
+    real = np.isin(samples.kind, [KINDS.index(k) for k in REAL_KINDS])
+    turned = in_plane_rotation_deg(samples.jacobian.astype(np.float64)) > max_rotation_deg
+    return samples.subset(np.flatnonzero(~(real & turned)))
+
+
 def load_shards(paths: list[Path]) -> SampleSet:
     return SampleSet.concatenate([SampleSet.load(p) for p in paths])
 
