@@ -158,3 +158,13 @@ def test_a_limit_that_keeps_no_real_sample_is_refused(tmp_path, capsys):
         and "real samples has views turned that little" in err[0]
     )
     assert not (tmp_path / "run").exists()
+
+
+def test_a_limit_without_real_samples_is_refused(tmp_path, capsys):
+    cache = real_cache(tmp_path / "warps", {"warped": ("train", synthetic_samples(40.0))})
+    code = cli_main(["train", "--run-dir", str(tmp_path / "run"), "--cache-dir", str(tmp_path / "synthetic"),
+                     "--train-scenes", "0", "--val-scenes", "0", "--photo-pairs", "1", "--extra-cache",
+                     str(cache), "--real-max-rotation", "15", "--quiet"])  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1
+    assert "--real-max-rotation: the --extra-cache samples hold none from real photos" in err[0]
