@@ -15,6 +15,12 @@ ETH3D layout into ``--scene-root`` once and reused. A folder of real ETH3D scene
 
     .venv/bin/python pipelines/bench_weights_eth3d.py --scenes 32 --output outputs/bench_weights_eth3d
 
+Rendered scenes also get a score the renders make exact (``surface_scores``): every triangulated point
+against the rendered mesh itself, in the paired tables as ``surface accuracy``. On these renders the ETH3D
+protocol's accuracy rests on the points near a simulated laser ray (about 28 % of them) and, of those
+beyond a tolerance, counts only the ones in front of the scan; the two can disagree (they did for
+``--fusion 3``, docs/benchmarks.md).
+
 Writes ``results.{md,csv,png}`` (the means, as ``xrefine-sfm eth3d``), ``paired.md`` and ``summary.json``.
 """
 
@@ -28,16 +34,22 @@ from pathlib import Path
 
 import cv2  # noqa: F401  (before pycolmap, always)
 import numpy as np
+import pycolmap
 
 from xrefine_sfm import XRefineError, logger
 from xrefine_sfm.eth3d.dataset import Scene, find_scenes
 from xrefine_sfm.eth3d.report import tolerance_label, write_reports
 from xrefine_sfm.eth3d.runner import RunConfig, check_method, run_scene
-from xrefine_sfm.synthetic import generate_scene
+from xrefine_sfm.synthetic import SceneGroundTruth, generate_scene
 
 OFFICIAL_SECOND = "xrefine_small_general_adjust_only_second_keypoint.pth"
 PRESETS = ("indoor", "outdoor")
-METRICS = {"accuracies": "accuracy", "completenesses": "completeness"}  # results.json key -> row name
+SURFACE = "surface"  # a result's key for ``surface_scores``, on scenes with a rendered mesh
+METRICS = {  # (section, key) of a result -> row name
+    ("evaluation", "accuracies"): "accuracy",
+    ("evaluation", "completenesses"): "completeness",
+    (SURFACE, "accuracies"): "surface accuracy",
+}
 LABEL = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 
 
@@ -100,12 +112,13 @@ def paired_differences(results: list[dict], baseline: str, features: str) -> lis
             chosen = [s for s in scenes if category == "all" or runs[s]["category"] == category]
             if not chosen:
                 continue
-            tolerances = runs[chosen[0]]["evaluation"]["tolerances"]
-            for metric in METRICS:
-                for i, tolerance in enumerate(tolerances):
+            for (section, metric), name in METRICS.items():
+                if not all(section in r[s] for r in (runs, by_scene[baseline]) for s in chosen):
+                    continue
+                for i, tolerance in enumerate(runs[chosen[0]][section]["tolerances"]):
                     diff = 100 * np.array(
                         [
-                            runs[s]["evaluation"][metric][i] - by_scene[baseline][s]["evaluation"][metric][i]
+                            runs[s][section][metric][i] - by_scene[baseline][s][section][metric][i]
                             for s in chosen
                         ]
                     )
@@ -114,7 +127,7 @@ def paired_differences(results: list[dict], baseline: str, features: str) -> lis
                             "method": method,
                             "baseline": baseline,
                             "category": category,
-                            "metric": METRICS[metric],
+                            "metric": name,
                             "tolerance": tolerance,
                             "num_scenes": len(chosen),
                             "mean": float(diff.mean()),
@@ -127,6 +140,35 @@ def paired_differences(results: list[dict], baseline: str, features: str) -> lis
                         }
                     )
     return rows
+
+
+def surface_scores(
+    gt: SceneGroundTruth, points: np.ndarray, centers: np.ndarray, tolerances: tuple[float, ...]
+) -> dict:
+    """Every point (N, 3) against the rendered mesh, per tolerance: the share within it of the surface, and
+    the shares beyond it in front of the surface and behind it, seen along the ray from ``centers`` (N, 3),
+    the camera centre of each point's first view (in front: the ray meets no surface before the point)."""
+    distance = gt.raycaster.distance(points)
+    t, _ = gt.raycaster.intersect(centers, points - centers)  # t = 1 at the point itself
+    beyond = distance[:, None] > np.asarray(tolerances)[None, :]
+    in_front = (t >= 1)[:, None]
+    count = max(len(points), 1)
+    return {
+        "tolerances": list(tolerances),
+        "accuracies": ((~beyond).sum(axis=0) / count).tolist(),
+        "in_front": ((beyond & in_front).sum(axis=0) / count).tolist(),
+        "behind": ((beyond & ~in_front).sum(axis=0) / count).tolist(),
+        "num_points": len(points),
+    }
+
+
+def triangulated_points(triangulation: Path) -> tuple[np.ndarray, np.ndarray]:
+    """A triangulation folder's points (N, 3) and the camera centre of each one's first view (N, 3)."""
+    reconstruction = pycolmap.Reconstruction(triangulation)
+    points = list(reconstruction.points3D.values())
+    xyz = np.array([p.xyz for p in points], np.float64).reshape(-1, 3)
+    first_views = [reconstruction.images[p.track.elements[0].image_id] for p in points]
+    return xyz, np.array([im.projection_center() for im in first_views], np.float64).reshape(-1, 3)
 
 
 def paired_markdown(rows: list[dict]) -> str:
@@ -169,7 +211,8 @@ def main(
 ) -> dict:
     """Raw, then every named set of weights, per scene on that scene's one matches database; with
     ``fusion`` K > 1 each set of weights also as ``refine --fusion K`` (rows ``NAME_fusionK``), paired with
-    the same weights' single-reference rows."""
+    the same weights' single-reference rows. Scenes with a rendered mesh add each run's ``surface_scores``
+    (key ``surface``), paired as ``surface accuracy``."""
     output = Path(output)
     output.mkdir(parents=True, exist_ok=True)
     if passes < 1:
@@ -184,15 +227,21 @@ def main(
     )
     results = []
     for scene in scenes:
-        results.append(run_scene(scene, output, features, "none", config))
+        runs = [run_scene(scene, output, features, "none", config)]
         for name, spec in weights.items():
             weighted = replace(config, weights=spec)
-            results.append(run_scene(scene, output, features, "xrefine", weighted, label=name))
+            runs.append(run_scene(scene, output, features, "xrefine", weighted, label=name))
             if fusion > 1:
                 method = f"xrefine-fusion{fusion}"
-                results.append(
+                runs.append(
                     run_scene(scene, output, features, method, weighted, label=f"{name}_fusion{fusion}")
                 )
+        if (scene.root / "ground_truth" / "mesh.ply").is_file():
+            gt = SceneGroundTruth.load(scene.root)
+            for r in runs:
+                points = triangulated_points(output / scene.name / features / r["method"] / "triangulation")
+                r[SURFACE] = surface_scores(gt, *points, config.tolerances)
+        results += runs
     (output / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     rows, table = write_reports(results, output)
     paired = paired_differences(results, baseline, features) if baseline else []

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from xrefine_sfm import XRefineError
+from xrefine_sfm.synthetic import SceneGroundTruth
 
 
 @pytest.fixture(scope="module")
@@ -67,6 +68,49 @@ def test_paired_differences_match_hand_computation(bench):
         bench.paired_differences(results, "mine", "sift")
 
 
+def test_surface_rows_are_paired_where_both_runs_have_the_mesh_scores(bench):
+    results = [result("i1", "indoor", m, (0.9, 0.95, 0.99)) for m in ("official", "ours")]
+    assert {r["metric"] for r in bench.paired_differences(results, "official", "sift")} == {
+        "accuracy",
+        "completeness",
+    }  # no rendered mesh: no surface rows
+    for r, share in zip(results, (0.80, 0.83)):
+        r[bench.SURFACE] = {"tolerances": [0.01], "accuracies": [share]}
+    rows = {(r["category"], r["metric"]): r for r in bench.paired_differences(results, "official", "sift")}
+    assert rows[("all", "surface accuracy")]["mean"] == pytest.approx(3.0)  # 83 - 80 %, in points
+    assert rows[("all", "surface accuracy")]["tolerance"] == 0.01
+
+
+def test_surface_scores_count_every_point_on_both_sides_of_the_rendered_mesh(bench, synthetic_scene_small):
+    """Where the rays through a grid of pixels meet the rendered surface, the points are within every
+    tolerance of it; moved 10 cm along the ray towards the camera they are beyond it in front, moved 10 cm
+    away beyond it behind (pixels whose surface faces the camera within 60 degrees: 10 cm along the ray
+    is more than 5 cm off that surface)."""
+    gt = SceneGroundTruth.load(synthetic_scene_small)
+    name = gt.image_names[0]
+    xs, ys = np.meshgrid(np.linspace(40, 440, 12), np.linspace(40, 280, 8))
+    points, valid = gt.unproject(name, np.c_[xs.ravel(), ys.ravel()])
+    center = gt.center(name)
+    ray = points[valid] - center
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    _, triangle = gt.raycaster.intersect(center, ray)
+    normal = gt.raycaster.normals[triangle]
+    facing = np.abs(np.einsum("ij,ij->i", normal, ray)) > 0.5 * np.linalg.norm(normal, axis=1)
+    points, ray = points[valid][facing], ray[facing]
+    centers = np.broadcast_to(center, points.shape)
+    assert len(points) > 40
+    tolerances = (0.01, 0.02)
+    on = bench.surface_scores(gt, points, centers, tolerances)
+    assert on["accuracies"] == [1.0, 1.0] and on["in_front"] == on["behind"] == [0.0, 0.0]
+    assert on["num_points"] == len(points) and on["tolerances"] == [0.01, 0.02]
+    front = bench.surface_scores(gt, points - 0.1 * ray, centers, tolerances)
+    assert front["accuracies"] == [0.0, 0.0] and front["in_front"] == [1.0, 1.0]
+    behind = bench.surface_scores(gt, points + 0.1 * ray, centers, tolerances)
+    assert behind["behind"][0] == 1.0 and behind["in_front"] == [0.0, 0.0]
+    # at 2 cm a few land near another surface (behind a thin object): within it there, never in front
+    assert np.add(behind["behind"], behind["accuracies"]).tolist() == [1.0, 1.0]
+
+
 def test_weight_names_are_checked(bench):
     assert bench.parse_weights(["ours=xrefine_small_second", "b.2=/x/y.pth"]) == {
         "ours": "xrefine_small_second",
@@ -115,7 +159,11 @@ def test_same_weights_under_two_names_tie_on_every_scene(
         raw = json.loads((base / "none" / "results.json").read_text())
         assert raw["evaluation"] != a["evaluation"]
     ties = [r for r in summary["paired"] if r["method"] == "b"]
-    assert len(ties) == 3 * 2 * 3  # categories x metrics x tolerances
+    assert len(ties) == 3 * 3 * 3  # categories x metrics (surface accuracy too: rendered scenes) x tolerances
+    surface = [r for r in summary["paired"] if r["metric"] == "surface accuracy" and r["method"] == "none"]
+    assert len(surface) == 3 * 3 and all(
+        r["behind"] == r["num_scenes"] for r in surface if r["tolerance"] == 0.01
+    )
     assert all(r["mean"] == 0 and r["level"] == r["num_scenes"] for r in ties)
     assert {r["category"]: r["num_scenes"] for r in ties} == {"indoor": 1, "outdoor": 1, "all": 2}
     assert {(r["method"], r["category"]) for r in summary["means"]} == {

@@ -53,6 +53,11 @@ class MeshRaycaster:
             tri[sl][hit] = p
         return t, tri
 
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """Distance (N,) of each point to the nearest point of the mesh (open3d, float32: ~1e-6 m)."""
+        query = o3c.Tensor(np.ascontiguousarray(np.asarray(points).reshape(-1, 3), np.float32))
+        return self._scene.compute_distance(query).numpy().astype(np.float64)
+
     def visible(
         self, center: np.ndarray, points: np.ndarray, abs_tol: float, rel_tol: float = 0.0
     ) -> np.ndarray:
