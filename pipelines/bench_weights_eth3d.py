@@ -54,16 +54,40 @@ LABEL = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 
 
 def render(
-    scene_root: Path, first_seed: int, count: int, images: int, width: int, quiet: bool
+    scene_root: Path,
+    first_seed: int,
+    count: int,
+    images: int,
+    width: int,
+    quiet: bool,
+    scan_step_deg: float | None = None,
 ) -> list[Scene]:
-    """Scenes ``<preset>_<seed>``, rendered where missing (the generator's default laser-scan density)."""
+    """Scenes ``<preset>_<seed>``, rendered where missing; ``scan_step_deg`` (default: the generator's per
+    preset) sets the simulated laser scans' density, and so how many points the protocol can score. A scene
+    rendered with other views or width, or with another scan step where one is given, is refused."""
     scenes = []
     for k in range(count):
         seed, preset = first_seed + k, PRESETS[k % 2]
         folder = Path(scene_root) / f"{preset}_{seed}"
-        if not (folder / "ground_truth" / "scene.json").is_file():
+        meta = folder / "ground_truth" / "scene.json"
+        if not meta.is_file():
             generate_scene(
-                folder, preset=preset, num_images=images, width=width, seed=seed, quiet=quiet, overwrite=True
+                folder,
+                preset=preset,
+                num_images=images,
+                width=width,
+                seed=seed,
+                quiet=quiet,
+                scan_step_deg=scan_step_deg,
+                overwrite=True,
+            )
+        made = json.loads(meta.read_text())
+        found = (made["num_images"], made["width"], made["scan_settings"]["step_deg"])
+        step = found[2] if scan_step_deg is None else scan_step_deg
+        if found != (images, width, step):
+            raise XRefineError(
+                f"{meta}: rendered with {found[0]} views of {found[1]} px and scans every {found[2]} degrees, "
+                f"asked for {images} of {width} px every {step}; give another --scene-root"
             )
         scenes.append(Scene(folder.name, folder))
     for scene in scenes:
@@ -285,6 +309,13 @@ if __name__ == "__main__":
     parser.add_argument("--images", type=int, default=12, help="views per rendered scene")
     parser.add_argument("--width", type=int, default=1200, help="width of the rendered images in px")
     parser.add_argument(
+        "--scan-step-deg",
+        type=float,
+        default=None,
+        help="angular step of the simulated laser scans of new renders (default: the generator's, 0.15 "
+        "indoor, 0.1 outdoor; 0.05 lets the protocol score most points)",
+    )
+    parser.add_argument(
         "--official-dir",
         type=Path,
         default=Path("/work/shared/reference/weights"),
@@ -343,7 +374,15 @@ if __name__ == "__main__":
         found = (
             find_scenes(args.dataset_root)
             if args.dataset_root
-            else render(args.scene_root, args.first_seed, args.scenes, args.images, args.width, args.quiet)
+            else render(
+                args.scene_root,
+                args.first_seed,
+                args.scenes,
+                args.images,
+                args.width,
+                args.quiet,
+                args.scan_step_deg,
+            )
         )
         result = main(
             found,

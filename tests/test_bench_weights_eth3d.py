@@ -111,6 +111,26 @@ def test_surface_scores_count_every_point_on_both_sides_of_the_rendered_mesh(ben
     assert np.add(behind["behind"], behind["accuracies"]).tolist() == [1.0, 1.0]
 
 
+def test_renders_take_the_scan_step_and_refuse_a_scene_made_otherwise(bench, tmp_path):
+    (scene,) = bench.render(tmp_path, 5, 1, images=3, width=160, quiet=True, scan_step_deg=1.0)
+    meta = scene.root / "ground_truth" / "scene.json"
+    assert json.loads(meta.read_text())["scan_settings"]["step_deg"] == 1.0
+    stamp = meta.stat().st_mtime_ns
+    bench.render(tmp_path, 5, 1, images=3, width=160, quiet=True, scan_step_deg=1.0)  # reused as it is
+    bench.render(tmp_path, 5, 1, images=3, width=160, quiet=True)  # no step asked: any step will do
+    assert meta.stat().st_mtime_ns == stamp
+    for images, width, step, asked in (
+        (3, 160, 0.5, "every 0.5"),
+        (4, 160, 1.0, "for 4 of"),
+        (3, 200, 1.0, "200 px"),
+    ):
+        with pytest.raises(
+            XRefineError, match=rf"rendered with 3 views of 160 px and scans every 1.0 degrees, .*{asked}"
+        ):
+            bench.render(tmp_path, 5, 1, images=images, width=width, quiet=True, scan_step_deg=step)
+    assert meta.stat().st_mtime_ns == stamp  # refused, not re-rendered
+
+
 def test_weight_names_are_checked(bench):
     assert bench.parse_weights(["ours=xrefine_small_second", "b.2=/x/y.pth"]) == {
         "ours": "xrefine_small_second",
