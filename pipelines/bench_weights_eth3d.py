@@ -72,14 +72,7 @@ def render(
         meta = folder / "ground_truth" / "scene.json"
         if not meta.is_file():
             generate_scene(
-                folder,
-                preset=preset,
-                num_images=images,
-                width=width,
-                seed=seed,
-                quiet=quiet,
-                scan_step_deg=scan_step_deg,
-                overwrite=True,
+                folder, preset, images, width, seed, quiet, scan_step_deg=scan_step_deg, overwrite=True
             )
         made = json.loads(meta.read_text())
         found = (made["num_images"], made["width"], made["scan_settings"]["step_deg"])
