@@ -61,6 +61,10 @@ NOISE_SEED = 0
 MIN_VIEWS = 3  # tracks with at least this many observations are scored by held-out reprojection
 GAUSS_NEWTON_STEPS = 5
 DLT_RANK_TOLERANCE = 1e-9  # a second singular value this small (relative): a line of solutions, no depth
+# Other views whose rays meet at the point at less than this fix no depth to score against: COLMAP's own
+# minimum (the triangulator's min_angle and the mapper's filter_min_tri_angle). Below it a held-out error
+# measures the depth's uncertainty, not the keypoints (one such point scored 2e9 px and a row's mean 112,433).
+MIN_TRIANGULATION_DEG = 1.5
 STARTS = ("quantised", "sift", "gt+N(0,1px)")
 LEARNED_SETS = ("xfeat", "aliked", "disk")  # detectors of features.DETECTORS, each a keypoint set
 QUICK_STEREO_KEYPOINTS, QUICK_PHOTOS, QUICK_MAX_EDGE, QUICK_FEATURES = 400, 8, 800, 4096
@@ -426,31 +430,45 @@ def triangulate_weighted(cams: np.ndarray, rays: np.ndarray, weights: np.ndarray
     return xyz
 
 
+def triangulation_angle_deg(centres: np.ndarray, xyz: np.ndarray) -> float:
+    """The widest angle (deg) at ``xyz`` between the rays from ``centres`` [K, 3]: how well they fix its
+    depth (0 where ``xyz`` is not finite or sits on a centre)."""
+    rays = xyz - centres
+    length = np.linalg.norm(rays, axis=1, keepdims=True)
+    if not (np.all(np.isfinite(rays)) and np.all(length > 0)):
+        return 0.0
+    rays = rays / length
+    return float(np.degrees(np.arccos(np.clip((rays @ rays.T).min(), -1.0, 1.0))))
+
+
 def held_out_errors(rec: pycolmap.Reconstruction, min_views: int = MIN_VIEWS) -> np.ndarray:
     """Pixel distance of every observation of every track with >= ``min_views`` views to its point as
     triangulated from the track's other observations and projected into the held-out view (inf when the
-    point lands behind that camera or has no depth)."""
+    point lands behind that camera or has no depth: the other views' rays meet at it at less than
+    ``MIN_TRIANGULATION_DEG``)."""
     errors = []
     for point in rec.points3D.values():
         elements = point.track.elements
         if len(elements) < min_views:
             continue
-        cams, rays, weights, xy, cameras = [], [], [], [], []
+        cams, centres, rays, weights, xy, cameras = [], [], [], [], [], []
         for element in elements:
             image = rec.images[element.image_id]
             camera = rec.cameras[image.camera_id]
             observed = np.asarray(image.points2D[element.point2D_idx].xy, np.float64)
             cams.append(image.cam_from_world().matrix())
+            centres.append(image.projection_center())
             rays.append(camera.cam_from_img(observed[None])[0])
             weights.append(camera.mean_focal_length())
             xy.append(observed)
             cameras.append(camera)
-        cams, rays, weights = np.array(cams), np.array(rays), np.array(weights)
+        cams, centres, rays, weights = np.array(cams), np.array(centres), np.array(rays), np.array(weights)
         for k in range(len(elements)):
             others = np.arange(len(elements)) != k
             xyz = triangulate_weighted(cams[others], rays[others], weights[others])
             cam = cams[k, :, :3] @ xyz + cams[k, :, 3]
-            if not (np.all(np.isfinite(cam)) and cam[2] > 0):
+            angle = triangulation_angle_deg(centres[others], xyz)
+            if not (np.all(np.isfinite(cam)) and cam[2] > 0 and angle >= MIN_TRIANGULATION_DEG):
                 errors.append(np.inf)
                 continue
             projected = np.asarray(cameras[k].img_from_cam(cam[None]), np.float64).reshape(2)
@@ -745,7 +763,8 @@ def markdown(result: dict) -> str:
             "",
             "Held-out reprojection, px (tracks with >= 3 views, model bundle-adjusted on the set's "
             "keypoints; `no depth`: held-out observations left out, their point behind the camera or "
-            "without a depth from the other views):",
+            "without a depth from the other views, whose rays meet at it at less than "
+            f"{MIN_TRIANGULATION_DEG:g} deg):",
             "",
             "| keypoints | method | n | no depth | median | mean | p90 |",
             "|---|---|---|---|---|---|---|",

@@ -136,6 +136,41 @@ def test_held_out_counts_a_track_without_depth_and_scores_the_rest(bench, cube_p
     assert f"| sift | raw | {stats['n']} | 1 |" in bench.markdown(result)
 
 
+def test_held_out_leaves_out_views_that_meet_at_a_small_angle(bench):
+    """A held-out view whose other views stand close together (rays meeting at 0.5 deg, less than COLMAP's
+    1.5) has no depth to score against: 0.2 px of noise in one of them gave the far view 11 px (and such a
+    point scored 2e9 px in a real run: a row's mean 112,433 px). Each close view held out, the far view gives
+    the depth and the error is that view's own noise."""
+    points = np.array([[0.1, -0.2, 0.0], [-0.3, 0.1, 0.2], [0.2, 0.3, -0.1]])
+    rec = pycolmap.Reconstruction()
+    camera = pycolmap.Camera.create_from_model_id(1, pycolmap.CameraModelId.PINHOLE, FOCAL, WIDTH, HEIGHT)
+    rec.add_camera_with_trivial_rig(camera)
+    point_ids = [rec.add_point3D(p, pycolmap.Track()) for p in points]
+    # Three views 0.05 m apart at 6 m (0.48 deg between the outer two), one 30 deg away.
+    centres = [[-0.025, 0.0, -6.0], [0.0, 0.01, -6.0], [0.025, 0.0, -6.0], [3.0, 0.0, -5.2]]
+    for i, centre in enumerate(centres, start=1):
+        pose = look_at(np.array(centre), np.zeros(3))
+        cam = (pose.matrix() @ np.c_[points, np.ones(len(points))].T).T
+        xy = FOCAL * cam[:, :2] / cam[:, 2:] + [WIDTH / 2, HEIGHT / 2]
+        xy[:, 0] += 0.2 * (i == 1)  # the noise of a good detection, in a close view
+        image = pycolmap.Image(
+            name=f"{i}.png",
+            camera_id=1,
+            image_id=i,
+            points2D=pycolmap.Point2DList([pycolmap.Point2D(p) for p in xy]),
+        )
+        rec.add_image_with_trivial_frame(image, pose)
+        for k, point_id in enumerate(point_ids):
+            rec.add_observation(point_id, pycolmap.TrackElement(i, k))
+    errors = bench.held_out_errors(rec)
+    index = observation_index(rec)
+    far = [e for (i, _), e in zip(index, errors) if i == 4]
+    close = [e for (i, _), e in zip(index, errors) if i != 4]
+    assert not np.any(np.isfinite(far))  # the close views meet at 0.48 deg: no depth
+    assert np.all(np.isfinite(close)) and max(close) < 0.25  # the far view fixes the depth
+    assert bench.held_out_stats(errors)["behind"] == len(points)
+
+
 def test_held_out_skips_short_tracks(bench, cube_points):
     rec = synthetic_model(2, cube_points)  # 2-view tracks: nothing to triangulate from when one is held out
     assert len(bench.held_out_errors(rec)) == 0
