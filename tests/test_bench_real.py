@@ -25,15 +25,23 @@ def look_at(centre: np.ndarray, target: np.ndarray) -> pycolmap.Rigid3d:
     return pycolmap.Rigid3d(pycolmap.Rotation3d(rotation), -rotation @ centre)
 
 
-def synthetic_model(num_views: int, points: np.ndarray) -> pycolmap.Reconstruction:
-    """Cameras on an arc looking at the origin; every point observed in every view at its exact projection."""
+def arc_centres(num_views: int) -> list[np.ndarray]:
+    """Camera centres on an arc of 40 deg, 6 m from the origin."""
+    angles = np.deg2rad(-20 + 40 * np.arange(num_views) / max(num_views - 1, 1))
+    return [np.array([6 * np.sin(a), 0.3 * (i + 1), -6 * np.cos(a)]) for i, a in enumerate(angles)]
+
+
+def synthetic_model(
+    num_views: int, points: np.ndarray, centres: list | None = None
+) -> pycolmap.Reconstruction:
+    """Cameras at ``centres`` (default: on an arc) looking at the origin; every point observed in every view
+    at its exact projection."""
     rec = pycolmap.Reconstruction()
     camera = pycolmap.Camera.create_from_model_id(1, pycolmap.CameraModelId.PINHOLE, FOCAL, WIDTH, HEIGHT)
     rec.add_camera_with_trivial_rig(camera)
     point_ids = [rec.add_point3D(p, pycolmap.Track()) for p in points]
-    for i in range(1, num_views + 1):
-        angle = np.deg2rad(-20 + 40 * (i - 1) / max(num_views - 1, 1))
-        pose = look_at(np.array([6 * np.sin(angle), 0.3 * i, -6 * np.cos(angle)]), np.zeros(3))
+    for i, centre in enumerate(arc_centres(num_views) if centres is None else centres, start=1):
+        pose = look_at(np.asarray(centre, np.float64), np.zeros(3))
         cam = (pose.matrix() @ np.c_[points, np.ones(len(points))].T).T
         xy = FOCAL * cam[:, :2] / cam[:, 2:] + [WIDTH / 2, HEIGHT / 2]
         image = pycolmap.Image(
@@ -142,26 +150,11 @@ def test_held_out_leaves_out_views_that_meet_at_a_small_angle(bench):
     point scored 2e9 px in a real run: a row's mean 112,433 px). Each close view held out, the far view gives
     the depth and the error is that view's own noise."""
     points = np.array([[0.1, -0.2, 0.0], [-0.3, 0.1, 0.2], [0.2, 0.3, -0.1]])
-    rec = pycolmap.Reconstruction()
-    camera = pycolmap.Camera.create_from_model_id(1, pycolmap.CameraModelId.PINHOLE, FOCAL, WIDTH, HEIGHT)
-    rec.add_camera_with_trivial_rig(camera)
-    point_ids = [rec.add_point3D(p, pycolmap.Track()) for p in points]
     # Three views 0.05 m apart at 6 m (0.48 deg between the outer two), one 30 deg away.
     centres = [[-0.025, 0.0, -6.0], [0.0, 0.01, -6.0], [0.025, 0.0, -6.0], [3.0, 0.0, -5.2]]
-    for i, centre in enumerate(centres, start=1):
-        pose = look_at(np.array(centre), np.zeros(3))
-        cam = (pose.matrix() @ np.c_[points, np.ones(len(points))].T).T
-        xy = FOCAL * cam[:, :2] / cam[:, 2:] + [WIDTH / 2, HEIGHT / 2]
-        xy[:, 0] += 0.2 * (i == 1)  # the noise of a good detection, in a close view
-        image = pycolmap.Image(
-            name=f"{i}.png",
-            camera_id=1,
-            image_id=i,
-            points2D=pycolmap.Point2DList([pycolmap.Point2D(p) for p in xy]),
-        )
-        rec.add_image_with_trivial_frame(image, pose)
-        for k, point_id in enumerate(point_ids):
-            rec.add_observation(point_id, pycolmap.TrackElement(i, k))
+    rec = synthetic_model(4, points, centres)
+    for k in range(len(points)):  # the noise of a good detection, in a close view
+        rec.images[1].points2D[k].xy = rec.images[1].points2D[k].xy + np.array([0.2, 0.0])
     errors = bench.held_out_errors(rec)
     index = observation_index(rec)
     far = [e for (i, _), e in zip(index, errors) if i == 4]
