@@ -368,3 +368,11 @@ def dump_database(path: Path, scratch: Path) -> DatabaseDump:
 def read_db(tmp_path):
     """``read_db(path) -> DatabaseDump`` without modifying ``path``."""
     return lambda path: dump_database(Path(path), tmp_path / "dumps")
+
+
+@pytest.fixture
+def same_keypoints(read_db):
+    """``same_keypoints(a, b) -> bool``: the two databases hold identical keypoints, image by image."""
+    return lambda a, b: all(
+        np.array_equal(x, y) for x, y in zip(read_db(a).keypoints.values(), read_db(b).keypoints.values())
+    )

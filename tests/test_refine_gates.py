@@ -239,7 +239,9 @@ def test_members_at_another_scale_are_refined_at_their_references_scale(
 # --- options, help, report -------------------------------------------------------------------------------------
 
 
-def test_other_reference_modes_keep_the_published_placement(grid_scene, default_model, tmp_path, read_db):
+def test_other_reference_modes_keep_the_published_placement(
+    grid_scene, default_model, tmp_path, same_keypoints
+):
     """Only resample runs the swapped check: with --reference-mode official the defaults give exactly the
     network's move as it is."""
     assert RefineOptions().swapped_run and not RefineOptions(reference_mode="official").swapped_run
@@ -249,10 +251,7 @@ def test_other_reference_modes_keep_the_published_placement(grid_scene, default_
         grid_scene, default_model, tmp_path, "plain", reference_mode="official", **UNCHECKED
     )
     assert report.swapped_checked == 0
-    assert all(
-        np.array_equal(a, b)
-        for a, b in zip(read_db(default).keypoints.values(), read_db(unchecked).keypoints.values())
-    )
+    assert same_keypoints(default, unchecked)
 
 
 @pytest.mark.parametrize("command", ["refine", "refine-hloc"])

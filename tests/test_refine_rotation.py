@@ -115,16 +115,15 @@ def test_members_turned_against_their_reference_are_refined_upright(
     assert abs(np.median(after[~far]) - np.median(without[~far])) < 1e-3  # the others as before
 
 
-def test_keypoints_without_orientation_are_not_turned(make_planar_scene, default_model, tmp_path, read_db):
+def test_keypoints_without_orientation_are_not_turned(
+    make_planar_scene, default_model, tmp_path, same_keypoints
+):
     """2-column keypoints in views turned 40 deg: the option changes nothing."""
     scene = make_planar_scene("grid", noise=1.0, num_views=3, seed=5, angles=(0.0, TURN, 0.0))
     turned_out, turned = refined(scene, default_model, tmp_path, "turned", max_rotation_change=20.0)
     plain_out, _ = refined(scene, default_model, tmp_path, "plain")
     assert turned.keypoints_rotated == 0 and turned.keypoints_refined > 100
-    assert all(
-        np.array_equal(a, b)
-        for a, b in zip(read_db(turned_out).keypoints.values(), read_db(plain_out).keypoints.values())
-    )
+    assert same_keypoints(turned_out, plain_out)
 
 
 @pytest.mark.parametrize("command", ["refine", "refine-hloc"])
